@@ -1,0 +1,88 @@
+"""A dataset folder: aligned ``scenes`` and ``boxes`` shards (plus ``gt_boxes`` / ``bank`` after sparsify)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from ss3dctl.errors import InputError
+from ss3dctl.records import (
+    DEFAULT_SCENES_PER_SHARD,
+    Boxes,
+    Scene,
+    boxes_from_arrow,
+    boxes_to_table,
+    concat_boxes,
+    scenes_from_arrow,
+    scenes_to_table,
+)
+from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
+
+
+def write_scene_shard(out: StepOutput, index: int, scenes: Sequence[Scene], boxes: Boxes, boxes_table: str = "boxes") -> None:
+    out.write("scenes", index, scenes_to_table(scenes))
+    out.write(boxes_table, index, boxes_to_table(boxes))
+
+
+def write_dataset(out: StepOutput, scenes: Sequence[Scene], boxes: Boxes, per_shard: int = DEFAULT_SCENES_PER_SHARD) -> int:
+    """Write scenes and their boxes as aligned shards; returns the number of shards."""
+    order = {s.scene_id: i for i, s in enumerate(scenes)}
+    if len(order) != len(scenes):
+        raise InputError(f"{out.out}: duplicate scene ids")
+    scene_of_box = np.array([order.get(s, -1) for s in boxes.scene_id], dtype=np.int64)
+    if (scene_of_box < 0).any():
+        missing = boxes.scene_id[np.argmax(scene_of_box < 0)]
+        raise InputError(f"{out.out}: box of unknown scene '{missing}'")
+    n_shards = 0
+    for index, start in enumerate(range(0, len(scenes), per_shard)):
+        stop = min(start + per_shard, len(scenes))
+        rows = np.nonzero((scene_of_box >= start) & (scene_of_box < stop))[0]
+        write_scene_shard(out, index, scenes[start:stop], boxes.take(rows))
+        n_shards += 1
+    return n_shards
+
+
+def scene_shards(dataset: Path) -> list[Path]:
+    return list_shards(Path(dataset), "scenes")
+
+
+def read_scenes(path: Path) -> list[Scene]:
+    return scenes_from_arrow(read_shard(path, "scenes"))
+
+
+def iter_scenes(dataset: Path) -> Iterator[Scene]:
+    for path in scene_shards(dataset):
+        yield from read_scenes(path)
+
+
+def read_boxes(dataset: Path, table: str = "boxes", required: bool = True) -> Boxes:
+    """All boxes of a dataset's ``table`` (``boxes`` or ``gt_boxes``)."""
+    return boxes_from_arrow(read_table(Path(dataset), table, required=required))
+
+
+def scene_ids(dataset: Path) -> list[str]:
+    return read_table(Path(dataset), "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+
+
+def boxes_by_scene(boxes: Boxes) -> dict[str, Boxes]:
+    groups: dict[str, list[int]] = {}
+    for i, sid in enumerate(boxes.scene_id):
+        groups.setdefault(sid, []).append(i)
+    return {sid: boxes.take(idx) for sid, idx in groups.items()}
+
+
+__all__ = [
+    "Boxes",
+    "Scene",
+    "concat_boxes",
+    "write_dataset",
+    "write_scene_shard",
+    "scene_shards",
+    "read_scenes",
+    "iter_scenes",
+    "read_boxes",
+    "scene_ids",
+    "boxes_by_scene",
+]

@@ -1,0 +1,278 @@
+"""``sparsify``: make the sparse split (one annotated box per scene) and the initial instance bank.
+
+Algorithm 1, line 1 of SS3D++: from a fully-annotated dataset keep K boxes per scene, chosen by
+
+- ``random`` (the paper's default): uniformly among the scene's annotatable objects;
+- ``easy``: prefer easy objects (KITTI difficulty 0 before 1 before 2 before ignored), nearest first;
+- ``hard``: prefer hard objects (ignored/truncated before 2 before 1 before 0), farthest first,
+
+(the appendix's three annotation strategies). An object is *annotatable* if it is of a detection
+class and holds at least one LiDAR point: an annotator cannot draw a box around nothing.
+
+Only a ``labeled_fraction`` of the scenes keep boxes; the others become unlabeled scenes (the paper's
+offline setting). ``noise_ratio`` perturbs that share of the kept boxes so their 3D IoU with the
+truth lies in [0.45, 0.55] (the appendix's annotation-noise study).
+
+Output (``OUT``): ``boxes`` (kept annotations, source ``sparse_annotation``), ``gt_boxes`` (the full
+ground truth, read by evaluation only), ``bank`` (the kept boxes with their points in the box frame),
+``scenes`` (a reference to the input's scenes), ``split.json`` (labeled / unlabeled scene ids) and
+``summary.json`` with the annotation cost (boxes kept / total boxes).
+Every random choice is drawn from a generator seeded by ``(seed, scene_id)``, so the result depends
+only on the seed, never on sharding or worker count.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from ss3dctl.errors import ConfigError, InputError
+from ss3dctl.records import Boxes, boxes_from_arrow, boxes_to_table, check_box_values, scenes_from_arrow
+from ss3dctl.schema import CLASSES, SOURCE_SPARSE
+from ss3dctl.shards import StepOutput, list_shards, points_to_arrow, read_shard, read_table
+
+STRATEGIES = ("random", "easy", "hard")
+NOISE_IOU_RANGE = (0.45, 0.55)
+
+
+@dataclass(frozen=True)
+class SparsifyConfig:
+    per_scene: int = 1
+    strategy: str = "random"
+    labeled_fraction: float = 1.0
+    noise_ratio: float = 0.0
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.per_scene < 1:
+            raise ConfigError(f"--per-scene must be >= 1, got {self.per_scene}")
+        if self.strategy not in STRATEGIES:
+            raise ConfigError(f"--strategy must be one of {', '.join(STRATEGIES)}, got '{self.strategy}'")
+        if not 0.0 < self.labeled_fraction <= 1.0:
+            raise ConfigError(f"--labeled-fraction must be in (0, 1], got {self.labeled_fraction}")
+        if not 0.0 <= self.noise_ratio <= 1.0:
+            raise ConfigError(f"--noise-ratio must be in [0, 1], got {self.noise_ratio}")
+
+
+def scene_rng(seed: int, scene_id: str, purpose: int) -> np.random.Generator:
+    """A generator that depends only on (seed, scene, purpose)."""
+    return np.random.default_rng([seed, zlib.crc32(scene_id.encode()), purpose])
+
+
+def choose_labeled_scenes(scene_ids: list[str], fraction: float, seed: int) -> set[str]:
+    """The scenes that keep annotations: ``round(fraction * n)`` (at least 1) drawn by the seed."""
+    if fraction >= 1.0:
+        return set(scene_ids)
+    ordered = sorted(scene_ids)
+    n_keep = max(1, int(round(fraction * len(ordered))))
+    rng = np.random.default_rng([seed, 7])
+    return {ordered[i] for i in rng.permutation(len(ordered))[:n_keep]}
+
+
+def annotatable(b: Boxes) -> np.ndarray:
+    """Boolean mask: of a detection class and holding at least one point."""
+    return np.array([lbl in CLASSES for lbl in b.label], dtype=bool) & (b.num_points > 0)
+
+
+def select_boxes(b: Boxes, config: SparsifyConfig, rng: np.random.Generator) -> np.ndarray:
+    """Indices (into ``b``, one scene's boxes) of the boxes to keep, by the strategy."""
+    candidates = np.nonzero(annotatable(b))[0]
+    if len(candidates) == 0:
+        return candidates
+    k = min(config.per_scene, len(candidates))
+    tiebreak = rng.random(len(candidates))
+    if config.strategy == "random":
+        return np.sort(candidates[np.argsort(tiebreak)[:k]])
+    difficulty = b.difficulty[candidates].astype(np.int64)
+    rank = np.where(difficulty < 0, 3, difficulty)  # ignored (truncated/occluded/tiny) = hardest
+    distance = np.hypot(b.boxes[candidates, 0], b.boxes[candidates, 1])
+    if config.strategy == "easy":
+        order = np.lexsort((tiebreak, distance, rank))
+    else:
+        order = np.lexsort((tiebreak, -distance, -rank))
+    return np.sort(candidates[order[:k]])
+
+
+def perturb_box(box: np.ndarray, rng: np.random.Generator, iou_range=NOISE_IOU_RANGE, max_tries: int = 2000) -> np.ndarray:
+    """A noisy copy of ``box (7,)`` whose 3D IoU with it lies in ``iou_range``.
+
+    Draws a random shift (centre), scale (size) and yaw error at a growing magnitude until the IoU
+    falls in the range (rejection sampling; typically a few dozen draws).
+    """
+    from ss3dctl.geometry.boxes import wrap_angle
+    from ss3dctl.geometry.iou import iou3d_pairs
+
+    lo, hi = iou_range
+    for attempt in range(max_tries):
+        magnitude = 0.15 + 0.6 * rng.random()
+        noisy = box.astype(np.float64).copy()
+        noisy[0:3] += rng.normal(0.0, magnitude, 3) * box[3:6]
+        noisy[3:6] *= np.exp(rng.normal(0.0, magnitude * 0.5, 3))
+        noisy[6] = wrap_angle(noisy[6] + rng.normal(0.0, magnitude * 0.5))
+        iou = float(iou3d_pairs(box[None].astype(np.float64), noisy[None])[0])
+        if lo <= iou <= hi:
+            return noisy
+    raise InputError(f"could not perturb box {box.tolist()} into IoU range {iou_range}")
+
+
+@dataclass(frozen=True)
+class ShardResult:
+    index: int
+    scenes: int
+    labeled_scenes: int
+    total_boxes: int
+    class_boxes: int
+    kept: dict
+    perturbed: int
+    no_candidate_scenes: int
+    skipped: bool = False
+
+
+def _bank_table(kept: Boxes, points_by_scene: dict[str, np.ndarray]) -> pa.Table:
+    from ss3dctl.geometry.boxes import points_to_box_frame
+    from ss3dctl.geometry.inside import points_in_boxes
+
+    clouds, counts = [], []
+    for i in range(len(kept)):
+        pts = points_by_scene[kept.scene_id[i]]
+        box = kept.boxes[i]
+        inside = points_in_boxes(pts[:, :3], box[None])
+        local = points_to_box_frame(pts[inside == 0], box).astype(np.float32)
+        clouds.append(local)
+        counts.append(len(local))
+    ids = [f"{kept.scene_id[i]}/{int(kept.box_index[i])}/r0" for i in range(len(kept))]
+    cols = {
+        "instance_id": pa.array(ids, pa.string()),
+        "scene_id": pa.array(list(kept.scene_id), pa.string()),
+        "label": pa.array(list(kept.label), pa.string()),
+    }
+    for j, name in enumerate(("x", "y", "z", "dx", "dy", "dz", "heading")):
+        cols[name] = pa.array(kept.boxes[:, j].astype(np.float32), pa.float32())
+    cols.update(
+        {
+            "source": pa.array([SOURCE_SPARSE] * len(kept), pa.string()),
+            "round_added": pa.array(np.zeros(len(kept), np.int32), pa.int32()),
+            "score": pa.array(np.ones(len(kept), np.float32), pa.float32()),
+            "cls_loss": pa.nulls(len(kept), pa.float32()),
+            "consistency": pa.nulls(len(kept), pa.float32()),
+            "num_points": pa.array(np.asarray(counts, np.int32), pa.int32()),
+            "difficulty": pa.array(kept.difficulty, pa.int8()),
+            "points": points_to_arrow(clouds),
+        }
+    )
+    return pa.table(cols)
+
+
+def sparsify_shard(out: StepOutput, index: int, scenes_path: Path, boxes_path: Path, labeled: set[str], config: SparsifyConfig) -> ShardResult:
+    """One aligned shard: scenes in, sparse boxes + gt_boxes + bank out."""
+    scenes_table = read_shard(scenes_path, "scenes", columns=["scene_id"])
+    ids = scenes_table.column("scene_id").to_pylist()
+    gt = boxes_from_arrow(read_shard(boxes_path, "boxes"))
+    check_box_values(gt, str(boxes_path))
+    unknown = set(gt.scene_id) - set(ids)
+    if unknown:
+        raise InputError(f"{boxes_path}: boxes of scene '{sorted(unknown)[0]}' which is not in {scenes_path}")
+    class_mask = np.array([lbl in CLASSES for lbl in gt.label], dtype=bool)
+    if all(out.complete(t, index) for t in ("boxes", "gt_boxes", "bank")):
+        kept_table = read_shard(out.path("boxes", index), "boxes", columns=["label"])
+        kept = {c: int(sum(1 for v in kept_table.column("label").to_pylist() if v == c)) for c in CLASSES}
+        return ShardResult(index, len(ids), sum(s in labeled for s in ids), len(gt), int(class_mask.sum()), kept, 0, 0, skipped=True)
+
+    by_scene: dict[str, list[int]] = {}
+    for i, sid in enumerate(gt.scene_id):
+        by_scene.setdefault(sid, []).append(i)
+    keep_rows: list[int] = []
+    no_candidates = 0
+    for sid in ids:
+        if sid not in labeled:
+            continue
+        rows = np.asarray(by_scene.get(sid, []), dtype=np.int64)
+        chosen = select_boxes(gt.take(rows), config, scene_rng(config.seed, sid, 1)) if len(rows) else rows
+        if len(chosen) == 0:
+            no_candidates += 1
+        keep_rows.extend(rows[chosen].tolist())
+    kept = gt.take(np.asarray(keep_rows, dtype=np.int64))
+    kept.source = np.full(len(kept), SOURCE_SPARSE, dtype=object)
+    perturbed = 0
+    if config.noise_ratio > 0 and len(kept):
+        for i in range(len(kept)):
+            rng = scene_rng(config.seed, f"{kept.scene_id[i]}/{int(kept.box_index[i])}", 2)
+            if rng.random() < config.noise_ratio:
+                kept.boxes[i] = perturb_box(kept.boxes[i], rng)
+                perturbed += 1
+
+    needed = set(kept.scene_id)
+    points_by_scene = {}
+    if needed:
+        for scene in scenes_from_arrow(read_shard(scenes_path, "scenes")):
+            if scene.scene_id in needed:
+                points_by_scene[scene.scene_id] = scene.points
+    if len(kept):
+        from ss3dctl.geometry.inside import count_points_in_boxes
+
+        for sid in needed:
+            rows = np.nonzero(kept.scene_id == sid)[0]
+            kept.num_points[rows] = count_points_in_boxes(points_by_scene[sid][:, :3], kept.boxes[rows])
+    out.write("boxes", index, boxes_to_table(kept))
+    out.write("gt_boxes", index, boxes_to_table(gt))
+    out.write("bank", index, _bank_table(kept, points_by_scene))
+    kept_counts = {c: int(sum(1 for v in kept.label if v == c)) for c in CLASSES}
+    return ShardResult(index, len(ids), sum(s in labeled for s in ids), len(gt), int(class_mask.sum()), kept_counts, perturbed, no_candidates)
+
+
+def sparsify(in_dir: Path, out_dir: Path, config: SparsifyConfig = SparsifyConfig()) -> dict:
+    """Make the sparse split of ``in_dir`` in ``out_dir``; returns the summary (also summary.json)."""
+    config.validate()
+    in_dir, out_dir = Path(in_dir), Path(out_dir)
+    scene_files = list_shards(in_dir, "scenes")
+    box_files = list_shards(in_dir, "boxes")
+    if [p.name for p in scene_files] != [p.name for p in box_files]:
+        raise InputError(f"{in_dir}: scenes and boxes shards are not aligned ({len(scene_files)} vs {len(box_files)} files)")
+    all_ids = read_table(in_dir, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+    if len(set(all_ids)) != len(all_ids):
+        raise InputError(f"{in_dir}: duplicate scene ids in scenes table")
+    labeled = choose_labeled_scenes(all_ids, config.labeled_fraction, config.seed)
+
+    from ss3dctl.progress import progress
+
+    settings = dict(vars(config), input=str(in_dir.resolve()))
+    with StepOutput(out_dir, "sparsify", round_=0, config=settings) as out:
+        results = [
+            sparsify_shard(out, i, s, b, labeled, config)
+            for i, (s, b) in progress(list(enumerate(zip(scene_files, box_files))), desc="sparsify", unit="shard")
+        ]
+        out.reference("scenes", in_dir)
+        out.write_json("split.json", {"labeled": sorted(labeled), "unlabeled": sorted(set(all_ids) - labeled)})
+        kept_total = sum(sum(r.kept.values()) for r in results)
+        class_total = sum(r.class_boxes for r in results)
+        summary = {
+            "step": "sparsify",
+            "input": str(in_dir),
+            "output": str(out_dir),
+            "config": {
+                "per_scene": config.per_scene,
+                "strategy": config.strategy,
+                "labeled_fraction": config.labeled_fraction,
+                "noise_ratio": config.noise_ratio,
+                "seed": config.seed,
+            },
+            "scenes": sum(r.scenes for r in results),
+            "labeled_scenes": sum(r.labeled_scenes for r in results),
+            "unlabeled_scenes": sum(r.scenes - r.labeled_scenes for r in results),
+            "labeled_scenes_without_annotatable_box": sum(r.no_candidate_scenes for r in results),
+            "boxes_total": sum(r.total_boxes for r in results),
+            "class_boxes_total": class_total,
+            "kept": {c: sum(r.kept[c] for r in results) for c in CLASSES},
+            "kept_total": kept_total,
+            "dropped": class_total - kept_total,
+            "perturbed": sum(r.perturbed for r in results),
+            "annotation_cost": (kept_total / class_total) if class_total else 0.0,
+            "shards_skipped": sum(r.skipped for r in results),
+        }
+        out.write_summary(summary)
+        out.finish()
+    return summary

@@ -1,0 +1,60 @@
+"""``ss3dctl view``: one scene of a dataset with its boxes, as a BEV PNG or a 3D GLB/PLY."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from ss3dctl.errors import InputError
+from ss3dctl.records import boxes_from_arrow, scenes_from_arrow
+from ss3dctl.shards import has_table, list_shards, read_shard, read_table
+
+LINESTYLES = {"boxes": "-", "gt_boxes": ":", "predictions": "--"}
+
+
+def find_scene(dataset: Path, scene_id: str | None):
+    """The scene ``scene_id`` (or the first scene) of ``dataset``."""
+    for path in list_shards(dataset, "scenes"):
+        ids = read_shard(path, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+        if scene_id is None or scene_id in ids:
+            table = read_shard(path, "scenes")
+            row = 0 if scene_id is None else ids.index(scene_id)
+            return scenes_from_arrow(table.slice(row, 1))[0]
+    raise InputError(f"{dataset}: no scene '{scene_id}'")
+
+
+def view_scene(dataset: Path, out: Path, scene_id: str | None = None, tables: Sequence[str] = ("boxes",)) -> Path:
+    from ss3dctl.viz import BoxLayer, bev_png
+
+    dataset, out = Path(dataset), Path(out)
+    scene = find_scene(dataset, scene_id)
+    layers = []
+    for name in tables:
+        if name not in LINESTYLES:
+            raise InputError(f"--table must be one of {', '.join(LINESTYLES)}, got '{name}'")
+        if not has_table(dataset, name):
+            raise InputError(f"{dataset}: no '{name}' table")
+        b = boxes_from_arrow(read_table(dataset, name)) if name != "predictions" else None
+        if b is None:
+            table = read_table(dataset, name)
+            rows = np.nonzero(np.asarray(table.column("scene_id").to_pylist()) == scene.scene_id)[0]
+            table = table.take(rows)
+            from ss3dctl.shards import boxes_from_table
+
+            boxes, labels = boxes_from_table(table), table.column("label").to_pylist()
+        else:
+            keep = np.nonzero((b.scene_id == scene.scene_id) & (b.label != "DontCare"))[0]
+            boxes, labels = b.boxes[keep], list(b.label[keep])
+        layers.append(BoxLayer(f"{name} ({len(boxes)})", boxes, labels, linestyle=LINESTYLES[name]))
+    suffix = out.suffix.lower()
+    if suffix == ".png":
+        return bev_png(out, scene.points, layers, title=f"{dataset.name}: {scene.scene_id}")
+    if suffix in (".glb", ".ply"):
+        from ss3dctl.viz3d import export_scene_mesh
+
+        boxes = np.concatenate([l.boxes for l in layers]) if layers else np.zeros((0, 7))
+        labels = [lbl for l in layers for lbl in l.labels]
+        return Path(export_scene_mesh(scene.points, boxes, labels, out))
+    raise InputError(f"{out}: output must end in .png, .glb or .ply")

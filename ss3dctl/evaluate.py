@@ -336,9 +336,11 @@ def _index_frames(frames: Sequence[FrameBoxes], what: str) -> dict[str, FrameBox
     return out
 
 
-def _check_finite(fr: FrameBoxes, what: str) -> None:
-    if len(fr) and not np.isfinite(fr.boxes).all():
-        raise EvalInputError(f"{what} scene '{fr.scene_id}': boxes have NaN/inf values")
+def _check_finite(boxes: np.ndarray, labels: np.ndarray, scene_id: str, what: str) -> None:
+    """Only rows that take part are checked (DontCare rows may carry NaN boxes)."""
+    bad = ~np.isfinite(boxes).all(axis=1)
+    if bad.any():
+        raise EvalInputError(f"{what} scene '{scene_id}': {labels[bad][0]} box has NaN/inf values")
 
 
 @dataclass
@@ -406,27 +408,27 @@ def evaluate(gt: Sequence[FrameBoxes], pred: Sequence[FrameBoxes], config: EvalC
     # Per frame: relevant GT rows / evaluated-class detections and their IoU matrices per metric.
     frames = []
     for sid, g in gt_by_id.items():
-        _check_finite(g, "ground truth")
         g_lab = _lower(g.labels)
         if len(g) and g.difficulty is None:
             raise EvalInputError(f"ground truth scene '{sid}' has no difficulty values")
         g_keep = np.flatnonzero(np.isin(g_lab, list(gt_relevant)) & (g_lab != DONTCARE))
         g_lab = g_lab[g_keep]
         g_boxes = g.boxes[g_keep]
+        _check_finite(g_boxes, g.labels[g_keep], sid, "ground truth")
         g_diff = g.difficulty[g_keep] if g.difficulty is not None else np.zeros(0, np.int64)
 
         p = pred_by_id.get(sid)
         if p is not None and len(p):
-            _check_finite(p, "predictions")
             if p.scores is None:
                 raise EvalInputError(f"predictions scene '{sid}' has no scores")
-            if not np.isfinite(p.scores).all():
-                raise EvalInputError(f"predictions scene '{sid}': scores have NaN/inf values")
             p_lab = _lower(p.labels)
             p_keep = np.flatnonzero(np.isin(p_lab, classes_lc))
             p_lab = p_lab[p_keep]
             p_boxes = p.boxes[p_keep]
             p_scores = p.scores[p_keep]
+            _check_finite(p_boxes, p.labels[p_keep], sid, "predictions")
+            if not np.isfinite(p_scores).all():
+                raise EvalInputError(f"predictions scene '{sid}': scores have NaN/inf values")
             p_height = p.bbox_height[p_keep] if p.bbox_height is not None else np.full(p_keep.shape[0], np.nan)
         else:
             p_lab = np.zeros(0, dtype=str)
@@ -438,8 +440,9 @@ def evaluate(gt: Sequence[FrameBoxes], pred: Sequence[FrameBoxes], config: EvalC
         for m in config.metrics:
             if p_boxes.shape[0] and g_boxes.shape[0]:
                 ov = np.asarray(iou_fn[m](p_boxes, g_boxes), dtype=np.float64)
-                if ov.shape != (p_boxes.shape[0], g_boxes.shape[0]):
-                    raise RuntimeError(f"{m} IoU returned shape {ov.shape}, expected {(p_boxes.shape[0], g_boxes.shape[0])}")
+                want = (p_boxes.shape[0], g_boxes.shape[0])
+                if ov.shape != want:
+                    raise RuntimeError(f"{m} IoU returned shape {ov.shape}, expected {want}")
             else:
                 ov = np.zeros((p_boxes.shape[0], g_boxes.shape[0]))
             ovs[m] = ov
@@ -506,14 +509,13 @@ def _frames_from_table(table, what: str, need: tuple[str, ...], scene_ids=None) 
         raise EvalInputError(f"{what} table lacks column(s) {', '.join(missing)}")
     sids = _column(table, "scene_id", str, what)
     labels = _column(table, "label", str, what)
-    boxes = np.stack([_column(table, c, np.float64, what) for c in _BOX_COLUMNS], axis=1) if len(sids) else np.zeros((0, 7))
-    if len(sids) and not np.isfinite(boxes).all():
-        raise EvalInputError(f"{what} table: box columns have null/NaN/inf values")
+    if len(sids):
+        boxes = np.stack([_column(table, c, np.float64, what) for c in _BOX_COLUMNS], axis=1)
+    else:
+        boxes = np.zeros((0, 7))
     scores = _column(table, "score", np.float64, what) if "score" in table.column_names else None
     difficulty = _column(table, "difficulty", np.int64, what) if "difficulty" in table.column_names else None
     height = _column(table, "bbox_height", np.float64, what) if "bbox_height" in table.column_names else None
-    if "score" in need and scores is not None and not np.isfinite(scores).all():
-        raise EvalInputError(f"{what} table: column 'score' has null/NaN/inf values")
 
     order_ids: list[str] = [str(s) for s in (scene_ids or [])]
     groups: dict[str, np.ndarray] = {}
@@ -549,9 +551,11 @@ def frames_from_tables(gt_table, pred_table, scene_ids: Sequence[str] | None = N
 
     Both tables need ``scene_id, label, x, y, z, dx, dy, dz, heading``; the GT table also
     ``difficulty``, the prediction table ``score``; an optional ``bbox_height`` column (null = none)
-    is kept. Rows keep their table order within a scene. The GT frames are ``scene_ids`` (if given, in
-    that order, so that scenes without GT boxes count) followed by every other scene of ``gt_table``
-    in order of first appearance. ``pred_table`` may be None (no predictions at all).
+    is kept. Null / NaN box values pass here (DontCare rows of an ingested KITTI table carry NaN
+    boxes); :func:`evaluate` rejects them on the rows it uses. Rows keep their table order within a
+    scene. The GT frames are ``scene_ids`` (if given, in that order, so that scenes without GT boxes
+    count) followed by every other scene of ``gt_table`` in order of first appearance. ``pred_table``
+    may be None (no predictions at all).
     """
     gt_frames = _frames_from_table(gt_table, "ground truth", ("difficulty",), scene_ids)
     pred_frames = [] if pred_table is None else _frames_from_table(pred_table, "predictions", ("score",))

@@ -7,6 +7,7 @@ this process (easier to debug, no pickling); ``workers>1`` uses a process pool.
 
 from __future__ import annotations
 
+from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterator, Sequence, TypeVar
 
@@ -23,14 +24,28 @@ def shard_slice(items: Sequence, rank: int, world_size: int) -> list:
     return list(sorted(items))[rank::world_size]
 
 
-def run_tasks(fn: Callable[[Task], Result], tasks: Sequence[Task], workers: int = 1, desc: str = "") -> Iterator[Result]:
-    """Yield ``fn(task)`` for each task, in task order, with a progress bar."""
+def run_tasks(fn: Callable[[Task], Result], tasks: Sequence[Task], workers: int = 1, desc: str = "", unit: str = "shard") -> Iterator[Result]:
+    """Yield ``fn(task)`` for each task, in task order, with a progress bar.
+
+    At most ``2 * workers`` tasks are in flight, so finished results cannot pile up in memory
+    while the caller is still writing earlier ones.
+    """
     if workers <= 1 or len(tasks) <= 1:
-        for task in progress(tasks, desc=desc, total=len(tasks), unit="shard"):
+        for task in progress(tasks, desc=desc, total=len(tasks), unit=unit):
             yield fn(task)
         return
     import multiprocessing as mp
 
-    ctx = mp.get_context("forkserver")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        yield from progress(pool.map(fn, tasks), desc=desc, total=len(tasks), unit="shard")
+    def ordered() -> Iterator[Result]:
+        ctx = mp.get_context("forkserver")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            pending: deque = deque()
+            it = iter(tasks)
+            for task in it:
+                pending.append(pool.submit(fn, task))
+                if len(pending) >= 2 * workers:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+
+    yield from progress(ordered(), desc=desc, total=len(tasks), unit=unit)

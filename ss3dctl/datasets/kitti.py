@@ -58,6 +58,7 @@ __all__ = [
     "project_to_image",
     "resolve_training_dir",
     "frame_ids",
+    "frame_boxes",
     "ingest_kitti",
 ]
 

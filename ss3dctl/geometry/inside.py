@@ -61,7 +61,8 @@ def _box_params(boxes, margin):
     return params, aabb, valid
 
 
-@njit(cache=True)
+# Inlined: it runs once per candidate (point, box) pair, where call overhead would dominate.
+@njit(cache=True, inline="always")
 def _inside(points, i, params, j):
     dx = points[i, 0] - params[j, 0]
     dy = points[i, 1] - params[j, 1]

@@ -1,0 +1,217 @@
+"""mine, break-background and compose on a toy dataset with predictions written as a detector would."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from helpers import predictions_table, write_predictions
+from ss3dctl.curriculum import density_threshold, histogram_breakpoint, initial_density
+from ss3dctl.dataset import iter_scenes, read_boxes
+from ss3dctl.errors import InputError, StepOrderError
+from ss3dctl.geometry.augment import GlobalAugment
+from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
+from ss3dctl.geometry.iou import bev_iou
+from ss3dctl.shards import read_table
+from ss3dctl.steps.background import BackgroundConfig, break_background
+from ss3dctl.steps.compose import ComposeConfig, compose
+from ss3dctl.steps.mine import MineConfig, init_density, mine
+from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
+
+
+@pytest.fixture
+def sparse_dir(tmp_path, toy_data_dir):
+    out = tmp_path / "sparse"
+    sparsify(toy_data_dir, out, SparsifyConfig(seed=0))
+    return out
+
+
+def truth_predictions(sparse_dir, tmp_path, name, round_, score=0.9, augment=None, jitter=0.0, drop_every=0):
+    """Predictions = the hidden truth's class boxes (what a perfect teacher would say)."""
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    keep = np.array([l in ("Car", "Pedestrian", "Cyclist") for l in gt.label])
+    gt = gt.take(np.nonzero(keep)[0])
+    if drop_every:
+        gt = gt.take(np.arange(len(gt))[np.arange(len(gt)) % drop_every != 0])
+    rng = np.random.default_rng(0)
+    boxes = gt.boxes.copy()
+    boxes[:, :2] += rng.normal(0, jitter, (len(boxes), 2))
+    scores = np.full(len(gt), score, np.float32)
+    tables = [predictions_table(gt.scene_id, gt.label, boxes, scores, round_=round_)]
+    if augment is not None:
+        aug = GlobalAugment(**augment)
+        tables.append(predictions_table(gt.scene_id, gt.label, aug.apply_boxes(boxes), scores, frame="augmented", augment=augment, round_=round_, pass_id="aug"))
+    return write_predictions(tmp_path / name, tables, round_=round_)
+
+
+def test_histogram_breakpoint_finds_steepest_fall():
+    values = np.r_[np.full(50, 0.05), np.full(45, 0.15), np.full(5, 0.25), np.full(4, 0.35)]
+    bp = histogram_breakpoint(values, bins=4, value_range=(0.0, 0.4))
+    assert list(bp.counts) == [50, 45, 5, 4] and bp.drop_bin == 1
+    assert bp.threshold == pytest.approx(0.2)
+    assert histogram_breakpoint(np.array([0.1, 0.2]), bins=4).threshold == np.inf  # too few values: keep all
+    assert histogram_breakpoint(np.linspace(0, 1, 100), bins=4, value_range=(0, 1)).threshold == np.inf  # flat
+
+
+def test_density_curriculum_is_linear_then_flat():
+    assert density_threshold(100, 10, 0, 10) == 100
+    assert density_threshold(100, 10, 4, 10) == pytest.approx(100 - 90 * 4 / 8)
+    assert density_threshold(100, 10, 8, 10) == 10
+    assert density_threshold(100, 10, 10, 10) == 10
+    d0 = initial_density(np.array(["Car", "Car", "Pedestrian"], dtype=object), np.array([10, 30, 7]), ("Car", "Pedestrian", "Cyclist"), fallback=-1)
+    assert d0 == {"Car": 20.0, "Pedestrian": 7.0, "Cyclist": -1}
+
+
+def test_break_background_removes_predicted_keeps_bank(tmp_path, sparse_dir):
+    pred = truth_predictions(sparse_dir, tmp_path, "nonms", round_=1, score=0.05)
+    summary = break_background(sparse_dir, pred, sparse_dir, tmp_path / "broken", BackgroundConfig(round=1))
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    bank = read_table(sparse_dir, "bank")
+    bank_ids = {(r["scene_id"]) for r in bank.to_pylist()}
+    broken = {s.scene_id: s for s in iter_scenes(tmp_path / "broken")}
+    original = {s.scene_id: s for s in iter_scenes(sparse_dir)}
+    assert set(broken) == set(original) and summary["scenes"] == 6
+    sparse = read_boxes(sparse_dir)
+    for sid, scene in original.items():
+        rows = np.nonzero((gt.scene_id == sid) & np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
+        kept = {int(i) for i in sparse.box_index[sparse.scene_id == sid]}
+        after = count_points_in_boxes(broken[sid].points[:, :3], gt.boxes[rows])
+        before = count_points_in_boxes(scene.points[:, :3], gt.boxes[rows])
+        for k, r in enumerate(rows):
+            if int(gt.box_index[r]) in kept:
+                assert after[k] == before[k] > 0  # the annotated instance is put back whole
+            else:
+                assert after[k] == 0  # missing-annotated objects' points are gone
+        # background far from every box is untouched
+        far = points_in_boxes(scene.points[:, :3], gt.boxes[rows], margin=0.5) < 0
+        assert len(broken[sid].points) >= far.sum()
+    boxes = read_boxes(tmp_path / "broken")
+    assert len(boxes) == bank.num_rows and set(boxes.source) == {"sparse_annotation"}
+    assert bank_ids == set(boxes.scene_id)
+
+
+def test_break_background_refuses_wrong_round_and_foreign_bank(tmp_path, sparse_dir, toy_data_dir):
+    pred = truth_predictions(sparse_dir, tmp_path, "nonms", round_=2)
+    with pytest.raises(InputError, match="round 2, expected round 1"):
+        break_background(sparse_dir, pred, sparse_dir, tmp_path / "broken", BackgroundConfig(round=1))
+    assert not (tmp_path / "broken").exists()
+    other_scenes, other_boxes = __import__("conftest").toy_dataset(3, seed=9)
+    for s in other_scenes:
+        s.scene_id = "other-" + s.scene_id
+    other_boxes.scene_id = np.array(["other-" + s for s in other_boxes.scene_id], dtype=object)
+    from ss3dctl.dataset import write_dataset
+    from ss3dctl.shards import StepOutput
+
+    with StepOutput(tmp_path / "other", "synth") as step:
+        write_dataset(step, other_scenes, other_boxes)
+        step.finish()
+    sparsify(tmp_path / "other", tmp_path / "other-sparse")
+    pred1 = truth_predictions(sparse_dir, tmp_path, "nonms1", round_=1)
+    with pytest.raises(InputError, match="not in this dataset"):
+        break_background(sparse_dir, pred1, tmp_path / "other-sparse", tmp_path / "broken", BackgroundConfig(round=1))
+    assert not (tmp_path / "broken").exists()
+
+
+def test_compose_variants_are_complete_and_non_overlapping(tmp_path, sparse_dir):
+    pred = truth_predictions(sparse_dir, tmp_path, "nonms", round_=1, score=0.05)
+    break_background(sparse_dir, pred, sparse_dir, tmp_path / "broken", BackgroundConfig(round=1))
+    summary = compose(tmp_path / "broken", sparse_dir, tmp_path / "composed", ComposeConfig(variants=3, seed=1, round=1))
+    scenes = list(iter_scenes(tmp_path / "composed"))
+    assert len(scenes) == 18 and summary["scenes_out"] == 18
+    boxes = read_boxes(tmp_path / "composed")
+    pasted_any = 0
+    for scene in scenes:
+        rows = np.nonzero(boxes.scene_id == scene.scene_id)[0]
+        b = boxes.boxes[rows]
+        iou = bev_iou(b, b)
+        np.fill_diagonal(iou, 0)
+        assert (iou <= 1e-9).all(), f"overlapping boxes in {scene.scene_id}"
+        counts = count_points_in_boxes(scene.points[:, :3], b)
+        sampled = boxes.source[rows] == "sampled"
+        pasted_any += sampled.sum()
+        assert (counts[sampled] >= 5).all()
+        assert all(t and not t.startswith(scene.scene_id.split("#")[0] + "/") for t in boxes.track_id[rows][sampled])
+    assert pasted_any > 0
+    # variants differ
+    a = boxes.boxes[boxes.scene_id == scenes[0].scene_id]
+    b = boxes.boxes[boxes.scene_id == scenes[1].scene_id]
+    assert a.shape != b.shape or not np.allclose(a, b)
+
+
+def test_compose_refuses_incomplete_broken_set(tmp_path, sparse_dir):
+    pred = truth_predictions(sparse_dir, tmp_path, "nonms", round_=1, score=0.05)
+    break_background(sparse_dir, pred, sparse_dir, tmp_path / "broken", BackgroundConfig(round=1))
+    (tmp_path / "broken" / "scenes" / "part-00001.parquet").unlink()
+    with pytest.raises(InputError, match="missing"):
+        compose(tmp_path / "broken", sparse_dir, tmp_path / "composed", ComposeConfig(round=1))
+    assert not (tmp_path / "composed").exists()
+
+
+def test_mine_selects_confident_consistent_dense(tmp_path, sparse_dir):
+    augment = {"flip_x": True, "flip_y": False, "scale": 1.1, "rotation": 0.3}
+    plain = truth_predictions(sparse_dir, tmp_path, "plain", round_=2, augment=augment, score=0.95)
+    pred1 = truth_predictions(sparse_dir, tmp_path, "pred1", round_=1, score=0.95)
+    d0 = init_density(sparse_dir, pred1, tmp_path / "d0.json", round_=1)
+    assert d0["d0"]["Car"] > 0
+    summary = mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "mined",
+                   MineConfig(round=2, total_rounds=10, use_dlf=False))
+    bank_before = read_table(sparse_dir, "bank")
+    bank = read_table(tmp_path / "mined", "bank")
+    assert bank.num_rows == bank_before.num_rows + summary["selected_total"] > bank_before.num_rows
+    # the sparse annotations are kept as they were
+    assert bank.slice(0, bank_before.num_rows).column("instance_id").to_pylist() == bank_before.column("instance_id").to_pylist()
+    new = bank.slice(bank_before.num_rows).to_pylist()
+    assert all(r["source"] == "pseudo" and r["round_added"] == 2 for r in new)
+    assert all(r["consistency"] > 0.99 for r in new)  # A(r) pairs exactly with r~
+    # mined instances match hidden truth boxes (the predictions were the truth)
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    for r in new:
+        rows = np.nonzero(gt.scene_id == r["scene_id"])[0]
+        box = np.array([[r[k] for k in ("x", "y", "z", "dx", "dy", "dz", "heading")]])
+        assert bev_iou(box, gt.boxes[rows]).max() > 0.99
+        assert len(r["points"]) == r["num_points"]
+    thresholds = json.loads((tmp_path / "mined" / "thresholds.json").read_text())
+    assert set(thresholds["classes"]) == {"Car", "Pedestrian", "Cyclist"}
+    assert (tmp_path / "mined" / "histograms.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_mine_inconsistent_predictions_are_suppressed(tmp_path, sparse_dir):
+    augment = {"flip_x": False, "flip_y": True, "scale": 0.9, "rotation": -0.2}
+    aug_map = GlobalAugment(**augment)
+    plain = truth_predictions(sparse_dir, tmp_path, "plain", round_=2, score=0.95)
+    # on A(P) the detector agrees for even rows and is 3 m off for odd rows
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    rows = np.nonzero(np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
+    moved = gt.boxes[rows].copy()
+    moved[1::2, 0] += 3.0
+    aug = write_predictions(tmp_path / "aug", [predictions_table(gt.scene_id[rows], gt.label[rows], aug_map.apply_boxes(moved),
+                                                                 np.full(len(rows), 0.95), frame="augmented", augment=augment, round_=2)], round_=2)
+    pred1 = truth_predictions(sparse_dir, tmp_path, "pred1", round_=1)
+    init_density(sparse_dir, pred1, tmp_path / "d0.json", round_=1)
+    summary = mine(sparse_dir, sparse_dir, plain, aug, tmp_path / "d0.json", tmp_path / "mined",
+                   MineConfig(round=2, total_rounds=10, use_dlf=False, use_dcf=False))
+    consistent = {(gt.scene_id[r], tuple(np.round(gt.boxes[r, :2], 3))) for r in rows[0::2]}
+    new = read_table(tmp_path / "mined", "bank").to_pylist()[read_table(sparse_dir, "bank").num_rows:]
+    assert new, summary
+    for r in new:
+        assert (r["scene_id"], tuple(np.round([r["x"], r["y"]], 3))) in consistent
+        assert r["consistency"] > 0.99
+    # with DCS off the inconsistent ones are mined too
+    summary_off = mine(sparse_dir, sparse_dir, plain, aug, tmp_path / "d0.json", tmp_path / "mined-off",
+                       MineConfig(round=2, total_rounds=10, use_dlf=False, use_dcs=False, use_dcf=False))
+    assert summary_off["selected_total"] > summary["selected_total"]
+
+
+def test_mine_order_checks(tmp_path, sparse_dir):
+    plain = truth_predictions(sparse_dir, tmp_path, "plain", round_=2)
+    with pytest.raises(StepOrderError, match="round 2 on"):
+        mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "m", MineConfig(round=1, total_rounds=10))
+    with pytest.raises(StepOrderError, match="init-density"):
+        mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "m", MineConfig(round=2, total_rounds=10))
+    pred1 = truth_predictions(sparse_dir, tmp_path, "pred1", round_=1)
+    init_density(sparse_dir, pred1, tmp_path / "d0.json", round_=1)
+    with pytest.raises(InputError, match="round 2, expected round 3"):
+        mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "m", MineConfig(round=3, total_rounds=10))
+    assert not (tmp_path / "m").exists()

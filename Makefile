@@ -1,10 +1,14 @@
-# ss3dctl: the commands people and CI run. Settings of the loop live in pipelines/.
+# ss3dctl: the commands people and CI run. The SS3D++ loop is pipelines/loop.mk; its settings are
+# pipelines/defaults.mk and can be overridden on the command line (make rounds T=10 RUN=runs/x).
 PYTHON ?= python3
-SS3DCTL ?= ss3dctl
-OUT ?= runs/demo
-DEMO_SCENES ?= 40
 
-.PHONY: install test demo bench-kernels bench-synth bench-detector schemas
+include pipelines/defaults.mk
+include pipelines/smoke.mk
+include pipelines/loop.mk
+
+DEMO_RUN ?= runs/demo
+
+.PHONY: install test demo smoke check-smoke bench bench-ablation bench-kernels bench-synth bench-detector schemas
 
 install:
 	$(PYTHON) -m pip install -q torch==2.13.0
@@ -13,12 +17,17 @@ install:
 test:
 	$(PYTHON) -m pytest -q
 
-# The main job on the embedded synthetic example: scenes -> sparse split -> BEV pictures.
+# The main job on the embedded synthetic example: 60 training and 40 validation scenes, the sparse
+# split, pretraining and 2 rounds of SS3D++ with the tiny detector, ending in the round table.
 demo:
-	$(SS3DCTL) synth --scenes $(DEMO_SCENES) --seed 0 --out $(OUT)/data --workers 2
-	$(SS3DCTL) sparsify $(OUT)/data --out $(OUT)/sparse --seed 0
-	$(SS3DCTL) view $(OUT)/sparse --out $(OUT)/scene.png --table boxes --table gt_boxes
-	@echo "demo written to $(OUT) (look at $(OUT)/scene.png)"
+	$(MAKE) --no-print-directory rounds RUN=$(DEMO_RUN) DATA=$(DEMO_RUN)/data/train VAL=$(DEMO_RUN)/data/val \
+	  TRAIN_SCENES=60 VAL_SCENES=40 T=2 SIZE=tiny PRETRAIN_EPOCHS=8 TRAIN_EPOCHS=3
+	$(SS3DCTL) view $(DEMO_RUN)/sparse --out $(DEMO_RUN)/report/sparse-scene.png --table boxes --table gt_boxes
+
+# The whole loop on 10 synthetic scenes, 2 rounds, the smallest detector; then check every artifact.
+smoke:
+	$(MAKE) --no-print-directory rounds $(SMOKE_SETTINGS)
+	$(SS3DCTL) check-run $(SMOKE_RUN)
 
 schemas:
 	$(SS3DCTL) schemas --out schemas

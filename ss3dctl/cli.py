@@ -268,6 +268,165 @@ def eval_cmd(gt, pred, fmt, split, pass_id, json_out):
         click.echo(f"wrote {json_out}")
 
 
+# ------------------------------------------------------------------ the loop
+
+
+@main.command("init-density", context_settings=CONTEXT)
+@click.argument("predictions", type=click.Path(path_type=Path))
+@click.option("--dataset", required=True, type=click.Path(path_type=Path), help="The sparse dataset the predictions are of.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="d0.json to write.")
+@click.option("--min-score", type=float, default=0.3, show_default=True, help="Boxes counted in the mean.")
+@click.option("--round", "round_", type=int, default=None, help="Require predictions of this round.")
+@quiet_option
+@reports_errors
+def init_density_cmd(predictions, dataset, out, min_score, round_):
+    """d0 per class: mean points in the pretrained detector's boxes (Eq. con:init, once after pretrain)."""
+    from ss3dctl.steps.mine import init_density
+
+    result = init_density(dataset, predictions, out, min_score=min_score, round_=round_)
+    click.echo(f"wrote {out}")
+    print_summary(result, ["d0", "boxes", "fallback_to_bank"])
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of round t-1.")
+@click.option("--plain", required=True, type=click.Path(path_type=Path), help="Predictions on P (the teacher's).")
+@click.option("--aug", required=True, type=click.Path(path_type=Path), help="Predictions on A(P) (predict --augment-seed).")
+@click.option("--d0", "d0_path", required=True, type=click.Path(path_type=Path), help="d0.json from init-density.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder (OUT/bank, thresholds).")
+@click.option("--round", "round_", required=True, type=click.IntRange(2), help="This round t (mining starts at 2).")
+@click.option("--rounds", "total_rounds", required=True, type=click.IntRange(1), help="Total rounds T.")
+@click.option("--no-dlf", is_flag=True, help="Switch off dynamic loss-based filtering.")
+@click.option("--no-dcs", is_flag=True, help="Switch off dynamic consistency-guided suppression.")
+@click.option("--no-dcf", is_flag=True, help="Switch off density-aware curriculum filtering.")
+@click.option("--min-score", type=float, default=0.1, show_default=True, help="Candidates need at least this score.")
+@quiet_option
+@reports_errors
+def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score):
+    """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
+    from ss3dctl.steps.mine import MineConfig, mine as run
+
+    config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score)
+    summary = run(dataset, bank, plain, aug, d0_path, out, config)
+    click.echo(f"round {round_}: mined {summary['selected_total']} of {summary['candidates']} candidates; bank {summary['bank_before']} -> {summary['bank_after']}")
+    print_summary(summary, ["selected", "dropped"])
+
+
+@main.command("break-background", context_settings=CONTEXT)
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--pred", required=True, type=click.Path(path_type=Path), help="No-NMS predictions (predict --no-nms --score-thresh 0.01).")
+@click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of this round.")
+@click.option("--out", required=True, type=click.Path(path_type=Path))
+@click.option("--round", "round_", required=True, type=click.IntRange(1))
+@click.option("--margin", type=float, default=0.0, show_default=True, help="Metres added around predicted boxes.")
+@click.option("--score-thresh", type=float, default=0.01, show_default=True, help="tau_low.")
+@quiet_option
+@reports_errors
+def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh):
+    """Delete points in every low-threshold prediction, put the bank's instances back (Algorithm 3)."""
+    from ss3dctl.steps.background import BackgroundConfig, break_background
+
+    summary = break_background(dataset, pred, bank, out, BackgroundConfig(score_thresh=score_thresh, margin=margin, round=round_))
+    click.echo(f"broke {summary['scenes']} scenes into {out}: deleted {summary['points_deleted']} points, restored {summary['points_restored']}")
+    print_summary(summary, ["predicted_boxes", "bank_instances", "deleted_share", "shards_skipped"])
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("broken", type=click.Path(path_type=Path))
+@click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of this round.")
+@click.option("--out", required=True, type=click.Path(path_type=Path))
+@click.option("--round", "round_", required=True, type=click.IntRange(1))
+@click.option("--variants", type=click.IntRange(1), default=2, show_default=True, help="Composed scenes per broken scene.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--min-points", type=click.IntRange(0), default=5, show_default=True, help="Sampled instances need this many points.")
+@click.option("--cars", type=click.IntRange(0), default=15, show_default=True, help="Cars wanted per scene.")
+@click.option("--pedestrians", type=click.IntRange(0), default=8, show_default=True)
+@click.option("--cyclists", type=click.IntRange(0), default=8, show_default=True)
+@quiet_option
+@reports_errors
+def compose(broken, bank, out, round_, variants, seed, min_points, cars, pedestrians, cyclists):
+    """GT-sample bank instances into broken scenes: confident fully-annotated scenes."""
+    from ss3dctl.gt_sampling import SamplingConfig
+    from ss3dctl.steps.compose import ComposeConfig, compose as run
+
+    sampling = SamplingConfig(targets=(("Car", cars), ("Pedestrian", pedestrians), ("Cyclist", cyclists)), min_points=min_points)
+    summary = run(broken, bank, out, ComposeConfig(variants=variants, seed=seed, sampling=sampling, round=round_))
+    click.echo(f"composed {summary['scenes_out']} scenes from {summary['scenes_in']} into {out}")
+    print_summary(summary, ["bank_instances", "pasted", "shards_skipped"])
+
+
+@main.group(context_settings=CONTEXT)
+def export() -> None:
+    """Write a curated dataset in another tool's format."""
+
+
+@export.command("kitti", context_settings=CONTEXT)
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="KITTI object root to write.")
+@click.option("--table", default="boxes", show_default=True, help="Box table to write as labels.")
+@click.option("--augment-seed", type=int, default=None, help="Write A(P) (no labels) for an external augmented pass.")
+@quiet_option
+@reports_errors
+def export_kitti_cmd(dataset, out, table, augment_seed):
+    """Export scenes and boxes as training/{velodyne,label_2,calib,image_2} + ImageSets (OpenPCDet)."""
+    from ss3dctl.interop import export_kitti
+
+    summary = export_kitti(dataset, out, table=table, augment_seed=augment_seed)
+    click.echo(f"exported {summary['scenes']} scenes to {out}")
+    print_summary(summary, ["boxes", "ids"])
+
+
+@main.group("import-predictions", context_settings=CONTEXT)
+def import_predictions() -> None:
+    """Turn another detector's results into the predictions table."""
+
+
+@import_predictions.command("kitti", context_settings=CONTEXT)
+@click.argument("result_dir", type=click.Path(path_type=Path))
+@click.option("--dataset", required=True, type=click.Path(path_type=Path), help="The dataset the results are of.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder (OUT/predictions).")
+@click.option("--round", "round_", type=int, default=0, show_default=True)
+@click.option("--model-id", default=None, help="Identity stored with each row.")
+@click.option("--augment-seed", type=int, default=None, help="Results are on A(P) exported with this seed.")
+@click.option("--id-map", type=click.Path(path_type=Path), help="scene_ids.txt written by export kitti.")
+@quiet_option
+@reports_errors
+def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map):
+    """Import KITTI-format result files (OpenPCDet output: 15 label columns + score)."""
+    from ss3dctl.interop import import_kitti_predictions
+
+    summary = import_kitti_predictions(result_dir, dataset, out, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map)
+    click.echo(f"imported {summary['files']} result files into {out}/predictions")
+    print_summary(summary, ["boxes", "dropped_other_classes"])
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option("--dataset", type=click.Path(path_type=Path), help="Sparse dataset with gt_boxes (default: RUN/run.json).")
+@quiet_option
+@reports_errors
+def report(run_dir, dataset):
+    """Round table of a run (val AP, bank precision/recall, removal) and its PNGs in RUN/report."""
+    from ss3dctl.report import format_rounds, write_report
+
+    result = write_report(run_dir, dataset)
+    click.echo(format_rounds(result))
+    click.echo(f"wrote {run_dir}/report/report.json and {len(result['pictures'])} pictures")
+
+
+@main.command("check-run", context_settings=CONTEXT)
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@reports_errors
+def check_run_cmd(run_dir):
+    """Verify a run: every file's schema, every manifest, and that the bank only grows."""
+    from ss3dctl.checks import check_run
+
+    result = check_run(run_dir)
+    click.echo(f"run {run_dir} is sound: {result['parquet_files']} Parquet files, {result['manifests']} manifests, "
+               f"bank sizes by round {result['bank_sizes']}")
+
+
 def _entry() -> None:  # pragma: no cover - console script shim
     main()
 

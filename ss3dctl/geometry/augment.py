@@ -165,3 +165,14 @@ def sample_augment(rng: np.random.Generator, config: AugmentConfig = AugmentConf
     scale = float(rng.uniform(config.scale_range[0], config.scale_range[1]))
     rotation = float(rng.uniform(config.rotation_range[0], config.rotation_range[1]))
     return GlobalAugment(flip_x=flip_x, flip_y=flip_y, scale=scale, rotation=rotation)
+
+
+def scene_augment(seed: int, scene_id: str, config: AugmentConfig = AugmentConfig()) -> GlobalAugment:
+    """The augmentation A of one scene for an augmented prediction pass.
+
+    It depends only on ``(seed, scene_id)``, so the built-in ``predict --augment-seed`` and
+    ``export kitti --augment-seed`` (for an external detector) draw the same A for a scene.
+    """
+    import zlib
+
+    return sample_augment(np.random.default_rng([int(seed), zlib.crc32(scene_id.encode())]), config)

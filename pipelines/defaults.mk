@@ -1,0 +1,43 @@
+# Settings of the SS3D++ loop. Override any of them on the make command line:
+#   make rounds T=10 RUN=runs/exp1 DATA=data/train VAL=data/val SIZE=small
+SS3DCTL ?= ss3dctl
+QUIET ?= --quiet
+
+# Datasets: DATA is fully annotated (its truth is hidden by sparsify), VAL is for AP only.
+DATA ?= runs/data/train
+VAL ?= runs/data/val
+TRAIN_SCENES ?= 200
+VAL_SCENES ?= 100
+DATA_SEED ?= 1
+VAL_SEED ?= 2
+
+# The run folder: RUN/sparse, RUN/round-00 (pretrain), RUN/round-01 ... RUN/report.
+RUN ?= runs/default
+SPARSE ?= $(RUN)/sparse
+PER_SCENE ?= 1
+STRATEGY ?= random
+LABELED_FRACTION ?= 1.0
+NOISE_RATIO ?= 0.0
+SPARSE_SEED ?= 0
+
+# Rounds and the detector.
+T ?= 10
+SIZE ?= small
+PRETRAIN_EPOCHS ?= 20
+TRAIN_EPOCHS ?= 6
+BATCH ?= 4
+PRETRAIN_LR ?= 3e-3
+TRAIN_LR ?= 1.5e-3
+EMA ?= 0.999
+
+# Curation thresholds.
+SCORE_THRESH ?= 0.1
+TAU_LOW ?= 0.01
+MARGIN ?= 0.0
+MINE_MIN_SCORE ?= 0.1
+MINE_FLAGS ?=
+VARIANTS ?= 2
+MIN_POINTS ?= 5
+CARS ?= 15
+PEDESTRIANS ?= 8
+CYCLISTS ?= 8

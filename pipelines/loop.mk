@@ -1,0 +1,106 @@
+# Algorithm 1 of SS3D++ as make rules. Every step writes its own folder; its manifest.json (or the
+# checkpoint) is the target, so completed steps are skipped on rerun and nothing earlier is overwritten.
+#
+#   sparsify DATA                       -> RUN/sparse                 (Alg. 1 line 1: initial bank)
+#   pretrain RUN/sparse                 -> RUN/round-00/model         (line 2)
+#   round t = 1..T, teacher M = model of round t-1:
+#     predict plain / aug / no-NMS      -> RUN/round-t/pred/{plain,aug,nonms}
+#     init-density (t = 1)              -> RUN/round-00/d0.json       (line 3, from the pretrained teacher)
+#     mine (t > 1)                      -> RUN/round-t/mined          (lines 5-7, Algorithm 2)
+#     break-background                  -> RUN/round-t/broken         (line 9, Algorithm 3)
+#     compose                           -> RUN/round-t/composed       (line 11)
+#     train (student + EMA teacher)     -> RUN/round-t/model          (lines 10-14)
+#     eval on VAL                       -> RUN/round-t/eval.json
+#   report                              -> RUN/report
+
+pad = $(shell printf '%02d' $(1))
+prev = $(shell echo $$(( $(1) - 1 )))
+# The bank of round t: the sparse annotations in round 1, then what round t mined.
+bank_of = $(if $(filter 1,$(1)),$(SPARSE),$(RUN)/round-$(call pad,$(1))/mined)
+
+$(DATA)/manifest.json:
+	$(SS3DCTL) $(QUIET) synth --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --workers 2
+
+$(VAL)/manifest.json:
+	$(SS3DCTL) $(QUIET) synth --scenes $(VAL_SCENES) --seed $(VAL_SEED) --out $(VAL) --workers 2
+
+$(SPARSE)/manifest.json: $(DATA)/manifest.json
+	$(SS3DCTL) $(QUIET) sparsify $(DATA) --out $(SPARSE) --per-scene $(PER_SCENE) --strategy $(STRATEGY) \
+	  --labeled-fraction $(LABELED_FRACTION) --noise-ratio $(NOISE_RATIO) --seed $(SPARSE_SEED)
+
+$(RUN)/run.json: $(SPARSE)/manifest.json
+	@mkdir -p $(RUN)
+	@printf '{"sparse": "%s", "val": "%s", "rounds": %s, "size": "%s"}\n' "$(abspath $(SPARSE))" "$(abspath $(VAL))" "$(T)" "$(SIZE)" > $@
+
+$(RUN)/round-00/model/student.pt: $(RUN)/run.json
+	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \
+	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
+
+$(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
+	$(SS3DCTL) $(QUIET) predict $(VAL) --model $(RUN)/round-00/model/student.pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $(RUN)/round-00/val-pred --json $@
+
+# The rules of round t ($(1)), made for t = 1..T.
+define ROUND_RULES
+R$(1) := $(RUN)/round-$(call pad,$(1))
+M$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model/teacher.pt
+
+$$(R$(1))/pred/plain/manifest.json: | $$(M$(1))
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) --model $$(M$(1)) --out $$(R$(1))/pred/plain --round $(1) --score-thresh $(SCORE_THRESH)
+
+$$(R$(1))/pred/aug/manifest.json: | $$(M$(1))
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1)
+
+$$(R$(1))/pred/nonms/manifest.json: | $$(M$(1))
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) --model $$(M$(1)) --out $$(R$(1))/pred/nonms --round $(1) --no-nms --score-thresh $(TAU_LOW)
+
+$(if $(filter 1,$(1)),
+$(RUN)/round-00/d0.json: $$(R1)/pred/plain/manifest.json
+	$(SS3DCTL) $(QUIET) init-density $$(R1)/pred/plain --dataset $(SPARSE) --out $$@ --round 1
+,
+$$(R$(1))/mined/manifest.json: $$(R$(1))/pred/plain/manifest.json $$(R$(1))/pred/aug/manifest.json $(RUN)/round-00/d0.json | $(call bank_of,$(call prev,$(1)))/manifest.json
+	$(SS3DCTL) $(QUIET) mine $(SPARSE) --bank $(call bank_of,$(call prev,$(1))) --plain $$(R$(1))/pred/plain --aug $$(R$(1))/pred/aug \
+	  --d0 $(RUN)/round-00/d0.json --out $$(R$(1))/mined --round $(1) --rounds $(T) --min-score $(MINE_MIN_SCORE) $(MINE_FLAGS)
+)
+
+$$(R$(1))/broken/manifest.json: $$(R$(1))/pred/nonms/manifest.json $(call bank_of,$(1))/manifest.json $(if $(filter 1,$(1)),$(RUN)/round-00/d0.json)
+	$(SS3DCTL) $(QUIET) break-background $(SPARSE) --pred $$(R$(1))/pred/nonms --bank $(call bank_of,$(1)) --out $$(R$(1))/broken \
+	  --round $(1) --margin $(MARGIN) --score-thresh $(TAU_LOW)
+
+$$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
+	$(SS3DCTL) $(QUIET) compose $$(R$(1))/broken --bank $(call bank_of,$(1)) --out $$(R$(1))/composed --round $(1) \
+	  --variants $(VARIANTS) --seed $(1) --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
+
+$$(R$(1))/model/student.pt: $$(R$(1))/composed/manifest.json
+	$(SS3DCTL) $(QUIET) train $$(R$(1))/composed --init $$(M$(1)) --out $$(R$(1))/model --epochs $(TRAIN_EPOCHS) \
+	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1)
+
+$$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
+	$(SS3DCTL) $(QUIET) predict $(VAL) --model $$(R$(1))/model/student.pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $$(R$(1))/val-pred --json $$@
+
+$$(R$(1))/model/teacher.pt: $$(R$(1))/model/student.pt
+
+.PHONY: round-$(1)
+round-$(1): $(if $(filter 1,$(1)),$(RUN)/round-00/eval.json)
+	@test -f $$(M$(1)) || { echo "error: round-$(1) needs the model of round $(call prev,$(1)) ($$(M$(1))): run make round-$(call prev,$(1)) first" >&2; exit 2; }
+	@$$(MAKE) --no-print-directory $$(R$(1))/eval.json
+	@echo "round $(1) done: $$(R$(1))"
+endef
+
+# Rounds 1..max(T, 12) get rules, so `make round-N` works for any N up to that without setting T.
+ROUND_NUMBERS := $(shell seq 1 $(shell echo $$(( $(T) > 12 ? $(T) : 12 ))))
+$(foreach n,$(ROUND_NUMBERS),$(eval $(call ROUND_RULES,$(n))))
+
+# The teacher of round 1 is the pretrained detector: pretrain writes student.pt and teacher.pt together.
+$(RUN)/round-00/model/teacher.pt: $(RUN)/round-00/model/student.pt
+
+.PHONY: pretrain-round rounds report
+pretrain-round: $(RUN)/round-00/eval.json
+
+rounds: $(RUN)/round-00/eval.json
+	@for n in $$(seq 1 $(T)); do $(MAKE) --no-print-directory round-$$n || exit $$?; done
+	$(SS3DCTL) report $(RUN)
+
+report:
+	$(SS3DCTL) report $(RUN)

@@ -1,0 +1,254 @@
+"""``report``: measure every round of a run against the hidden full ground truth (evaluation only).
+
+Per round t:
+- val AP: ``RUN/round-t/eval.json`` (written by ``ss3dctl eval`` in the loop; round 0 = pretrain);
+- bank precision and recall per class: a bank instance is correct if its 3D IoU with a ground-truth
+  box of its class is at least 0.7 (Car) / 0.5 (Pedestrian, Cyclist); recall is over the
+  ground-truth boxes that hold at least one point;
+- removal by break-background: the share of the points of missing-annotated objects (ground-truth
+  boxes no bank instance matches) that the broken scenes no longer hold (the paper reports 98%),
+  and the share of background points (outside every ground-truth box) removed.
+
+Run layout read (what ``pipelines/loop.mk`` writes)::
+
+    RUN/run.json                       {"sparse": SPARSE_DIR, "val": VAL_DIR, "rounds": T}
+    RUN/round-00/{student.pt, d0.json, eval.json}
+    RUN/round-t/{pred/{plain,aug,nonms}, mined (t > 1), broken, composed, model, eval.json}
+
+Writes ``RUN/report/report.json`` and PNGs: ``ap_rounds.png``, ``bank_quality.png``,
+``stages.png`` (a scene before / after break-background / after compose) and copies nothing else.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ss3dctl.errors import InputError
+from ss3dctl.schema import CLASSES
+
+IOU_THRESH = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+
+
+def round_dirs(run: Path) -> dict[int, Path]:
+    out = {}
+    for p in sorted(Path(run).glob("round-*")):
+        m = re.fullmatch(r"round-(\d+)", p.name)
+        if m and p.is_dir():
+            out[int(m.group(1))] = p
+    return out
+
+
+def bank_quality(bank_table, gt) -> dict:
+    """Precision and recall of a bank against ground truth boxes (``Boxes``), per class."""
+    from ss3dctl.geometry.iou import iou3d
+    from ss3dctl.shards import boxes_from_table
+
+    bank_boxes = boxes_from_table(bank_table)
+    bank_labels = np.asarray(bank_table.column("label").to_pylist(), dtype=object)
+    bank_scenes = np.asarray(bank_table.column("scene_id").to_pylist(), dtype=object)
+    out = {}
+    for c in CLASSES:
+        thr = IOU_THRESH[c]
+        b_rows = np.nonzero(bank_labels == c)[0]
+        g_rows = np.nonzero((gt.label == c) & (gt.num_points > 0))[0]
+        correct = 0
+        found = np.zeros(len(g_rows), dtype=bool)
+        for sid in set(bank_scenes[b_rows]) | set(gt.scene_id[g_rows]):
+            bi = b_rows[bank_scenes[b_rows] == sid]
+            gi_mask = gt.scene_id[g_rows] == sid
+            gi = g_rows[gi_mask]
+            if len(bi) == 0 or len(gi) == 0:
+                continue
+            iou = iou3d(bank_boxes[bi], gt.boxes[gi])
+            correct += int((iou.max(axis=1) >= thr).sum())
+            found[np.nonzero(gi_mask)[0]] |= iou.max(axis=0) >= thr
+        out[c] = {
+            "instances": int(len(b_rows)),
+            "precision": (correct / len(b_rows)) if len(b_rows) else None,
+            "recall": float(found.mean()) if len(g_rows) else None,
+        }
+    total = sum(v["instances"] for v in out.values())
+    precise = sum((v["precision"] or 0.0) * v["instances"] for v in out.values())
+    out["all"] = {"instances": total, "precision": (precise / total) if total else None}
+    return out
+
+
+def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
+    """Share of missing-annotated objects' points and of background points break-background removed."""
+    from ss3dctl.dataset import iter_scenes
+    from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
+    from ss3dctl.geometry.iou import bev_iou
+    from ss3dctl.shards import boxes_from_table
+
+    broken_scenes = {s.scene_id: s.points for s in iter_scenes(broken)}
+    bank_boxes = boxes_from_table(bank_table)
+    bank_scenes = np.asarray(bank_table.column("scene_id").to_pylist(), dtype=object)
+    real = np.array([l != "DontCare" for l in gt.label]) & np.isfinite(gt.boxes).all(axis=1)
+    missing_before = missing_after = bg_before = bg_after = 0
+    for scene in iter_scenes(sparse):
+        if scene.scene_id not in broken_scenes:
+            raise InputError(f"{broken}: broken scene set lacks scene '{scene.scene_id}'")
+        rows = np.nonzero((gt.scene_id == scene.scene_id) & real)[0]
+        boxes = gt.boxes[rows]
+        after_points = broken_scenes[scene.scene_id]
+        in_bank = np.zeros(len(rows), dtype=bool)
+        bi = np.nonzero(bank_scenes == scene.scene_id)[0]
+        if len(bi) and len(rows):
+            in_bank = bev_iou(boxes, bank_boxes[bi]).max(axis=1) >= 0.5
+        is_class = np.isin(gt.label[rows], list(CLASSES))
+        missing = boxes[is_class & ~in_bank]
+        if len(missing):
+            missing_before += int(count_points_in_boxes(scene.points[:, :3], missing).sum())
+            missing_after += int(count_points_in_boxes(after_points[:, :3], missing).sum())
+        outside_before = points_in_boxes(scene.points[:, :3], boxes) < 0 if len(boxes) else np.ones(len(scene.points), bool)
+        outside_after = points_in_boxes(after_points[:, :3], boxes) < 0 if len(boxes) else np.ones(len(after_points), bool)
+        bg_before += int(outside_before.sum())
+        bg_after += int(outside_after.sum())
+    return {
+        "missing_points": missing_before,
+        "missing_points_removed": (1.0 - missing_after / missing_before) if missing_before else None,
+        "background_points": bg_before,
+        "background_points_removed": (1.0 - bg_after / bg_before) if bg_before else None,
+    }
+
+
+def build_report(run: Path, sparse: Path | None = None) -> dict:
+    from ss3dctl.evaluation import ground_truth_table
+    from ss3dctl.records import boxes_from_arrow
+    from ss3dctl.shards import has_table, read_table
+
+    run = Path(run)
+    meta = {}
+    if (run / "run.json").exists():
+        meta = json.loads((run / "run.json").read_text())
+    sparse = Path(sparse or meta.get("sparse", ""))
+    if not str(sparse) or not has_table(sparse, "gt_boxes"):
+        raise InputError(f"{run}: need the sparse dataset with gt_boxes (run.json 'sparse' or --dataset)")
+    gt = boxes_from_arrow(ground_truth_table(sparse))
+    rounds = []
+    for t, folder in round_dirs(run).items():
+        entry: dict = {"round": t}
+        if (folder / "eval.json").exists():
+            entry["val_ap"] = json.loads((folder / "eval.json").read_text())
+        bank_dir = folder / "mined" if has_table(folder / "mined", "bank") else (sparse if t >= 1 else None)
+        if bank_dir is not None and t >= 1:
+            bank = read_table(bank_dir, "bank")
+            entry["bank"] = bank_quality(bank, gt)
+            if (folder / "broken" / "manifest.json").exists():
+                entry["removal"] = removal_stats(sparse, folder / "broken", bank, gt)
+        if (folder / "mined" / "thresholds.json").exists():
+            entry["thresholds"] = {c: {k: v for k, v in d.items() if k != "histogram"} for c, d in
+                                   ((c, json.loads((folder / "mined" / "thresholds.json").read_text())["classes"][c]) for c in CLASSES)}
+        rounds.append(entry)
+    return {"run": str(run), "sparse": str(sparse), "rounds": rounds}
+
+
+def format_rounds(report: dict) -> str:
+    def f(v, pct=True):
+        if v is None:
+            return "  -  "
+        return f"{100 * v:5.1f}" if pct else f"{v:5.1f}"
+
+    head = "round | Car/Ped/Cyc mod 3D AP R40 | bank P (Car/Ped/Cyc)  | bank R (Car/Ped/Cyc)  | bank n | missing pts removed | bg pts removed"
+    lines = [head, "-" * len(head)]
+    for r in report["rounds"]:
+        ap = r.get("val_ap", {})
+        aps = "/".join(f((ap.get(c, {}).get("3d", {}).get("R40", {}).get("moderate")), pct=False) for c in CLASSES) if ap else "   -   "
+        bank = r.get("bank", {})
+        p = "/".join(f(bank.get(c, {}).get("precision")) for c in CLASSES) if bank else "-"
+        rc = "/".join(f(bank.get(c, {}).get("recall")) for c in CLASSES) if bank else "-"
+        n = bank.get("all", {}).get("instances", "-") if bank else "-"
+        rem = r.get("removal", {})
+        lines.append(f"{r['round']:5d} | {aps:25s} | {p:21s} | {rc:21s} | {str(n):6s} | {f(rem.get('missing_points_removed')):>19s} | {f(rem.get('background_points_removed')):>14s}")
+    return "\n".join(lines)
+
+
+def write_report(run: Path, sparse: Path | None = None) -> dict:
+    from ss3dctl.shards import atomic_write_json
+
+    run = Path(run)
+    report = build_report(run, sparse)
+    out = run / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "report.json", report)
+    plot_rounds(report, out)
+    stages = plot_stages(run, Path(report["sparse"]))
+    report["pictures"] = sorted(str(p) for p in out.glob("*.png"))
+    if stages:
+        report["pictures"] = sorted(set(report["pictures"]) | {str(stages)})
+    atomic_write_json(out / "report.json", report)
+    return report
+
+
+def plot_rounds(report: dict, out: Path) -> None:
+    from ss3dctl.viz import CLASS_COLOURS, _pyplot
+
+    plt = _pyplot()
+    rounds = report["rounds"]
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    for c in CLASSES:
+        xs, ys = [], []
+        for r in rounds:
+            v = r.get("val_ap", {}).get(c, {}).get("3d", {}).get("R40", {}).get("moderate")
+            if v is not None:
+                xs.append(r["round"])
+                ys.append(v)
+        if xs:
+            ax.plot(xs, ys, "o-", color=CLASS_COLOURS[c], label=c)
+    ax.set_xlabel("round (0 = pretrain on sparse labels)")
+    ax.set_ylabel("moderate 3D AP R40 (%)")
+    ax.set_title("val AP across rounds")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "ap_rounds.png")
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
+    for key, ax in zip(("precision", "recall"), axes):
+        for c in CLASSES:
+            xs = [r["round"] for r in rounds if r.get("bank", {}).get(c, {}).get(key) is not None]
+            ys = [100 * r["bank"][c][key] for r in rounds if r.get("bank", {}).get(c, {}).get(key) is not None]
+            if xs:
+                ax.plot(xs, ys, "o-", color=CLASS_COLOURS[c], label=c)
+        ax.set_xlabel("round")
+        ax.set_ylabel(f"bank {key} (%)")
+        ax.set_ylim(0, 105)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "bank_quality.png")
+    plt.close(fig)
+
+
+def plot_stages(run: Path, sparse: Path) -> Path | None:
+    """A scene of the last round: original (with hidden truth), broken (with bank), composed."""
+    from ss3dctl.records import boxes_from_arrow
+    from ss3dctl.shards import has_table, read_table
+    from ss3dctl.views import find_scene
+    from ss3dctl.viz import BoxLayer, bev_panels_png
+
+    rounds = [t for t, f in round_dirs(run).items() if has_table(f / "composed", "scenes")]
+    if not rounds:
+        return None
+    folder = round_dirs(run)[max(rounds)]
+    composed_ids = read_table(folder / "composed", "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+    first = composed_ids[0]
+    sid = first.split("#")[0]
+    original = find_scene(sparse, sid)
+    broken = find_scene(folder / "broken", sid)
+    composed = find_scene(folder / "composed", first)
+    gt = boxes_from_arrow(read_table(sparse, "gt_boxes"))
+    g = gt.take(np.nonzero((gt.scene_id == sid) & np.isin(gt.label, list(CLASSES)))[0])
+    bb = boxes_from_arrow(read_table(folder / "broken", "boxes"))
+    b = bb.take(np.nonzero(bb.scene_id == sid)[0])
+    cb = boxes_from_arrow(read_table(folder / "composed", "boxes"))
+    c = cb.take(np.nonzero(cb.scene_id == first)[0])
+    path = run / "report" / "stages.png"
+    return bev_panels_png(path, [
+        (f"{sid}: scene + hidden truth", original.points, [BoxLayer("truth", g.boxes, list(g.label), linestyle=":")]),
+        (f"round {max(rounds)}: broken + bank", broken.points, [BoxLayer("bank", b.boxes, list(b.label))]),
+        (f"composed {first}", composed.points, [BoxLayer("boxes", c.boxes, list(c.label))]),
+    ])

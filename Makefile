@@ -40,3 +40,9 @@ bench-synth:
 
 bench-detector:
 	$(PYTHON) bench/bench_detector.py
+
+bench:
+	$(PYTHON) bench/bench_loop.py
+
+bench-ablation:
+	$(PYTHON) bench/bench_loop.py --ablation

@@ -16,7 +16,8 @@
 pad = $(shell printf '%02d' $(1))
 prev = $(shell echo $$(( $(1) - 1 )))
 # The bank of round t: the sparse annotations in round 1, then what round t mined.
-bank_of = $(if $(filter 1,$(1)),$(SPARSE),$(RUN)/round-$(call pad,$(1))/mined)
+# With MINE=0 (the "RBMM only" ablation) the bank stays the sparse annotations in every round.
+bank_of = $(if $(or $(filter 1,$(1)),$(filter 0,$(MINE))),$(SPARSE),$(RUN)/round-$(call pad,$(1))/mined)
 
 $(DATA)/manifest.json:
 	$(SS3DCTL) $(QUIET) synth --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --workers 2
@@ -32,7 +33,7 @@ $(RUN)/run.json: $(SPARSE)/manifest.json
 	@mkdir -p $(RUN)
 	@printf '{"sparse": "%s", "val": "%s", "rounds": %s, "size": "%s"}\n' "$(abspath $(SPARSE))" "$(abspath $(VAL))" "$(T)" "$(SIZE)" > $@
 
-$(RUN)/round-00/model/student.pt: $(RUN)/run.json
+$(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \
 	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
 
@@ -65,7 +66,7 @@ $$(R$(1))/mined/manifest.json: $$(R$(1))/pred/plain/manifest.json $$(R$(1))/pred
 
 $$(R$(1))/broken/manifest.json: $$(R$(1))/pred/nonms/manifest.json $(call bank_of,$(1))/manifest.json $(if $(filter 1,$(1)),$(RUN)/round-00/d0.json)
 	$(SS3DCTL) $(QUIET) break-background $(SPARSE) --pred $$(R$(1))/pred/nonms --bank $(call bank_of,$(1)) --out $$(R$(1))/broken \
-	  --round $(1) --margin $(MARGIN) --score-thresh $(TAU_LOW)
+	  --round $(1) --margin $(MARGIN) --score-thresh $(TAU_LOW) $(BREAK_FLAGS)
 
 $$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
 	$(SS3DCTL) $(QUIET) compose $$(R$(1))/broken --bank $(call bank_of,$(1)) --out $$(R$(1))/composed --round $(1) \

@@ -321,13 +321,14 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
 @click.option("--round", "round_", required=True, type=click.IntRange(1))
 @click.option("--margin", type=float, default=0.0, show_default=True, help="Metres added around predicted boxes.")
 @click.option("--score-thresh", type=float, default=0.01, show_default=True, help="tau_low.")
+@click.option("--keep-points", is_flag=True, help="Delete nothing (ablation: no reliable background mining).")
 @quiet_option
 @reports_errors
-def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh):
+def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh, keep_points):
     """Delete points in every low-threshold prediction, put the bank's instances back (Algorithm 3)."""
     from ss3dctl.steps.background import BackgroundConfig, break_background
 
-    summary = break_background(dataset, pred, bank, out, BackgroundConfig(score_thresh=score_thresh, margin=margin, round=round_))
+    summary = break_background(dataset, pred, bank, out, BackgroundConfig(score_thresh=score_thresh, margin=margin, round=round_, delete_predicted=not keep_points))
     click.echo(f"broke {summary['scenes']} scenes into {out}: deleted {summary['points_deleted']} points, restored {summary['points_restored']}")
     print_summary(summary, ["predicted_boxes", "bank_instances", "deleted_share", "shards_skipped"])
 

@@ -43,7 +43,7 @@ def draw_bev(ax, points: np.ndarray, layers: Sequence[BoxLayer], x_range=(-10.0,
     keep = (pts[:, 0] >= x_range[0]) & (pts[:, 0] <= x_range[1]) & (pts[:, 1] >= y_range[0]) & (pts[:, 1] <= y_range[1])
     pts = pts[keep]
     # Plot with x forward pointing up and y left pointing left: horizontal axis = -y.
-    ax.scatter(-pts[:, 1], pts[:, 0], s=0.15, c=np.clip(pts[:, 2], -2.0, 1.0), cmap="viridis", linewidths=0, rasterized=True)
+    ax.scatter(-pts[:, 1], pts[:, 0], s=0.4, c=np.clip(pts[:, 2], -2.0, 1.0), cmap="viridis", linewidths=0, rasterized=True)
     for layer in layers:
         boxes = np.asarray(layer.boxes, dtype=np.float64).reshape(-1, 7)
         if len(boxes) == 0:

@@ -278,6 +278,25 @@ def _bin_columns(az, az0, daz, ncols):
 
 
 @njit(cache=True)
+def _stripe_at(px, py, stripes, road, c, s):
+    """True if ground point (px, py) (LiDAR frame) lies on one of ``stripes``; ``c, s`` = cos, sin
+    of the road yaw ``road[2]``."""
+    rx = c * px - s * py + road[0]
+    ry = s * px + c * py + road[1]
+    for k in range(stripes.shape[0]):
+        if abs(ry - stripes[k, 0]) <= stripes[k, 1]:
+            period = stripes[k, 2]
+            if period <= 0.0:
+                return True
+            phase = rx % period
+            if phase < 0.0:
+                phase += period
+            if phase < stripes[k, 3]:
+                return True
+    return False
+
+
+@njit(cache=True)
 def _cast_kernel(
     params,
     kinds,
@@ -291,9 +310,12 @@ def _cast_kernel(
     max_range,
     ground_z,
     ground_intensity,
+    stripes,
+    road,
+    stripe_intensity,
     range_noise,
+    intensity_noise,
     drop,
-    intens_noise,
     dropout,
 ):
     nb = elev.shape[0]
@@ -307,6 +329,9 @@ def _cast_kernel(
     last_seen = np.full(n_objects, -1, np.int64)
     cos_el = np.cos(elev)
     sin_el = np.sin(elev)
+    n_stripes = stripes.shape[0]
+    road_c = np.cos(road[2])
+    road_s = np.sin(road[2])
     k_out = 0
     for col in range(ncols):
         a = az0 + col * daz
@@ -354,19 +379,25 @@ def _cast_kernel(
             r = best_t + range_noise[ray]
             if r < _T_MIN:
                 r = _T_MIN
-            base = ground_intensity if best == GROUND else intens[best]
-            v = base + intens_noise[ray]
+            px = dx * r
+            py = dy * r
+            if best == GROUND:
+                on = n_stripes > 0 and _stripe_at(dx * best_t, dy * best_t, stripes, road, road_c, road_s)
+                base = stripe_intensity if on else ground_intensity
+            else:
+                base = intens[best]
+            v = base + intensity_noise[ray]
             if v < 0.0:
                 v = 0.0
             elif v > 1.0:
                 v = 1.0
-            pts[k_out, 0] = dx * r
-            pts[k_out, 1] = dy * r
+            pts[k_out, 0] = px
+            pts[k_out, 1] = py
             pts[k_out, 2] = dz * r
             pts[k_out, 3] = v
             hit[k_out] = best
             k_out += 1
-    return pts[:k_out], hit[:k_out], visible, expected
+    return pts[:k_out].copy(), hit[:k_out].copy(), visible, expected
 
 
 def cast(
@@ -381,24 +412,33 @@ def cast(
     ncols: int,
     max_range: float,
     ground_z: float,
-    ground_intensity: float,
-    range_noise: np.ndarray,
-    drop: np.ndarray,
-    intensity_noise: np.ndarray,
-    dropout: float,
+    ground_intensity: float = 0.12,
+    seed: int = 0,
+    range_sigma: float = 0.0,
+    intensity_sigma: float = 0.0,
+    dropout: float = 0.0,
+    stripes: np.ndarray | None = None,
+    road_pose=(0.0, 0.0, 0.0),
+    stripe_intensity: float = 0.55,
 ):
-    """Cast ``len(elevations) * ncols`` rays (column-major: ray = col * beams + beam).
+    """Cast ``len(elevations) * ncols`` rays (column by column, beams within a column).
 
-    ``range_noise``, ``drop`` (uniform in [0, 1)) and ``intensity_noise`` hold one value per ray so
-    the caller's RNG decides every random draw. Returns ``points (K, 4) float32``, ``hit (K,) int32``
-    (primitive index, ``GROUND`` or never ``NO_HIT``), ``visible (n_objects,)``,
-    ``expected (n_objects,)``.
+    Sensor noise (gaussian range noise ``range_sigma`` along the ray, gaussian intensity noise,
+    ``dropout`` fraction of returns dropped) is drawn once per ray (float32) from
+    ``numpy.random.default_rng(seed)``, so a call is deterministic. ``stripes (K, 4) [y, half_width, dash_period (0 = solid), dash_length]``
+    are painted ground markings along x of a road frame; ``road_pose = (x, y, yaw)`` of the sensor in
+    that frame. Returns ``points (K, 4) float32``, ``hit (K,) int32`` (primitive index or ``GROUND``),
+    ``visible (n_objects,)`` and ``expected (n_objects,)`` (see the module docstring).
     """
-    n_rays = len(elevations) * int(ncols)
-    for name, arr in (("range_noise", range_noise), ("drop", drop), ("intensity_noise", intensity_noise)):
-        if np.shape(arr) != (n_rays,):
-            raise ValueError(f"{name} must have shape ({n_rays},), got {np.shape(arr)}")
     params = np.ascontiguousarray(params, np.float64).reshape(-1, 7)
+    n_rays = len(elevations) * int(ncols)
+    rng = np.random.default_rng(int(seed))
+    range_noise = rng.standard_normal(n_rays, dtype=np.float32)
+    range_noise *= np.float32(range_sigma)
+    intensity_noise = rng.standard_normal(n_rays, dtype=np.float32)
+    intensity_noise *= np.float32(intensity_sigma)
+    drop = rng.random(n_rays, dtype=np.float32)
+    stripes = np.zeros((0, 4)) if stripes is None else np.ascontiguousarray(stripes, np.float64).reshape(-1, 4)
     return _cast_kernel(
         params,
         np.ascontiguousarray(kinds, np.int64).reshape(-1),
@@ -412,9 +452,12 @@ def cast(
         float(max_range),
         float(ground_z),
         float(ground_intensity),
-        np.ascontiguousarray(range_noise, np.float64),
-        np.ascontiguousarray(drop, np.float64),
-        np.ascontiguousarray(intensity_noise, np.float64),
+        stripes,
+        np.asarray(road_pose, np.float64).reshape(3),
+        float(stripe_intensity),
+        range_noise,
+        intensity_noise,
+        drop,
         float(dropout),
     )
 

@@ -31,6 +31,7 @@ class BackgroundConfig:
     score_thresh: float = TAU_LOW
     margin: float = 0.0  # metres added on every side of a predicted box before deleting its points
     round: int = 1
+    delete_predicted: bool = True  # False: keep every point (the "CMIM only" ablation: no RBMM)
 
 
 def load_bank(bank_dir: Path, scene_ids: set[str] | None = None) -> InstancePool:
@@ -78,7 +79,7 @@ def break_background(dataset: Path, predictions: Path, bank: Path, out_dir: Path
         by_scene.setdefault(sid, []).append(i)
 
     settings = {"dataset": str(dataset.resolve()), "predictions": str(predictions.resolve()), "bank": str(bank.resolve()),
-                "score_thresh": config.score_thresh, "margin": config.margin}
+                "score_thresh": config.score_thresh, "margin": config.margin, "delete_predicted": config.delete_predicted}
     totals = {"scenes": 0, "points_before": 0, "points_after": 0, "points_deleted": 0, "points_restored": 0,
               "predicted_boxes": 0, "bank_instances": 0, "shards_skipped": 0}
     with StepOutput(out_dir, "break-background", round_=config.round, config=settings) as out:
@@ -92,6 +93,8 @@ def break_background(dataset: Path, predictions: Path, bank: Path, out_dir: Path
                 p = preds.get(scene.scene_id)
                 pred_boxes = p.boxes if p is not None else np.zeros((0, 7))
                 rows = np.asarray(by_scene.get(scene.scene_id, []), dtype=np.int64)
+                if not config.delete_predicted:
+                    pred_boxes = np.zeros((0, 7))
                 points, deleted, restored = break_scene(scene, pred_boxes, pool, rows, config.margin)
                 broken.append(Scene(scene.scene_id, points, scene.sequence_id, scene.frame_index, scene.timestamp_ns,
                                     scene.ego_pose, scene.sensor, f"break-background:{scene.scene_id}", scene.calib))

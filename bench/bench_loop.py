@@ -1,0 +1,112 @@
+"""The paper's table on our data: full labels vs sparse labels vs SS3D++ (and the ablations).
+
+    python bench/bench_loop.py [--train-scenes 500 --val-scenes 200 --rounds 3 --size small]
+    python bench/bench_loop.py --ablation      # adds RBMM only, CMIM only, and DLF/DCS/DCF off
+
+Everything runs through the Makefile (pipelines/loop.mk) into runs/bench/, so an interrupted bench
+resumes where it stopped. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
+bank precision, and wall time; writes runs/bench/bench.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CLASSES = ("Car", "Pedestrian", "Cyclist")
+LEVELS = ("easy", "moderate", "hard")
+
+
+def make(target: str, **settings) -> float:
+    args = ["make", "--no-print-directory", "-C", str(REPO), target] + [f"{k}={v}" for k, v in settings.items()]
+    print("+", " ".join(args[4:]) if len(args) > 4 else target, flush=True)
+    start = time.time()
+    subprocess.run(args, check=True)
+    return time.time() - start
+
+
+def ap_row(eval_json: Path) -> dict:
+    return json.loads(eval_json.read_text())
+
+
+def fmt(v) -> str:
+    return "   -  " if v is None else f"{v:6.2f}"
+
+
+def print_table(rows: list[tuple[str, dict, dict]]) -> str:
+    lines = []
+    for metric in ("3d", "bev"):
+        head = f"{'method':28s}" + "".join(f"| {c[:3]} {lvl[:3]:3s} " for c in CLASSES for lvl in LEVELS)
+        lines.append(f"AP R40 ({metric.upper()})")
+        lines.append(head)
+        lines.append("-" * len(head))
+        for name, ap, _ in rows:
+            cells = "".join(f"| {fmt(ap.get(c, {}).get(metric, {}).get('R40', {}).get(lvl))}  " for c in CLASSES for lvl in LEVELS)
+            lines.append(f"{name:28s}{cells}")
+        lines.append("")
+    lines.append(f"{'method':28s}| bank precision (all) | bank size | wall time (s)")
+    for name, _, extra in rows:
+        p = extra.get("bank_precision")
+        lines.append(f"{name:28s}| {('%.3f' % p) if p is not None else '  -  ':>20s} | {str(extra.get('bank_size', '-')):>9s} | {extra.get('seconds', 0):.0f}")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--train-scenes", type=int, default=500)
+    parser.add_argument("--val-scenes", type=int, default=200)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--size", default="small")
+    parser.add_argument("--pretrain-epochs", type=int, default=20)
+    parser.add_argument("--train-epochs", type=int, default=4)
+    parser.add_argument("--variants", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench")
+    parser.add_argument("--ablation", action="store_true")
+    args = parser.parse_args()
+
+    out = args.out
+    data = dict(DATA=out / "data" / "train", VAL=out / "data" / "val", TRAIN_SCENES=args.train_scenes,
+                VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
+                TRAIN_EPOCHS=args.train_epochs, VARIANTS=args.variants, T=args.rounds)
+    rows = []
+    # 1. the detector on full labels: every annotatable box kept, all instances in the bank
+    t = make("pretrain-round", RUN=out / "full", PER_SCENE=100000, **data)
+    rows.append(("detector, full labels", ap_row(out / "full" / "round-00" / "eval.json"), {"seconds": t}))
+    # 2. sparse labels (one box per scene) and 3. SS3D++ on them (round 0 is the sparse baseline)
+    t0 = time.time()
+    make("rounds", RUN=out / "ss3d", **data)
+    report = json.loads((out / "ss3d" / "report" / "report.json").read_text())
+    rows.append(("detector, sparse labels", ap_row(out / "ss3d" / "round-00" / "eval.json"), {}))
+    last = report["rounds"][-1]
+    rows.append((f"SS3D++ ({args.rounds} rounds)", last["val_ap"],
+                 {"bank_precision": last["bank"]["all"]["precision"], "bank_size": last["bank"]["all"]["instances"], "seconds": time.time() - t0}))
+    if args.ablation:
+        ablations = [("RBMM only (no mining)", {"MINE": 0}), ("CMIM only (no RBMM)", {"BREAK_FLAGS": "--keep-points"}),
+                     ("SS3D++ without DLF", {"MINE_FLAGS": "--no-dlf"}), ("SS3D++ without DCS", {"MINE_FLAGS": "--no-dcs"}),
+                     ("SS3D++ without DCF", {"MINE_FLAGS": "--no-dcf"})]
+        for name, extra in ablations:
+            run = out / ("abl-" + name.split()[0].lower() + "-" + "-".join(f"{k}{v}" for k, v in extra.items()).replace("--", "").replace(" ", ""))
+            if not (run / "round-00").exists():  # share the pretrained detector and the sparse split
+                run.mkdir(parents=True, exist_ok=True)
+                shutil.copytree(out / "ss3d" / "round-00", run / "round-00", copy_function=shutil.copy2)
+                shutil.copy2(out / "ss3d" / "run.json", run / "run.json")
+            t0 = time.time()
+            make("rounds", RUN=run, SPARSE=out / "ss3d" / "sparse", **data, **extra)
+            rep = json.loads((run / "report" / "report.json").read_text())["rounds"][-1]
+            rows.append((name, rep["val_ap"], {"bank_precision": rep.get("bank", {}).get("all", {}).get("precision"),
+                                               "bank_size": rep.get("bank", {}).get("all", {}).get("instances"), "seconds": time.time() - t0}))
+    table = print_table(rows)
+    print(table)
+    (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "rows": [
+        {"name": n, "ap": ap, **extra} for n, ap, extra in rows]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -35,6 +35,14 @@ def ap_row(eval_json: Path) -> dict:
     return json.loads(eval_json.read_text())
 
 
+def seed_round0(pretrained: Path | None, run: Path) -> None:
+    """Copy a pretrained detector's run folder into RUN/round-00/model (mtimes kept, so make sees
+    round 0 as done); the checkpoint's own config says what it was trained on."""
+    if pretrained is None or (run / "round-00" / "model" / "student.pt").exists():
+        return
+    shutil.copytree(pretrained, run / "round-00" / "model", copy_function=shutil.copy2)
+
+
 def fmt(v) -> str:
     return "   -  " if v is None else f"{v:6.2f}"
 
@@ -68,19 +76,31 @@ def main() -> int:
     parser.add_argument("--variants", type=int, default=2)
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench")
     parser.add_argument("--ablation", action="store_true")
+    # Sharing work with `make bench-detector` (same data, same sparsify and TrainConfig): point at its
+    # datasets and run folders, and their pretrained detectors seed round 0 instead of retraining.
+    parser.add_argument("--data", type=Path, help="existing training dataset (default: synthesise)")
+    parser.add_argument("--val", type=Path, help="existing validation dataset (default: synthesise)")
+    parser.add_argument("--sparse", type=Path, help="existing sparse split of --data")
+    parser.add_argument("--full-sparse", type=Path, help="existing all-boxes split of --data (sparsify --per-scene 1000000)")
+    parser.add_argument("--pretrained-sparse", type=Path, help="run folder of a detector pretrained on --sparse")
+    parser.add_argument("--pretrained-full", type=Path, help="run folder of a detector pretrained on --full-sparse")
     args = parser.parse_args()
 
     out = args.out
-    data = dict(DATA=out / "data" / "train", VAL=out / "data" / "val", TRAIN_SCENES=args.train_scenes,
+    data = dict(DATA=args.data or out / "data" / "train", VAL=args.val or out / "data" / "val", TRAIN_SCENES=args.train_scenes,
                 VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
                 TRAIN_EPOCHS=args.train_epochs, VARIANTS=args.variants, T=args.rounds)
+    full_extra = {"SPARSE": args.full_sparse} if args.full_sparse else {}
+    ss3d_extra = {"SPARSE": args.sparse} if args.sparse else {}
+    seed_round0(args.pretrained_full, out / "full")
+    seed_round0(args.pretrained_sparse, out / "ss3d")
     rows = []
     # 1. the detector on full labels: every annotatable box kept, all instances in the bank
-    t = make("pretrain-round", RUN=out / "full", PER_SCENE=100000, **data)
+    t = make("pretrain-round", RUN=out / "full", PER_SCENE=100000, **data, **full_extra)
     rows.append(("detector, full labels", ap_row(out / "full" / "round-00" / "eval.json"), {"seconds": t}))
     # 2. sparse labels (one box per scene) and 3. SS3D++ on them (round 0 is the sparse baseline)
     t0 = time.time()
-    make("rounds", RUN=out / "ss3d", **data)
+    make("rounds", RUN=out / "ss3d", **data, **ss3d_extra)
     report = json.loads((out / "ss3d" / "report" / "report.json").read_text())
     rows.append(("detector, sparse labels", ap_row(out / "ss3d" / "round-00" / "eval.json"), {}))
     last = report["rounds"][-1]
@@ -97,7 +117,7 @@ def main() -> int:
                 shutil.copytree(out / "ss3d" / "round-00", run / "round-00", copy_function=shutil.copy2)
                 shutil.copy2(out / "ss3d" / "run.json", run / "run.json")
             t0 = time.time()
-            make("rounds", RUN=run, SPARSE=out / "ss3d" / "sparse", **data, **extra)
+            make("rounds", RUN=run, SPARSE=args.sparse or out / "ss3d" / "sparse", **data, **extra)
             rep = json.loads((run / "report" / "report.json").read_text())["rounds"][-1]
             rows.append((name, rep["val_ap"], {"bank_precision": rep.get("bank", {}).get("all", {}).get("precision"),
                                                "bank_size": rep.get("bank", {}).get("all", {}).get("instances"), "seconds": time.time() - t0}))

@@ -10,6 +10,8 @@ TRAIN_SCENES ?= 200
 VAL_SCENES ?= 100
 DATA_SEED ?= 1
 VAL_SEED ?= 2
+# The built-in detector looks forward (x in [0, 70.4]); the front half of the sweep is all it sees.
+SYNTH_FOV ?= 180
 
 # The run folder: RUN/sparse, RUN/round-00 (pretrain), RUN/round-01 ... RUN/report.
 RUN ?= runs/default
@@ -44,5 +46,5 @@ BREAK_FLAGS ?=
 VARIANTS ?= 2
 MIN_POINTS ?= 5
 CARS ?= 15
-PEDESTRIANS ?= 8
-CYCLISTS ?= 8
+PEDESTRIANS ?= 10
+CYCLISTS ?= 10

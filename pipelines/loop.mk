@@ -20,10 +20,10 @@ prev = $(shell echo $$(( $(1) - 1 )))
 bank_of = $(if $(or $(filter 1,$(1)),$(filter 0,$(MINE))),$(SPARSE),$(RUN)/round-$(call pad,$(1))/mined)
 
 $(DATA)/manifest.json:
-	$(SS3DCTL) $(QUIET) synth --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --workers 2
+	$(SS3DCTL) $(QUIET) synth --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --azimuth-fov $(SYNTH_FOV)
 
 $(VAL)/manifest.json:
-	$(SS3DCTL) $(QUIET) synth --scenes $(VAL_SCENES) --seed $(VAL_SEED) --out $(VAL) --workers 2
+	$(SS3DCTL) $(QUIET) synth --scenes $(VAL_SCENES) --seed $(VAL_SEED) --out $(VAL) --azimuth-fov $(SYNTH_FOV)
 
 $(SPARSE)/manifest.json: $(DATA)/manifest.json
 	$(SS3DCTL) $(QUIET) sparsify $(DATA) --out $(SPARSE) --per-scene $(PER_SCENE) --strategy $(STRATEGY) \
@@ -74,7 +74,7 @@ $$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
 
 $$(R$(1))/model/student.pt: $$(R$(1))/composed/manifest.json
 	$(SS3DCTL) $(QUIET) train $$(R$(1))/composed --init $$(M$(1)) --out $$(R$(1))/model --epochs $(TRAIN_EPOCHS) \
-	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1)
+	  --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
 	$(SS3DCTL) $(QUIET) predict $(VAL) --model $$(R$(1))/model/student.pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)

@@ -111,14 +111,18 @@ def ingest_kitti_cmd(root, out, split, per_shard, workers):
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataset folder.")
 @click.option("--frames-per-sequence", type=click.IntRange(1), default=5, show_default=True)
+@click.option("--azimuth-fov", type=click.FloatRange(1, 360), default=360.0, show_default=True,
+              help="Horizontal field of view in degrees, centred on +x (180 = the front half).")
+@click.option("--per-shard", type=click.IntRange(1), default=32, show_default=True, help="Scenes per shard.")
 @workers_option
 @quiet_option
 @reports_errors
-def synth(scenes, seed, out, frames_per_sequence, workers):
+def synth(scenes, seed, out, frames_per_sequence, azimuth_fov, per_shard, workers):
     """Generate synthetic LiDAR scenes with full ground truth (ray-cast, 64 beams)."""
     from ss3dctl.datasets.synth import SynthConfig, synthesize
 
-    summary = synthesize(out, SynthConfig(scenes=scenes, seed=seed, frames_per_sequence=frames_per_sequence), workers=workers)
+    config = SynthConfig(scenes=scenes, seed=seed, frames_per_sequence=frames_per_sequence, azimuth_fov_deg=azimuth_fov, scenes_per_shard=per_shard)
+    summary = synthesize(out, config, workers=workers)
     click.echo(f"synthesised {scenes} scenes into {out}")
     print_summary(summary)
 
@@ -201,7 +205,6 @@ def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precisio
 @click.option("--init", required=True, type=click.Path(path_type=Path), help="Checkpoint to start student and teacher from.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder.")
 @click.option("--epochs", type=click.IntRange(1), default=10, show_default=True)
-@click.option("--detector-size", type=click.Choice(["micro", "tiny", "small"]), default="small", show_default=True)
 @click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)
 @click.option("--lr", type=float, default=1.5e-3, show_default=True)
 @click.option("--ema", "ema_alpha", type=float, default=0.999, show_default=True, help="Teacher EMA coefficient alpha.")
@@ -209,11 +212,11 @@ def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precisio
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True)
 @quiet_option
 @reports_errors
-def train(datasets, init, out, epochs, detector_size, batch_size, lr, ema_alpha, seed, precision):
-    """Train the student on composed scenes, keeping the teacher as its EMA."""
+def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precision):
+    """Train the student on composed scenes, keeping the teacher as its EMA (architecture from --init)."""
     from ss3dctl.detector.fit import TrainConfig, train as run
 
-    config = TrainConfig(epochs=epochs, size=detector_size, batch_size=batch_size, lr=lr, seed=seed, precision=precision, ema_alpha=ema_alpha)
+    config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, precision=precision, ema_alpha=ema_alpha)
     summary = run(list(datasets), out, init, config)
     click.echo(f"trained student/teacher in {out}")
     print_summary(summary)
@@ -228,15 +231,17 @@ def train(datasets, init, out, epochs, detector_size, batch_size, lr, ema_alpha,
 @click.option("--augment-seed", type=int, default=None, help="Predict on A(P) with this seed; store both frames.")
 @click.option("--round", "round_", type=int, default=0, show_default=True)
 @click.option("--pass-id", default=None, help="Pass name stored with each row (default: plain/aug/nonms).")
+@click.option("--max-dets", type=click.IntRange(1), default=None, help="Boxes kept per scene (default 100, 500 with --no-nms).")
 @quiet_option
 @reports_errors
-def predict(dataset, model, out, no_nms, score_thresh, augment_seed, round_, pass_id):
+def predict(dataset, model, out, no_nms, score_thresh, augment_seed, round_, pass_id, max_dets):
     """Run a checkpoint on a dataset's scenes and write the predictions table."""
     from ss3dctl.detector.infer import PredictConfig, predict as run
 
     if pass_id is None:
         pass_id = "nonms" if no_nms else ("aug" if augment_seed is not None else "plain")
-    config = PredictConfig(score_thresh=score_thresh, nms=not no_nms, augment_seed=augment_seed, round=round_, pass_id=pass_id)
+    caps = {} if max_dets is None else ({"nonms_max_dets": max_dets} if no_nms else {"max_dets": max_dets})
+    config = PredictConfig(score_thresh=score_thresh, nms=not no_nms, augment_seed=augment_seed, round=round_, pass_id=pass_id, **caps)
     summary = run(dataset, model, out, config)
     click.echo(f"wrote predictions to {out}/predictions")
     print_summary(summary)
@@ -342,8 +347,8 @@ def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh,
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--min-points", type=click.IntRange(0), default=5, show_default=True, help="Sampled instances need this many points.")
 @click.option("--cars", type=click.IntRange(0), default=15, show_default=True, help="Cars wanted per scene.")
-@click.option("--pedestrians", type=click.IntRange(0), default=8, show_default=True)
-@click.option("--cyclists", type=click.IntRange(0), default=8, show_default=True)
+@click.option("--pedestrians", type=click.IntRange(0), default=10, show_default=True)
+@click.option("--cyclists", type=click.IntRange(0), default=10, show_default=True)
 @quiet_option
 @reports_errors
 def compose(broken, bank, out, round_, variants, seed, min_points, cars, pedestrians, cyclists):
@@ -367,13 +372,14 @@ def export() -> None:
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="KITTI object root to write.")
 @click.option("--table", default="boxes", show_default=True, help="Box table to write as labels.")
 @click.option("--augment-seed", type=int, default=None, help="Write A(P) (no labels) for an external augmented pass.")
+@click.option("--allow-x-flip", is_flag=True, help="Let A flip x (only for a 360-degree external detector).")
 @quiet_option
 @reports_errors
-def export_kitti_cmd(dataset, out, table, augment_seed):
+def export_kitti_cmd(dataset, out, table, augment_seed, allow_x_flip):
     """Export scenes and boxes as training/{velodyne,label_2,calib,image_2} + ImageSets (OpenPCDet)."""
     from ss3dctl.interop import export_kitti
 
-    summary = export_kitti(dataset, out, table=table, augment_seed=augment_seed)
+    summary = export_kitti(dataset, out, table=table, augment_seed=augment_seed, forward_only=not allow_x_flip)
     click.echo(f"exported {summary['scenes']} scenes to {out}")
     print_summary(summary, ["boxes", "ids"])
 
@@ -391,13 +397,15 @@ def import_predictions() -> None:
 @click.option("--model-id", default=None, help="Identity stored with each row.")
 @click.option("--augment-seed", type=int, default=None, help="Results are on A(P) exported with this seed.")
 @click.option("--id-map", type=click.Path(path_type=Path), help="scene_ids.txt written by export kitti.")
+@click.option("--allow-x-flip", is_flag=True, help="The export used --allow-x-flip.")
 @quiet_option
 @reports_errors
-def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map):
+def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map, allow_x_flip):
     """Import KITTI-format result files (OpenPCDet output: 15 label columns + score)."""
     from ss3dctl.interop import import_kitti_predictions
 
-    summary = import_kitti_predictions(result_dir, dataset, out, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map)
+    summary = import_kitti_predictions(result_dir, dataset, out, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map,
+                                       forward_only=not allow_x_flip)
     click.echo(f"imported {summary['files']} result files into {out}/predictions")
     print_summary(summary, ["boxes", "dropped_other_classes"])
 

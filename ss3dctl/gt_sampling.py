@@ -18,7 +18,7 @@ import pyarrow as pa
 
 from ss3dctl.schema import CLASSES
 
-DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (("Car", 15), ("Pedestrian", 8), ("Cyclist", 8))
+DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (("Car", 15), ("Pedestrian", 10), ("Cyclist", 10))
 
 
 @dataclass(frozen=True)

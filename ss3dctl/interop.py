@@ -12,7 +12,9 @@
 
 With ``--augment-seed S`` the points are A(P) with the same per-scene A as ``predict
 --augment-seed S`` and labels are omitted: run the external detector on it and import its results
-with the same seed to get the augmented pass the consistency criterion needs.
+with the same seed to get the augmented pass the consistency criterion needs. As for the built-in
+detector, A never flips x for a forward-looking (KITTI front-view) detector; ``--allow-x-flip``
+draws that flip too, for a 360-degree detector.
 
 ``import-predictions kitti RESULT_DIR --dataset DATASET --out PRED_DIR`` reads OpenPCDet-style
 result files (16 columns, the 16th the score), converts them to LiDAR boxes with each scene's calib
@@ -96,7 +98,7 @@ def kitti_lines(labels, boxes: np.ndarray, calib, scores=None) -> list[str]:
     return lines
 
 
-def export_kitti(dataset: Path, out_root: Path, table: str = "boxes", augment_seed: int | None = None) -> dict:
+def export_kitti(dataset: Path, out_root: Path, table: str = "boxes", augment_seed: int | None = None, forward_only: bool = True) -> dict:
     """Write ``dataset`` (its scenes and ``table`` boxes) as a KITTI object root."""
     from ss3dctl.datasets.kitti import write_calib
     from ss3dctl.geometry.augment import scene_augment
@@ -112,7 +114,7 @@ def export_kitti(dataset: Path, out_root: Path, table: str = "boxes", augment_se
     name_of = {sid: (sid if use_own else f"{i:06d}") for i, sid in enumerate(all_ids)}
     png = _blank_png()
     counts = {c: 0 for c in CLASSES}
-    settings = {"dataset": str(dataset.resolve()), "table": table, "augment_seed": augment_seed}
+    settings = {"dataset": str(dataset.resolve()), "table": table, "augment_seed": augment_seed, "forward_only": forward_only}
     with StepOutput(out_root, "export-kitti", config=settings) as out:
         training = "training"
         for path in progress(scene_files, desc="export kitti", unit="shard"):
@@ -121,7 +123,7 @@ def export_kitti(dataset: Path, out_root: Path, table: str = "boxes", augment_se
                 calib = scene.calib or DEFAULT_CALIB
                 points = scene.points
                 if augment_seed is not None:
-                    points = scene_augment(augment_seed, scene.scene_id).apply_points(points)
+                    points = scene_augment(augment_seed, scene.scene_id, forward_only=forward_only).apply_points(points)
                 out.write_file(f"{training}/velodyne/{name}.bin", np.ascontiguousarray(points, np.float32).tobytes())
                 write_calib(out.out / training / "calib" / f"{name}.txt", calib)
                 out.written.append(out.out / training / "calib" / f"{name}.txt")
@@ -165,7 +167,7 @@ def _read_result_file(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
 
 
 def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
-                             augment_seed: int | None = None, id_map: Path | None = None) -> dict:
+                             augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True) -> dict:
     """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards."""
     from ss3dctl.datasets.kitti import Calib, camera_to_lidar_boxes
     from ss3dctl.geometry.augment import scene_augment
@@ -208,7 +210,7 @@ def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, rou
                     total[l] += 1
                 frames = [("original", boxes, None)]
                 if augment_seed is not None:
-                    aug = scene_augment(augment_seed, scene.scene_id)
+                    aug = scene_augment(augment_seed, scene.scene_id, forward_only=forward_only)
                     frames = [("augmented", boxes, json.dumps(aug.to_dict())), ("original", aug.invert_boxes(boxes), json.dumps(aug.to_dict()))]
                 for frame, b, aug_json in frames:
                     rows["scene_id"] += [scene.scene_id] * len(b)

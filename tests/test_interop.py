@@ -52,7 +52,7 @@ def write_results(folder, b, scene_to_name, augment_seed=None):
         rows = np.nonzero(b.scene_id == sid)[0]
         boxes = b.boxes[rows]
         if augment_seed is not None:
-            boxes = scene_augment(augment_seed, sid).apply_boxes(boxes)
+            boxes = scene_augment(augment_seed, sid, forward_only=True).apply_boxes(boxes)
         lines = kitti_lines(b.label[rows], boxes, DEFAULT_CALIB, scores=np.linspace(0.9, 0.5, len(rows)))
         (folder / f"{name}.txt").write_text("\n".join(lines) + "\n")
 
@@ -80,7 +80,7 @@ def test_import_augmented_pass(tmp_path, toy_data_dir):
     # the exported points are A(P)
     scene = next(iter_scenes(toy_data_dir))
     exported = np.fromfile(tmp_path / "kitti-aug" / "training" / "velodyne" / f"{names[scene.scene_id]}.bin", np.float32).reshape(-1, 4)
-    np.testing.assert_allclose(exported, scene_augment(7, scene.scene_id).apply_points(scene.points), atol=1e-5)
+    np.testing.assert_allclose(exported, scene_augment(7, scene.scene_id, forward_only=True).apply_points(scene.points), atol=1e-5)
     write_results(tmp_path / "results", b, names, augment_seed=7)
     import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", round_=2, augment_seed=7,
                              id_map=tmp_path / "kitti-aug" / "scene_ids.txt")
@@ -89,7 +89,7 @@ def test_import_augmented_pass(tmp_path, toy_data_dir):
     for sid in names:
         truth = b.boxes[b.scene_id == sid]
         assert iou3d(original[sid].boxes, truth).max(axis=1).min() > 0.95
-        assert augmented[sid].augment == scene_augment(7, sid).to_dict()
+        assert augmented[sid].augment == scene_augment(7, sid, forward_only=True).to_dict()
 
 
 def test_import_bad_result_line(tmp_path, toy_data_dir):

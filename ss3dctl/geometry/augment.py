@@ -167,12 +167,18 @@ def sample_augment(rng: np.random.Generator, config: AugmentConfig = AugmentConf
     return GlobalAugment(flip_x=flip_x, flip_y=flip_y, scale=scale, rotation=rotation)
 
 
-def scene_augment(seed: int, scene_id: str, config: AugmentConfig = AugmentConfig()) -> GlobalAugment:
+def scene_augment(seed: int, scene_id: str, config: AugmentConfig = AugmentConfig(), forward_only: bool = False) -> GlobalAugment:
     """The augmentation A of one scene for an augmented prediction pass.
 
     It depends only on ``(seed, scene_id)``, so the built-in ``predict --augment-seed`` and
     ``export kitti --augment-seed`` (for an external detector) draw the same A for a scene.
+    ``forward_only``: the detector sees only x >= 0 (KITTI-style front range), where a flip of x
+    would move the whole scene out of view, so that flip is not applied.
     """
-    import zlib
+    import hashlib
 
-    return sample_augment(np.random.default_rng([int(seed), zlib.crc32(scene_id.encode())]), config)
+    scene_key = int.from_bytes(hashlib.sha256(scene_id.encode()).digest()[:8], "little")
+    aug = sample_augment(np.random.default_rng([int(seed), scene_key]), config)
+    if forward_only and aug.flip_y:
+        aug = GlobalAugment(flip_x=aug.flip_x, flip_y=False, scale=aug.scale, rotation=aug.rotation)
+    return aug

@@ -1,0 +1,514 @@
+"""Training: ``pretrain`` (from scratch on a sparse or full dataset) and ``train`` (student/teacher
+rounds on composed scenes), both resumable and repeatable.
+
+Per sample (deterministic in ``(seed, epoch, scene position)``): GT-sampling from the dataset's
+``bank`` (if present and enabled), then a random global augmentation; the detector collates and
+computes its loss (:class:`ss3dctl.detector.base.BaseDetector` hooks), so this loop is detector
+agnostic. AdamW with a one-cycle (or warm-up + cosine) schedule, gradient clipping.
+
+A run folder holds::
+
+    train_config.json      what the run is (kind, datasets, init, TrainConfig, detector config)
+    checkpoint-last.pt     model, teacher, optimiser, scheduler, epoch, RNG state (every epoch)
+    train_log.jsonl        one JSON line per epoch
+    student.pt teacher.pt  detector checkpoints (see base.py)
+    train_summary.json     the summary dict returned
+
+A rerun with the same configuration resumes after the last completed epoch, or is skipped when
+``student.pt`` is there; another configuration in the same folder is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from ss3dctl.dataset import boxes_by_scene, read_boxes, read_scenes, scene_shards
+from ss3dctl.detector.base import (
+    BaseDetector,
+    Sample,
+    atomic_torch_save,
+    build_detector,
+    config_to_dict,
+    config_from_dict,
+    read_checkpoint,
+    torch_load,
+)
+from ss3dctl.errors import ConfigError, InputError
+from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment, sample_augment
+from ss3dctl.gt_sampling import DEFAULT_TARGETS, InstancePool, SamplingConfig, sample_into_scene
+from ss3dctl.progress import is_quiet
+from ss3dctl.schema import CLASS_INDEX, CLASSES
+from ss3dctl.shards import atomic_write_json, has_table, read_shard, read_table
+
+__all__ = [
+    "TrainConfig",
+    "pretrain",
+    "train",
+    "fit_detector",
+    "ema_update",
+    "gt_sample",
+    "read_bank",
+    "SceneSource",
+    "training_labels",
+]
+
+DEFAULT_GT_SAMPLING = DEFAULT_TARGETS
+
+
+def _pairs(value, where: str) -> tuple:
+    if value is None:
+        return ()
+    if isinstance(value, Mapping):
+        value = list(value.items())
+    out = []
+    for item in value:
+        if not isinstance(item, (list, tuple)) or len(item) != 2:
+            raise ConfigError(f"{where}: expected (name, value) pairs, got {item!r}")
+        out.append((str(item[0]), item[1]))
+    return tuple(sorted(out)) if where == "detector_options" else tuple(out)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings. ``gt_sampling`` and ``detector_options`` accept dicts too."""
+
+    epochs: int = 20
+    batch_size: int = 4
+    lr: float = 3e-3
+    weight_decay: float = 0.01
+    schedule: str = "onecycle"  # onecycle | cosine
+    seed: int = 0
+    detector: str = "pillars"
+    size: str = "small"
+    precision: str = "auto"  # auto | bf16 | fp32
+    detector_options: tuple = ()  # extra detector config fields, e.g. {"x_range": (0, 40)}
+    augment: AugmentConfig = AugmentConfig()
+    gt_sampling: tuple = DEFAULT_GT_SAMPLING  # (class, max objects of that class after pasting)
+    gt_min_points: int = 5
+    ema_alpha: float = 0.999
+    num_workers: int = 0
+    grad_clip: float = 10.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "gt_sampling", tuple((k, int(v)) for k, v in _pairs(self.gt_sampling, "gt_sampling")))
+        opts = tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in _pairs(self.detector_options, "detector_options"))
+        object.__setattr__(self, "detector_options", opts)
+        if isinstance(self.augment, Mapping):
+            object.__setattr__(self, "augment", config_from_dict(AugmentConfig, self.augment, "augment"))
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ConfigError("train: epochs and batch_size must be >= 1")
+        if self.schedule not in ("onecycle", "cosine"):
+            raise ConfigError(f"train: schedule must be onecycle or cosine, not '{self.schedule}'")
+        if not (self.lr > 0 and self.weight_decay >= 0):
+            raise ConfigError("train: need lr > 0 and weight_decay >= 0")
+        if not 0.0 <= self.ema_alpha <= 1.0:
+            raise ConfigError(f"train: ema_alpha must be in [0, 1], got {self.ema_alpha}")
+        for name, count in self.gt_sampling:
+            if name not in CLASS_INDEX:
+                raise ConfigError(f"train: gt_sampling class '{name}' is not one of {', '.join(CLASSES)}")
+            if count < 0:
+                raise ConfigError(f"train: gt_sampling count for {name} must be >= 0")
+
+    def to_dict(self) -> dict:
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> "TrainConfig":
+        return config_from_dict(cls, data, "train config")
+
+    def build_detector(self) -> BaseDetector:
+        return build_detector(self.detector, None, size=self.size, precision=self.precision, **dict(self.detector_options))
+
+
+# ---------------------------------------------------------------- data
+
+
+def training_labels(labels: Sequence[str], difficulty: np.ndarray | None = None, num_points: np.ndarray | None = None) -> np.ndarray:
+    """Class index per box, ``-1`` ("don't care") for labels outside CLASSES or ignored boxes
+    (difficulty -1 with 0 points)."""
+    out = np.array([CLASS_INDEX.get(str(lbl), -1) for lbl in labels], dtype=np.int64)
+    if difficulty is not None and num_points is not None and len(out):
+        ignored = (np.asarray(difficulty) == -1) & (np.asarray(num_points) == 0)
+        out[ignored] = -1
+    return out
+
+
+def read_bank(dataset: Path) -> InstancePool | None:
+    """The ``bank`` table of a dataset as a GT-sampling pool (None when the dataset has none)."""
+    if not has_table(dataset, "bank"):
+        return None
+    return InstancePool.from_bank(read_table(dataset, "bank"))
+
+
+def gt_sample(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, pool: InstancePool, counts: Sequence[tuple[str, int]],
+              rng: np.random.Generator, min_points: int = 5, scene_id: str | None = None):
+    """GT-sampling (SECOND) through :func:`ss3dctl.gt_sampling.sample_into_scene` on class-index
+    labels (-1 = don't care, still blocks pasting). Returns ``(points, boxes, labels)``."""
+    names = np.array([CLASSES[i] if 0 <= i < len(CLASSES) else "DontCare" for i in labels], dtype=object)
+    pasted = sample_into_scene(points, boxes.reshape(-1, 7), names, pool, rng,
+                               SamplingConfig(targets=tuple(counts), min_points=min_points), exclude_scene=scene_id)
+    if len(pasted.boxes) == 0:
+        return points, boxes, labels
+    new_labels = training_labels(pasted.labels)
+    return pasted.points, np.concatenate([boxes.reshape(-1, 7), pasted.boxes]), np.concatenate([labels, new_labels])
+
+
+class SceneSource:
+    """Scenes of one or more datasets by position; shards are read on demand and kept in an LRU
+    cache (all of them when the point clouds fit in ``cache_bytes``)."""
+
+    def __init__(self, datasets: Sequence[Path], cache_bytes: int = 3 << 30):
+        self.datasets = [Path(d) for d in datasets]
+        self.entries: list[tuple[int, int, int]] = []  # (dataset, shard, row)
+        self.shards: list[Path] = []
+        self.shard_dataset: list[int] = []
+        self.boxes: list[dict] = []
+        self.banks: list[InstancePool | None] = []
+        total_points = 0
+        for di, ds in enumerate(self.datasets):
+            if not Path(ds).exists():
+                raise InputError(f"{ds}: no such dataset folder")
+            for path in scene_shards(ds):
+                table = read_shard(path, "scenes", columns=["scene_id", "num_points"])
+                counts = table.column("num_points").to_numpy()
+                if (counts <= 0).any():
+                    sid = table.column("scene_id")[int(np.argmax(counts <= 0))].as_py()
+                    raise InputError(f"{path}: scene '{sid}' is empty (no points)")
+                si = len(self.shards)
+                self.shards.append(path)
+                self.shard_dataset.append(di)
+                total_points += int(np.sum(table.column("num_points").to_numpy()))
+                self.entries.extend((di, si, r) for r in range(table.num_rows))
+            self.boxes.append(boxes_by_scene(read_boxes(ds)))
+            self.banks.append(read_bank(ds))
+        if not self.entries:
+            raise InputError(f"{', '.join(map(str, self.datasets))}: no scenes to train on")
+        per_shard = max(1, total_points * 16 // max(len(self.shards), 1))
+        self.cache_shards = max(2, min(len(self.shards), cache_bytes // per_shard))
+        self._cache: OrderedDict[int, list] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def _shard(self, si: int):
+        if si in self._cache:
+            self._cache.move_to_end(si)
+            return self._cache[si]
+        scenes = read_scenes(self.shards[si])
+        self._cache[si] = scenes
+        while len(self._cache) > self.cache_shards:
+            self._cache.popitem(last=False)
+        return scenes
+
+    def get(self, i: int):
+        di, si, row = self.entries[i]
+        scene = self._shard(si)[row]
+        return di, scene, self.boxes[di].get(scene.scene_id)
+
+    def order(self, rng: np.random.Generator) -> np.ndarray:
+        """A shuffled visiting order that reads each group of cached shards once."""
+        if self.cache_shards >= len(self.shards):
+            return rng.permutation(len(self.entries))
+        by_shard: dict[int, list[int]] = {}
+        for i, (_, si, _) in enumerate(self.entries):
+            by_shard.setdefault(si, []).append(i)
+        shard_order = rng.permutation(len(self.shards))
+        out = []
+        for g in range(0, len(shard_order), self.cache_shards):
+            group = np.concatenate([by_shard[s] for s in shard_order[g : g + self.cache_shards]])
+            out.append(rng.permutation(group))
+        return np.concatenate(out)
+
+
+def _restrict_augment(aug: GlobalAugment, point_range) -> GlobalAugment:
+    """A detector that only looks forward (x_min >= 0) would see nothing after a flip of x; drop it."""
+    if aug.flip_y and point_range is not None and point_range[0] >= 0:
+        return dataclasses.replace(aug, flip_y=False)
+    return aug
+
+
+class _Samples(torch.utils.data.Dataset):
+    """Batch ``k`` of an epoch's order -> the detector's collated batch (picklable for workers)."""
+
+    def __init__(self, source: SceneSource, detector: BaseDetector, config: TrainConfig, epoch: int, order: np.ndarray):
+        self.source = source
+        self.detector = detector
+        self.config = config
+        self.epoch = epoch
+        self.order = order
+        bs = config.batch_size
+        self.batches = [order[i : i + bs] for i in range(0, len(order), bs)]
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def sample(self, i: int) -> Sample:
+        cfg = self.config
+        di, scene, boxes = self.source.get(int(i))
+        rng = np.random.default_rng([cfg.seed, self.epoch, int(i)])
+        pts = np.asarray(scene.points, np.float32)
+        if len(pts) == 0:
+            raise InputError(f"{self.source.shards[self.source.entries[int(i)][1]]}: scene '{scene.scene_id}' is empty (no points)")
+        if boxes is not None and len(boxes):
+            b = boxes.boxes.astype(np.float64)
+            labels = training_labels(boxes.label, boxes.difficulty, boxes.num_points)
+        else:
+            b = np.zeros((0, 7))
+            labels = np.zeros(0, np.int64)
+        bank = self.source.banks[di]
+        if bank is not None and len(bank) and cfg.gt_sampling:
+            pts, b, labels = gt_sample(pts, b, labels, bank, cfg.gt_sampling, rng, cfg.gt_min_points, scene.scene_id)
+        aug = _restrict_augment(sample_augment(rng, cfg.augment), self.detector.point_range)
+        pts = aug.apply_points(pts).astype(np.float32)
+        b = aug.apply_boxes(b) if len(b) else b
+        return Sample(points=pts, boxes=b, labels=labels, scene_id=scene.scene_id)
+
+    def __getitem__(self, k: int):
+        return self.detector.make_batch([self.sample(i) for i in self.batches[k]])
+
+
+# ---------------------------------------------------------------- EMA
+
+
+@torch.no_grad()
+def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, alpha: float) -> None:
+    """``teacher <- alpha * teacher + (1 - alpha) * student`` over parameters; buffers are copied."""
+    for t, s in zip(teacher.parameters(), student.parameters()):
+        t.mul_(alpha).add_(s.detach(), alpha=1.0 - alpha)
+    for t, s in zip(teacher.buffers(), student.buffers()):
+        t.copy_(s)
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def _make_scheduler(optimizer, config: TrainConfig, total_steps: int):
+    if config.schedule == "onecycle":
+        return torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=config.lr, total_steps=max(total_steps, 2), pct_start=0.4, div_factor=10.0,
+            final_div_factor=100.0, base_momentum=0.85, max_momentum=0.95, cycle_momentum=True,
+        )
+    warm = max(1, int(0.05 * total_steps))
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return 0.1 + 0.9 * step / warm
+        p = min(1.0, (step - warm) / max(1, total_steps - warm))
+        return 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * p))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def _identity(kind: str, detector: BaseDetector, datasets, init, config: TrainConfig) -> dict:
+    cfg = config.to_dict()
+    cfg.pop("num_workers", None)  # does not change the result
+    return {
+        "kind": kind,
+        "datasets": [str(Path(d).resolve()) for d in datasets],
+        "init": None if init is None else str(Path(init).resolve()),
+        "train_config": cfg,
+        "detector": detector.name,
+        "detector_config": detector.identity(),
+    }
+
+
+def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path, config: TrainConfig,
+                 init: Path | None = None, kind: str | None = None) -> dict:
+    """Train ``detector`` on ``datasets`` into ``run_dir``. With ``init`` (a checkpoint file, or a
+    run folder holding student.pt and teacher.pt) student and teacher start from it and the
+    teacher follows the student by EMA; without, the teacher is a copy of the final student."""
+    kind = kind or ("train" if init is not None else "pretrain")
+    run_dir = Path(run_dir)
+    datasets = [Path(d) for d in datasets]
+    if not datasets:
+        raise InputError("train: no datasets given")
+    ident = _identity(kind, detector, datasets, init, config)
+    cfg_path = run_dir / "train_config.json"
+    if cfg_path.exists():
+        try:
+            previous = json.loads(cfg_path.read_text())
+        except ValueError:
+            raise InputError(f"{cfg_path}: unreadable training config") from None
+        if previous != ident:
+            diff = sorted(k for k in set(previous) | set(ident) if previous.get(k) != ident.get(k))
+            raise InputError(f"{run_dir}: holds a training run with another configuration ({', '.join(diff)}); choose another run folder")
+        summary_path = run_dir / "train_summary.json"
+        if (run_dir / "student.pt").exists() and (run_dir / "teacher.pt").exists() and summary_path.exists():
+            summary = json.loads(summary_path.read_text())
+            summary["skipped"] = True
+            return summary
+    elif run_dir.exists() and any(p.name in ("student.pt", "teacher.pt", "checkpoint-last.pt") for p in run_dir.iterdir()):
+        raise InputError(f"{run_dir}: holds checkpoints but no train_config.json; choose another run folder")
+    source = SceneSource(datasets)  # checks the inputs before anything is written
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(cfg_path, ident)
+
+    torch.manual_seed(config.seed)
+    student = detector
+    # Rebuild so the initial weights depend on the seed only.
+    student.module.load_state_dict(type(detector)(detector.config).module.state_dict())
+    teacher = None
+    if init is not None:
+        init = Path(init)
+        s_path, t_path = (init / "student.pt", init / "teacher.pt") if init.is_dir() else (init, init)
+        student.load(s_path)
+        teacher = type(detector)(detector.config)
+        teacher.load(t_path)
+        teacher.module.train()
+        for p in teacher.module.parameters():
+            p.requires_grad_(False)
+
+    steps_per_epoch = -(-len(source) // config.batch_size)
+    total_steps = steps_per_epoch * config.epochs
+    params = [p for p in student.module.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim > 1]
+    no_decay = [p for p in params if p.ndim <= 1]
+    optimizer = torch.optim.AdamW(
+        [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=config.lr, betas=(0.9, 0.99),
+    )
+    scheduler = _make_scheduler(optimizer, config, total_steps)
+
+    start_epoch = 0
+    last_path = run_dir / "checkpoint-last.pt"
+    if last_path.exists():
+        state = torch_load(last_path)
+        try:
+            student.module.load_state_dict(state["model"])
+            if teacher is not None:
+                teacher.module.load_state_dict(state["teacher"])
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            torch.set_rng_state(state["torch_rng"])
+            start_epoch = int(state["epoch"])
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise InputError(f"{last_path}: cannot resume from this checkpoint ({str(exc).splitlines()[0][:160]})") from None
+
+    log_path = run_dir / "train_log.jsonl"
+    if start_epoch == 0 and log_path.exists():
+        log_path.unlink()
+    t_run = time.time()
+    from tqdm import tqdm
+
+    for epoch in range(start_epoch, config.epochs):
+        t0 = time.time()
+        order = source.order(np.random.default_rng([config.seed, epoch, 7919]))
+        data = _Samples(source, student, config, epoch, order)
+        if config.num_workers > 0:
+            loader = torch.utils.data.DataLoader(data, batch_size=None, shuffle=False, num_workers=config.num_workers,
+                                                 persistent_workers=False, prefetch_factor=2)
+        else:
+            loader = (data[k] for k in range(len(data)))
+        student.module.train()
+        total, count, skipped = 0.0, 0, 0
+        parts_sum: dict[str, float] = {}
+        bar = tqdm(loader, total=len(data), desc=f"{kind} {epoch + 1}/{config.epochs}", unit="batch",
+                   disable=is_quiet(), file=sys.stderr, leave=False, dynamic_ncols=True)
+        for batch in bar:
+            loss, parts = student.loss(batch)
+            if not torch.isfinite(loss):
+                skipped += 1
+                optimizer.zero_grad(set_to_none=True)
+                scheduler.step()
+                continue
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if config.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            if teacher is not None:
+                ema_update(teacher.module, student.module, config.ema_alpha)
+            value = float(loss.detach())
+            total += value
+            count += 1
+            for k, v in parts.items():
+                parts_sum[k] = parts_sum.get(k, 0.0) + v
+            bar.set_postfix(loss=f"{total / count:.3f}")
+        bar.close()
+        seconds = time.time() - t0
+        entry = {
+            "epoch": epoch + 1,
+            "loss": total / max(count, 1),
+            **{k: v / max(count, 1) for k, v in parts_sum.items()},
+            "lr": float(optimizer.param_groups[0]["lr"]),
+            "seconds": seconds,
+            "scenes_per_s": len(order) / max(seconds, 1e-9),
+            "skipped_steps": skipped,
+        }
+        with open(log_path, "a") as fh:
+            fh.write(json.dumps(entry) + "\n")
+        state = {
+            "model": student.module.state_dict(),
+            "teacher": teacher.module.state_dict() if teacher is not None else {},
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "epoch": epoch + 1,
+            "torch_rng": torch.get_rng_state(),
+        }
+        atomic_torch_save(last_path, state)
+
+    extra = {"kind": kind, "epochs": config.epochs, "datasets": ident["datasets"], "init": ident["init"], "seed": config.seed}
+    student_path = student.save(run_dir / "student.pt", {**extra, "role": "student"})
+    if teacher is None:
+        teacher_path = student.save(run_dir / "teacher.pt", {**extra, "role": "teacher"})
+    else:
+        teacher_path = teacher.save(run_dir / "teacher.pt", {**extra, "role": "teacher"})
+    log = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    seconds = sum(e["seconds"] for e in log)
+    scenes_seen = len(source) * len(log)
+    summary = {
+        "kind": kind,
+        "run_dir": str(run_dir),
+        "detector": student.name,
+        "parameters": sum(p.numel() for p in student.module.parameters()),
+        "precision": getattr(student, "precision", None),
+        "scenes": len(source),
+        "epochs": config.epochs,
+        "resumed_from_epoch": start_epoch,
+        "first_loss": log[0]["loss"] if log else None,
+        "final_loss": log[-1]["loss"] if log else None,
+        "train_seconds": seconds,
+        "wall_seconds_this_call": time.time() - t_run,
+        "scenes_per_s": scenes_seen / max(seconds, 1e-9),
+        "student": str(student_path),
+        "teacher": str(teacher_path),
+        "skipped": False,
+    }
+    atomic_write_json(run_dir / "train_summary.json", summary)
+    return summary
+
+
+def pretrain(dataset: Path, run_dir: Path, config: TrainConfig = TrainConfig()) -> dict:
+    """Train from scratch on ``dataset`` (targets DATASET/boxes, GT-sampling from DATASET/bank);
+    writes RUN_DIR/{student,teacher}.pt (teacher = the same weights) and train_log.jsonl."""
+    detector = config.build_detector()
+    return fit_detector(detector, [Path(dataset)], run_dir, config, init=None, kind="pretrain")
+
+
+def train(datasets: Sequence[Path], run_dir: Path, init: Path, config: TrainConfig = TrainConfig()) -> dict:
+    """Train the student on (composed) ``datasets`` starting from ``init`` (a checkpoint, or a run
+    folder with student.pt/teacher.pt); the teacher follows by EMA after every step. The detector
+    architecture comes from the checkpoint; ``config.precision`` applies."""
+    init = Path(init)
+    ckpt_path = init / "student.pt" if init.is_dir() else init
+    ckpt = read_checkpoint(ckpt_path)
+    from ss3dctl.detector.base import load_detector
+
+    detector = load_detector(ckpt_path, precision=config.precision)
+    if ckpt.detector != config.detector:
+        raise InputError(f"{ckpt_path}: checkpoint is of detector '{ckpt.detector}', the train config names '{config.detector}'")
+    if isinstance(datasets, (str, Path)):
+        datasets = [datasets]
+    return fit_detector(detector, [Path(d) for d in datasets], run_dir, config, init=init, kind="train")

@@ -1,0 +1,572 @@
+"""A CPU pillar / BEV detector in pure PyTorch (PointPillars encoder + CenterPoint head).
+
+Pipeline for a batch of point clouds:
+
+1. ``make_batch`` (numpy, data-loader side): crop to the range, cap the point count, compute each
+   point's pillar (BEV cell) and the pillar means with ``np.bincount``; per-point features are
+   ``[x, y, z, intensity, offsets to the pillar mean (3), offsets to the pillar centre (2)]``
+   (scaled to O(1)); the per-point tensors are padded to a multiple of ``point_bucket`` so their
+   shapes repeat (oneDNN caches kernels per shape). Targets are drawn here too: one Gaussian
+   heatmap per class (CenterPoint radius rule) and, at each object's centre cell, regression targets
+   ``[dx, dy offset in the cell, z, log l, log w, log h, sin 2h, cos 2h]`` plus a 2-bin heading
+   direction class (SECOND's, bins split at pi/4 and 5pi/4): the doubled angle is free of the
+   front/back ambiguity an L1 on (sin h, cos h) averages away.
+2. The model: a per-point MLP, max-pooled per pillar straight into the fixed-size BEV canvas with
+   a scatter-max (custom backward), a 2D CNN (strided blocks, upsample + concat to the head stride),
+   a heatmap head (focal loss on Gaussian targets) and a regression head (L1 at the centres).
+3. ``detect``: sigmoid heatmap, 3x3 max-pool peak extraction, top-K, score threshold, per-class
+   rotated NMS. With ``nms=False`` neither the peak suppression nor NMS is applied (every cell above
+   the threshold is a detection: the near-duplicates background mining wants).
+
+bf16 autocast + channels_last are used where the CPU has bf16 support (``precision="auto"``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ss3dctl.detector.base import BaseDetector, Detections, Sample, register_detector
+from ss3dctl.errors import ConfigError, InputError
+from ss3dctl.schema import CLASSES
+
+__all__ = ["PillarConfig", "PillarDetector", "SIZES", "bf16_supported", "resolve_precision"]
+
+# Per size: point-MLP widths; backbone blocks (number of 3x3 convs, channels, stride vs previous);
+# channels of each upsampled branch; head channels.
+SIZES: dict[str, dict] = {
+    "micro": {"pfn": (16,), "blocks": ((1, 16, 2), (1, 32, 2)), "up": 16, "head": 16},
+    "tiny": {"pfn": (32,), "blocks": ((2, 32, 2), (2, 64, 2)), "up": 32, "head": 32},
+    "small": {"pfn": (32, 64), "blocks": ((4, 64, 2), (4, 128, 2)), "up": 64, "head": 64},
+}
+
+N_REG = 8  # dx, dy (offset in cell), z, log l, log w, log h, sin 2h, cos 2h
+N_DIR = 2  # heading direction bins (logits follow the regression channels)
+DIR_OFFSET = math.pi / 4
+
+
+def direction_bin(heading):
+    """0/1: which half-turn (starting at DIR_OFFSET) a heading lies in."""
+    return np.floor(np.mod(np.asarray(heading) - DIR_OFFSET, 2 * np.pi) / np.pi).astype(np.int64).clip(0, 1)
+
+
+def bf16_supported() -> bool:
+    """True when oneDNN is available and the CPU does bf16 natively (AVX512-BF16 or AMX)."""
+    if not torch.backends.mkldnn.is_available():
+        return False
+    checks = [getattr(torch.cpu, n, None) for n in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    for check in checks:
+        if check is None:
+            continue
+        try:
+            if check():
+                return True
+        except Exception:  # pragma: no cover - private API
+            continue
+    return False
+
+
+def resolve_precision(precision: str) -> str:
+    if precision == "auto":
+        return "bf16" if bf16_supported() else "fp32"
+    return precision
+
+
+@dataclass(frozen=True)
+class PillarConfig:
+    """Pillar detector configuration (all architecture fields are checked when loading weights)."""
+
+    size: str = "small"
+    x_range: tuple[float, float] = (0.0, 70.4)
+    y_range: tuple[float, float] = (-40.0, 40.0)
+    z_range: tuple[float, float] = (-3.0, 1.0)
+    pillar_size: float = 0.32
+    head_stride: int = 2
+    classes: tuple[str, ...] = CLASSES
+    max_points: int = 200_000  # per scene, after cropping; more are subsampled (deterministically)
+    hard_max_points: int = 2_000_000  # a scene with more raw points is refused
+    point_bucket: int = 16384  # per-point tensors are padded to a multiple of this
+    max_objects: int = 128  # regression targets per scene
+    gaussian_overlap: float = 0.1
+    min_radius: int = 2
+    reg_weight: float = 0.25
+    dir_weight: float = 0.2
+    pre_max: int = 1000  # candidates taken from the heatmap before NMS
+    precision: str = "auto"  # auto | bf16 | fp32 (runtime: not part of the weights' identity)
+
+    def __post_init__(self):
+        if self.size not in SIZES:
+            raise ConfigError(f"pillars: unknown size '{self.size}' (micro, tiny, small)")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ConfigError(f"pillars: precision must be auto, bf16 or fp32, not '{self.precision}'")
+        for name in ("x_range", "y_range", "z_range"):
+            lo, hi = getattr(self, name)
+            if not hi > lo:
+                raise ConfigError(f"pillars: {name} must be (low, high) with high > low, got {(lo, hi)}")
+            object.__setattr__(self, name, (float(lo), float(hi)))
+        object.__setattr__(self, "classes", tuple(self.classes))
+        if not self.pillar_size > 0:
+            raise ConfigError("pillars: pillar_size must be > 0")
+        if self.head_stride not in (1, 2, 4, 8):
+            raise ConfigError(f"pillars: head_stride must be 1, 2, 4 or 8, got {self.head_stride}")
+        if self.max_points < 1 or self.hard_max_points < self.max_points:
+            raise ConfigError("pillars: need 1 <= max_points <= hard_max_points")
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """Canvas size ``(ny, nx)`` in pillars."""
+        nx = int(round((self.x_range[1] - self.x_range[0]) / self.pillar_size))
+        ny = int(round((self.y_range[1] - self.y_range[0]) / self.pillar_size))
+        return ny, nx
+
+    @property
+    def out_grid(self) -> tuple[int, int]:
+        ny, nx = self.grid
+        s = self.head_stride
+        return -(-ny // s), -(-nx // s)
+
+
+# ---------------------------------------------------------------- scatter-max with a cheap backward
+
+
+class _ScatterMax(torch.autograd.Function):
+    """``out[index[i]] = max(out[index[i]], src[i])`` into zeros (src >= 0, after ReLU).
+
+    The built-in scatter_reduce backward is slow on CPU; here the gradient goes to every source
+    row equal to its pillar's maximum (ties, rare for real features, all receive it).
+    """
+
+    @staticmethod
+    def forward(ctx, src, index, rows):
+        out = src.new_zeros(rows, src.shape[1])
+        out.scatter_reduce_(0, index[:, None].expand(-1, src.shape[1]), src, "amax", include_self=True)
+        ctx.save_for_backward(src, index, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        src, index, out = ctx.saved_tensors
+        mask = src == out.index_select(0, index)
+        return grad.index_select(0, index) * mask, None, None
+
+
+def scatter_max(src: torch.Tensor, index: torch.Tensor, rows: int) -> torch.Tensor:
+    return _ScatterMax.apply(src, index, rows)
+
+
+# ---------------------------------------------------------------- network
+
+
+def _conv_bn(cin, cout, stride=1, k=3):
+    return [nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1), nn.ReLU(inplace=True)]
+
+
+class PillarNet(nn.Module):
+    def __init__(self, cfg: PillarConfig, n_features: int = 9):
+        super().__init__()
+        spec = SIZES[cfg.size]
+        self.cfg = cfg
+        layers = []
+        cin = n_features
+        for width in spec["pfn"]:
+            layers += [nn.Linear(cin, width), nn.ReLU(inplace=True)]
+            cin = width
+        self.pfn = nn.Sequential(*layers)
+        self.canvas_channels = cin
+        blocks = []
+        ups = []
+        stride = 1
+        for n_convs, width, s in spec["blocks"]:
+            mods = _conv_bn(cin, width, stride=s)
+            for _ in range(n_convs - 1):
+                mods += _conv_bn(width, width)
+            blocks.append(nn.Sequential(*mods))
+            cin = width
+            stride *= s
+            head = cfg.head_stride
+            if stride > head:
+                f = stride // head
+                up = [nn.ConvTranspose2d(width, spec["up"], f, stride=f, bias=False), nn.BatchNorm2d(spec["up"], eps=1e-3, momentum=0.1), nn.ReLU(inplace=True)]
+            elif stride == head:
+                up = _conv_bn(width, spec["up"], k=1)
+            else:
+                f = head // stride  # kernel f, stride f, no padding
+                up = [nn.Conv2d(width, spec["up"], f, stride=f, bias=False), nn.BatchNorm2d(spec["up"], eps=1e-3, momentum=0.1), nn.ReLU(inplace=True)]
+            ups.append(nn.Sequential(*up))
+        self.blocks = nn.ModuleList(blocks)
+        self.ups = nn.ModuleList(ups)
+        hc = spec["head"]
+        self.shared = nn.Sequential(*_conv_bn(spec["up"] * len(ups), hc))
+        n_cls = len(cfg.classes)
+        self.hm = nn.Sequential(*_conv_bn(hc, hc), nn.Conv2d(hc, n_cls, 1))
+        self.reg = nn.Sequential(*_conv_bn(hc, hc), nn.Conv2d(hc, N_REG + N_DIR, 1))
+        nn.init.constant_(self.hm[-1].bias, -2.19)  # prior 0.1 (CenterPoint)
+        nn.init.zeros_(self.reg[-1].bias)
+        nn.init.normal_(self.reg[-1].weight, std=0.001)
+
+    def forward(self, feats: torch.Tensor, index: torch.Tensor, batch_size: int):
+        ny, nx = self.cfg.grid
+        h = self.pfn(feats)
+        rows = batch_size * ny * nx
+        canvas = scatter_max(h, index, rows + 1)[:rows]
+        x = canvas.view(batch_size, ny, nx, -1).permute(0, 3, 1, 2)  # channels_last NCHW
+        oy, ox = self.cfg.out_grid
+        outs = []
+        for block, up in zip(self.blocks, self.ups):
+            x = block(x)
+            u = up(x)
+            outs.append(u[:, :, :oy, :ox])
+        y = self.shared(torch.cat(outs, dim=1))
+        return self.hm(y), self.reg(y)
+
+
+# ---------------------------------------------------------------- targets
+
+
+def gaussian_radius(length: float, width: float, min_overlap: float) -> float:
+    """CenterNet / CenterPoint radius (in cells) for a box of ``length x width`` cells."""
+    a1, b1 = 1.0, length + width
+    c1 = width * length * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + math.sqrt(max(b1 * b1 - 4 * a1 * c1, 0.0))) / 2
+    a2, b2 = 4.0, 2 * (length + width)
+    c2 = (1 - min_overlap) * width * length
+    r2 = (b2 + math.sqrt(max(b2 * b2 - 4 * a2 * c2, 0.0))) / 2
+    a3, b3 = 4 * min_overlap, -2 * min_overlap * (length + width)
+    c3 = (min_overlap - 1) * width * length
+    r3 = (b3 + math.sqrt(max(b3 * b3 - 4 * a3 * c3, 0.0))) / 2
+    return min(r1, r2, r3)
+
+
+def draw_gaussian(heat: np.ndarray, cx: int, cy: int, radius: int) -> None:
+    h, w = heat.shape
+    sigma = (2 * radius + 1) / 6.0
+    ys = np.arange(-radius, radius + 1)
+    g = np.exp(-(ys[:, None] ** 2 + ys[None, :] ** 2) / (2 * sigma * sigma))
+    g[g < np.finfo(np.float32).eps * g.max()] = 0
+    left, right = min(cx, radius), min(w - cx, radius + 1)
+    top, bottom = min(cy, radius), min(h - cy, radius + 1)
+    if left + right <= 0 or top + bottom <= 0:
+        return
+    region = heat[cy - top : cy + bottom, cx - left : cx + right]
+    patch = g[radius - top : radius + bottom, radius - left : radius + right]
+    np.maximum(region, patch, out=region)
+
+
+def _cells_in_box(box: np.ndarray, x0: float, y0: float, cell: float, shape: tuple[int, int]):
+    """(rows, cols) of output cells whose centres lie inside the BEV footprint of ``box``."""
+    h, w = shape
+    c, s = math.cos(box[6]), math.sin(box[6])
+    ex = 0.5 * (abs(box[3] * c) + abs(box[4] * s))
+    ey = 0.5 * (abs(box[3] * s) + abs(box[4] * c))
+    c0 = max(int(math.floor((box[0] - ex - x0) / cell)), 0)
+    c1 = min(int(math.ceil((box[0] + ex - x0) / cell)), w - 1)
+    r0 = max(int(math.floor((box[1] - ey - y0) / cell)), 0)
+    r1 = min(int(math.ceil((box[1] + ey - y0) / cell)), h - 1)
+    if c1 < c0 or r1 < r0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rr, cc = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
+    px = x0 + (cc + 0.5) * cell - box[0]
+    py = y0 + (rr + 0.5) * cell - box[1]
+    lx = px * c + py * s
+    ly = -px * s + py * c
+    inside = (np.abs(lx) <= box[3] / 2 + cell / 2) & (np.abs(ly) <= box[4] / 2 + cell / 2)
+    return rr[inside], cc[inside]
+
+
+# ---------------------------------------------------------------- the detector
+
+
+@dataclass
+class PillarBatch:
+    feats: torch.Tensor  # (Npad, 9) float32
+    index: torch.Tensor  # (Npad,) int64 canvas row (dummy = B*ny*nx)
+    batch_size: int
+    n_points: int
+    heatmap: torch.Tensor | None = None  # (B, C, h, w)
+    neg_weight: torch.Tensor | None = None  # (B, 1, h, w) 0 on don't-care footprints
+    ind: torch.Tensor | None = None  # (B, K) flat cell index
+    mask: torch.Tensor | None = None  # (B, K) float
+    reg: torch.Tensor | None = None  # (B, K, 8)
+    dir: torch.Tensor | None = None  # (B, K) direction bin
+
+
+@register_detector("pillars")
+class PillarDetector(BaseDetector):
+    """PointPillars-style encoder, CenterPoint-style head; see the module docstring."""
+
+    config_class = PillarConfig
+    runtime_fields = ("precision", "max_points", "hard_max_points", "point_bucket", "pre_max")
+
+    def __init__(self, config: PillarConfig = PillarConfig()):
+        super().__init__(config)
+        self.module = PillarNet(config)
+        self.precision = resolve_precision(config.precision)
+        if self.precision == "bf16" and not torch.backends.mkldnn.is_available():
+            raise ConfigError("pillars: precision bf16 needs oneDNN (torch.backends.mkldnn)")
+        self.channels_last = torch.backends.mkldnn.is_available()
+        if self.channels_last:
+            self.module = self.module.to(memory_format=torch.channels_last)
+
+    # ------------------------------------------------------------ basics
+    @property
+    def point_range(self):
+        c = self.config
+        return (c.x_range[0], c.y_range[0], c.z_range[0], c.x_range[1], c.y_range[1], c.z_range[1])
+
+    def autocast(self):
+        if self.precision == "bf16":
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.module.parameters())
+
+    # ------------------------------------------------------------ batching
+    def _crop(self, points: np.ndarray, where: str) -> np.ndarray:
+        c = self.config
+        pts = np.asarray(points, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            raise InputError(f"{where}: points must have shape (N, 4), got {pts.shape}")
+        if len(pts) == 0:
+            raise InputError(f"{where}: empty scene (no points)")
+        if len(pts) > c.hard_max_points:
+            raise InputError(f"{where}: {len(pts)} points, more than the limit of {c.hard_max_points}")
+        x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        keep = (
+            (x >= c.x_range[0]) & (x < c.x_range[1]) & (y >= c.y_range[0]) & (y < c.y_range[1])
+            & (z >= c.z_range[0]) & (z < c.z_range[1])
+        )
+        pts = pts[keep]
+        if len(pts) > c.max_points:
+            rng = np.random.default_rng(len(pts))
+            pts = pts[np.sort(rng.choice(len(pts), c.max_points, replace=False))]
+        return pts
+
+    def _point_tensors(self, clouds: Sequence[np.ndarray]):
+        c = self.config
+        ny, nx = c.grid
+        ps = c.pillar_size
+        per = ny * nx
+        all_pts, all_idx = [], []
+        for b, pts in enumerate(clouds):
+            ix = np.clip(((pts[:, 0] - c.x_range[0]) / ps).astype(np.int64), 0, nx - 1)
+            iy = np.clip(((pts[:, 1] - c.y_range[0]) / ps).astype(np.int64), 0, ny - 1)
+            all_idx.append(b * per + iy * nx + ix)
+            all_pts.append(pts[:, :4])
+        pts = np.concatenate(all_pts) if all_pts else np.zeros((0, 4), np.float32)
+        idx = np.concatenate(all_idx) if all_idx else np.zeros(0, np.int64)
+        n = len(pts)
+        rows = len(clouds) * per
+        # Pillar means (only over occupied pillars, via bincount over the point -> pillar map).
+        uniq, inv, counts = np.unique(idx, return_inverse=True, return_counts=True)
+        means = np.stack([np.bincount(inv, weights=pts[:, k], minlength=len(uniq)) for k in range(3)], 1)
+        means /= np.maximum(counts, 1)[:, None]
+        mean_pt = means[inv]
+        cx = c.x_range[0] + ((idx % per) % nx + 0.5) * ps
+        cy = c.y_range[0] + ((idx % per) // nx + 0.5) * ps
+        hx = 0.5 * (c.x_range[1] - c.x_range[0])
+        hy = 0.5 * (c.y_range[1] - c.y_range[0])
+        hz = 0.5 * (c.z_range[1] - c.z_range[0])
+        feats = np.empty((n, 9), np.float32)
+        feats[:, 0] = (pts[:, 0] - (c.x_range[0] + hx)) / hx
+        feats[:, 1] = (pts[:, 1] - (c.y_range[0] + hy)) / hy
+        feats[:, 2] = (pts[:, 2] - (c.z_range[0] + hz)) / hz
+        feats[:, 3] = pts[:, 3]
+        feats[:, 4:7] = (pts[:, :3] - mean_pt) / ps
+        feats[:, 7] = (pts[:, 0] - cx) / ps
+        feats[:, 8] = (pts[:, 1] - cy) / ps
+        bucket = c.point_bucket
+        npad = max(bucket, -(-n // bucket) * bucket)
+        f = np.zeros((npad, 9), np.float32)
+        f[:n] = feats
+        ind = np.full(npad, rows, np.int64)
+        ind[:n] = idx
+        return torch.from_numpy(f), torch.from_numpy(ind), n
+
+    def make_batch(self, samples: Sequence[Sample]) -> PillarBatch:
+        c = self.config
+        clouds = [self._crop(s.points, s.scene_id or "sample") for s in samples]
+        feats, index, n = self._point_tensors(clouds)
+        oy, ox = c.out_grid
+        cell = c.pillar_size * c.head_stride
+        n_cls = len(c.classes)
+        b_size = len(samples)
+        heat = np.zeros((b_size, n_cls, oy, ox), np.float32)
+        negw = np.ones((b_size, 1, oy, ox), np.float32)
+        ind = np.zeros((b_size, c.max_objects), np.int64)
+        mask = np.zeros((b_size, c.max_objects), np.float32)
+        reg = np.zeros((b_size, c.max_objects, N_REG), np.float32)
+        dirs = np.zeros((b_size, c.max_objects), np.int64)
+        x0, y0 = c.x_range[0], c.y_range[0]
+        for b, s in enumerate(samples):
+            boxes = np.asarray(s.boxes, np.float64).reshape(-1, 7)
+            labels = np.asarray(s.labels, np.int64).reshape(-1)
+            k = 0
+            for box, label in zip(boxes, labels):
+                u = (box[0] - x0) / cell
+                v = (box[1] - y0) / cell
+                if label < 0 or label >= n_cls:
+                    if not (np.isfinite(box).all() and box[3] > 0 and box[4] > 0):
+                        continue
+                    rr, cc = _cells_in_box(box, x0, y0, cell, (oy, ox))
+                    negw[b, 0, rr, cc] = 0.0
+                    continue
+                if not (0 <= u < ox and 0 <= v < oy) or not (c.z_range[0] - 1 <= box[2] <= c.z_range[1] + 1):
+                    continue
+                if k >= c.max_objects or box[3] <= 0 or box[4] <= 0 or box[5] <= 0:
+                    continue
+                ci, ri = int(u), int(v)
+                radius = gaussian_radius(box[3] / cell, box[4] / cell, c.gaussian_overlap)
+                draw_gaussian(heat[b, label], ci, ri, max(c.min_radius, int(radius)))
+                ind[b, k] = ri * ox + ci
+                mask[b, k] = 1.0
+                reg[b, k] = (u - ci, v - ri, box[2], math.log(box[3]), math.log(box[4]), math.log(box[5]), math.sin(2 * box[6]), math.cos(2 * box[6]))
+                dirs[b, k] = int(direction_bin(box[6]))
+                k += 1
+            # A centre cell is exactly 1 (drawn peaks are 1 at their centre).
+        return PillarBatch(
+            feats=feats,
+            index=index,
+            batch_size=b_size,
+            n_points=n,
+            heatmap=torch.from_numpy(heat),
+            neg_weight=torch.from_numpy(negw),
+            ind=torch.from_numpy(ind),
+            mask=torch.from_numpy(mask),
+            reg=torch.from_numpy(reg),
+            dir=torch.from_numpy(dirs),
+        )
+
+    # ------------------------------------------------------------ training
+    def forward(self, batch: PillarBatch):
+        with self.autocast():
+            hm, reg = self.module(batch.feats, batch.index, batch.batch_size)
+        return hm.float(), reg.float()
+
+    def loss(self, batch: PillarBatch):
+        hm, reg = self.forward(batch)
+        pred = torch.sigmoid(hm).clamp(1e-4, 1 - 1e-4)
+        gt = batch.heatmap
+        pos = gt.eq(1).float()
+        neg = (1 - pos) * batch.neg_weight
+        pos_loss = (torch.log(pred) * (1 - pred).pow(2) * pos).sum()
+        neg_loss = (torch.log(1 - pred) * pred.pow(2) * (1 - gt).pow(4) * neg).sum()
+        num_pos = pos.sum().clamp(min=1.0)
+        hm_loss = -(pos_loss + neg_loss) / num_pos
+        b, ch, h, w = reg.shape
+        flat = reg.permute(0, 2, 3, 1).reshape(b, h * w, ch)
+        gathered = flat.gather(1, batch.ind[:, :, None].expand(-1, -1, ch))
+        m = batch.mask[:, :, None]
+        n_obj = batch.mask.sum().clamp(min=1.0)
+        box_pred = gathered[:, :, :N_REG]
+        reg_loss = F.l1_loss(box_pred * m, batch.reg * m, reduction="none").sum(dim=(0, 1)) / n_obj
+        reg_total = reg_loss.sum()
+        dir_logits = gathered[:, :, N_REG:].reshape(-1, N_DIR)
+        dir_ce = F.cross_entropy(dir_logits, batch.dir.reshape(-1), reduction="none")
+        dir_loss = (dir_ce * batch.mask.reshape(-1)).sum() / n_obj
+        loss = hm_loss + self.config.reg_weight * reg_total + self.config.dir_weight * dir_loss
+        parts = {
+            "hm": float(hm_loss.detach()),
+            "reg": float(reg_total.detach()),
+            "loc": float(reg_loss[:3].sum().detach()),
+            "dim": float(reg_loss[3:6].sum().detach()),
+            "rot": float(reg_loss[6:8].sum().detach()),
+            "dir": float(dir_loss.detach()),
+        }
+        return loss, parts
+
+    # ------------------------------------------------------------ inference
+    @torch.no_grad()
+    def detect(self, points, score_thresh: float = 0.1, nms: bool = True, nms_iou=0.1, max_dets: int = 100,
+               scene_ids: Sequence[str] | None = None) -> list[Detections]:
+        from ss3dctl.geometry import rotated_nms
+
+        c = self.config
+        n_cls = len(c.classes)
+        if len(points) == 0:
+            return []
+        samples = [
+            Sample(points=p, boxes=np.zeros((0, 7)), labels=np.zeros(0, np.int64), scene_id=(scene_ids[i] if scene_ids else f"scene {i}"))
+            for i, p in enumerate(points)
+        ]
+        clouds = [self._crop(s.points, s.scene_id) for s in samples]
+        feats, index, _ = self._point_tensors(clouds)
+        was_training = self.module.training
+        self.module.eval()
+        try:
+            with self.autocast():
+                hm, reg = self.module(feats, index, len(clouds))
+        finally:
+            self.module.train(was_training)
+        heat = torch.sigmoid(hm.float())
+        reg = reg.float()
+        if nms:
+            peak = F.max_pool2d(heat, 3, stride=1, padding=1)
+            cand = heat * (peak == heat)
+        else:
+            cand = heat
+        b, _, oh, ow = heat.shape
+        k = min(c.pre_max, n_cls * oh * ow)
+        scores, idx = cand.reshape(b, -1).topk(k, dim=1)
+        if isinstance(nms_iou, (int, float)):
+            ious = [float(nms_iou)] * n_cls
+        else:
+            ious = [float(v) for v in nms_iou]
+            if len(ious) != n_cls:
+                raise ConfigError(f"nms_iou needs one value per class ({n_cls}), got {len(ious)}")
+        cell = c.pillar_size * c.head_stride
+        out: list[Detections] = []
+        for i in range(b):
+            keep = scores[i] > score_thresh
+            s = scores[i][keep]
+            ii = idx[i][keep]
+            if len(s) == 0:
+                out.append(Detections.empty(n_cls))
+                continue
+            cls = ii // (oh * ow)
+            pix = ii % (oh * ow)
+            row, col = pix // ow, pix % ow
+            r = reg[i][:, row, col].T  # (K, 8)
+            x = (col.float() + r[:, 0]) * cell + c.x_range[0]
+            y = (row.float() + r[:, 1]) * cell + c.y_range[0]
+            dims = torch.exp(r[:, 3:6].clamp(-5, 5))
+            half = 0.5 * torch.atan2(r[:, 6], r[:, 7])  # heading mod pi, in (-pi/2, pi/2]
+            want = r[:, N_REG:].argmax(dim=1)
+            have = torch.remainder(half - DIR_OFFSET, 2 * math.pi).div(math.pi).floor().clamp(0, 1).long()
+            yaw = half + math.pi * (have != want).float()
+            yaw = torch.remainder(yaw + math.pi, 2 * math.pi) - math.pi
+            boxes = torch.stack([x, y, r[:, 2], dims[:, 0], dims[:, 1], dims[:, 2], yaw], 1).numpy().astype(np.float32)
+            probs = heat[i][:, row, col].T.numpy().astype(np.float32)
+            s = s.numpy().astype(np.float32)
+            cls = cls.numpy().astype(np.int64)
+            if nms:
+                kept = []
+                for ci in range(n_cls):
+                    sel = np.nonzero(cls == ci)[0]
+                    if len(sel) == 0:
+                        continue
+                    k_idx = rotated_nms(boxes[sel].astype(np.float64), s[sel], ious[ci])
+                    kept.append(sel[k_idx])
+                sel = np.concatenate(kept) if kept else np.zeros(0, np.int64)
+                sel = sel[np.argsort(-s[sel], kind="stable")]
+            else:
+                sel = np.arange(len(s))
+            sel = sel[:max_dets]
+            sc = s[sel]
+            out.append(
+                Detections(
+                    boxes=boxes[sel],
+                    labels=cls[sel],
+                    scores=sc,
+                    class_probs=probs[sel],
+                    cls_loss=(-np.log(np.clip(sc, 1e-12, 1.0))).astype(np.float32),
+                )
+            )
+        return out

@@ -78,3 +78,34 @@ def test_round_out_of_order_is_refused(tmp_path):
     assert proc.returncode != 0
     assert "round-3 needs the model of round 2" in proc.stderr
     assert not (tmp_path / "run" / "round-03").exists()
+
+
+def test_eval_command_both_formats(tmp_path, toy_data_dir):
+    sparse = tmp_path / "sparse"
+    assert invoke("sparsify", toy_data_dir, "--out", sparse).exit_code == 0
+    pred = perfect_predictions(sparse, tmp_path / "pred", 0)
+    r = invoke("eval", "--gt", sparse, "--pred", pred, "--json", tmp_path / "ap.json")
+    assert r.exit_code == 0, r.output
+    ap = json.loads((tmp_path / "ap.json").read_text())
+    assert set(ap) == {"Car", "Pedestrian", "Cyclist"}
+    # perfect boxes: every level that has ground truth is as good as the protocol allows
+    cars = ap["Car"]["3d"]["R40"]
+    assert all(v is None or v > 0 for v in cars.values())
+    # KITTI format: export the truth as labels and as results, evaluate them
+    from ss3dctl.interop import DEFAULT_CALIB, kitti_lines
+
+    labels, results = tmp_path / "labels", tmp_path / "results"
+    labels.mkdir()
+    results.mkdir()
+    gt = read_boxes(toy_data_dir)
+    for i, sid in enumerate(sorted(set(gt.scene_id))):
+        rows = np.nonzero((gt.scene_id == sid) & np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
+        lines = kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB)
+        (labels / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
+        lines = kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB, scores=np.full(len(rows), 0.8))
+        (results / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
+    r = invoke("eval", "--format", "kitti", "--gt", labels, "--pred", results, "--json", tmp_path / "k.json")
+    assert r.exit_code == 0, r.output
+    assert "Car" in r.output and "R40" in r.output
+    r = invoke("eval", "--format", "kitti", "--gt", tmp_path / "nope", "--pred", results)
+    assert r.exit_code == 2 and "no such folder" in r.output

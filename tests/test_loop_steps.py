@@ -215,3 +215,24 @@ def test_mine_order_checks(tmp_path, sparse_dir):
     with pytest.raises(InputError, match="round 2, expected round 3"):
         mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "m", MineConfig(round=3, total_rounds=10))
     assert not (tmp_path / "m").exists()
+
+
+def test_unlabeled_scenes_go_through_the_loop(tmp_path, toy_data_dir):
+    """Scenes left without boxes by --labeled-fraction are mined, broken and composed like the rest."""
+    sparse = tmp_path / "half"
+    sparsify(toy_data_dir, sparse, SparsifyConfig(seed=0, labeled_fraction=0.5))
+    split = json.loads((sparse / "split.json").read_text())
+    assert len(split["unlabeled"]) == 3
+    pred1 = truth_predictions(sparse, tmp_path, "pred1", round_=1)
+    init_density(sparse, pred1, tmp_path / "d0.json", round_=1)
+    plain = truth_predictions(sparse, tmp_path, "plain", round_=2, augment={"flip_x": True, "flip_y": False, "scale": 1.05, "rotation": 0.1})
+    mine(sparse, sparse, plain, plain, tmp_path / "d0.json", tmp_path / "mined", MineConfig(round=2, total_rounds=4, use_dlf=False))
+    bank = read_table(tmp_path / "mined", "bank")
+    mined_scenes = set(bank.filter(np.asarray(bank.column("source").to_pylist()) == "pseudo").column("scene_id").to_pylist())
+    assert mined_scenes & set(split["unlabeled"])
+    nonms = truth_predictions(sparse, tmp_path, "nonms2", round_=2, score=0.05)
+    break_background(sparse, nonms, tmp_path / "mined", tmp_path / "broken", BackgroundConfig(round=2))
+    compose(tmp_path / "broken", tmp_path / "mined", tmp_path / "composed", ComposeConfig(variants=1, round=2))
+    composed = read_boxes(tmp_path / "composed")
+    for sid in split["unlabeled"]:
+        assert (composed.scene_id == f"{sid}#0").any()

@@ -7,7 +7,6 @@ click is imported only here, and library modules are imported inside each comman
 from __future__ import annotations
 
 import functools
-import json
 import sys
 from pathlib import Path
 

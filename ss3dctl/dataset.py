@@ -86,3 +86,76 @@ __all__ = [
     "scene_ids",
     "boxes_by_scene",
 ]
+
+
+class DatasetStats:
+    """Counts behind an ingest/synth summary: scenes, points, boxes per label and difficulty."""
+
+    LEVELS = ("easy", "moderate", "hard", "ignored")
+
+    def __init__(self) -> None:
+        from collections import Counter
+
+        from ss3dctl.schema import CLASSES
+
+        self.scenes = 0
+        self.points = 0
+        self.points_min: int | None = None
+        self.points_max = 0
+        self.labels: Counter = Counter()
+        self.zero_points: Counter = Counter()
+        self.per_class = {c: Counter() for c in CLASSES}
+        self.difficulty: Counter = Counter()
+
+    def add(self, scene_points: Sequence[int], boxes: Boxes) -> None:
+        for n in scene_points:
+            n = int(n)
+            self.scenes += 1
+            self.points += n
+            self.points_min = n if self.points_min is None else min(self.points_min, n)
+            self.points_max = max(self.points_max, n)
+        names = {0: "easy", 1: "moderate", 2: "hard"}
+        for lbl, d, n in zip(boxes.label, boxes.difficulty, boxes.num_points):
+            lbl = str(lbl)
+            level = names.get(int(d), "ignored")
+            self.labels[lbl] += 1
+            self.difficulty[level] += 1
+            if lbl != "DontCare" and int(n) == 0:
+                self.zero_points[lbl] += 1
+            if lbl in self.per_class:
+                self.per_class[lbl][level] += 1
+
+    def summary(self, **head) -> dict:
+        total = int(sum(self.labels.values()))
+        return {
+            **head,
+            "scenes": self.scenes,
+            "points": self.points,
+            "points_per_scene": {
+                "min": self.points_min or 0,
+                "max": self.points_max,
+                "mean": round(self.points / self.scenes, 1) if self.scenes else 0.0,
+            },
+            "boxes": total,
+            "boxes_per_scene": round(total / self.scenes, 2) if self.scenes else 0.0,
+            "boxes_per_label": dict(sorted(self.labels.items(), key=lambda kv: (-kv[1], kv[0]))),
+            "boxes_per_class": {c: int(self.labels.get(c, 0)) for c in self.per_class},
+            "boxes_per_difficulty": {k: int(self.difficulty.get(k, 0)) for k in self.LEVELS},
+            "difficulty_fraction": {k: round(self.difficulty.get(k, 0) / total, 3) if total else 0.0 for k in self.LEVELS},
+            "difficulty_per_class": {c: {k: int(self.per_class[c].get(k, 0)) for k in self.LEVELS} for c in self.per_class},
+            "boxes_zero_points": int(sum(self.zero_points.values())),
+            "boxes_zero_points_per_label": dict(sorted(self.zero_points.items())),
+            "ignored_boxes": int(self.difficulty.get("ignored", 0)),
+        }
+
+
+def scene_shard_done(out: StepOutput, index: int) -> bool:
+    """Both halves of an aligned scenes/boxes shard are complete files of ``out``'s step."""
+    return out.complete("scenes", index) and out.complete("boxes", index)
+
+
+def read_back_shard(out: StepOutput, index: int) -> tuple[list[int], Boxes]:
+    """Point counts and boxes of a shard ``out`` already wrote (a rerun's summary counts them)."""
+    scenes = read_shard(out.path("scenes", index), "scenes", columns=["num_points"])
+    boxes = boxes_from_arrow(read_shard(out.path("boxes", index), "boxes"))
+    return scenes.column("num_points").to_pylist(), boxes

@@ -33,7 +33,7 @@ import pyarrow as pa
 from ss3dctl.errors import InputError
 from ss3dctl.records import boxes_from_arrow, scenes_from_arrow
 from ss3dctl.schema import CLASSES
-from ss3dctl.shards import StepOutput, atomic_write_bytes, list_shards, read_shard, read_table
+from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
 
 IMAGE_SIZE = (1242, 375)  # width, height
 

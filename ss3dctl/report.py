@@ -185,7 +185,7 @@ def write_report(run: Path, sparse: Path | None = None) -> dict:
 
 
 def plot_rounds(report: dict, out: Path) -> None:
-    from ss3dctl.viz import CLASS_COLOURS, _pyplot
+    from ss3dctl.viz import CLASS_COLOURS, _pyplot, save_png
 
     plt = _pyplot()
     rounds = report["rounds"]
@@ -203,9 +203,7 @@ def plot_rounds(report: dict, out: Path) -> None:
     ax.set_ylabel("moderate 3D AP R40 (%)")
     ax.set_title("val AP across rounds")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "ap_rounds.png")
-    plt.close(fig)
+    save_png(fig, out / "ap_rounds.png")
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
     for key, ax in zip(("precision", "recall"), axes):
@@ -218,9 +216,7 @@ def plot_rounds(report: dict, out: Path) -> None:
         ax.set_ylabel(f"bank {key} (%)")
         ax.set_ylim(0, 105)
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "bank_quality.png")
-    plt.close(fig)
+    save_png(fig, out / "bank_quality.png")
 
 
 def plot_stages(run: Path, sparse: Path) -> Path | None:

@@ -33,6 +33,20 @@ def _pyplot():
     return plt
 
 
+def save_png(fig, path: Path) -> Path:
+    """Lay out, write atomically (temp file, then rename) and close a matplotlib figure."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
 def draw_bev(ax, points: np.ndarray, layers: Sequence[BoxLayer], x_range=(-10.0, 75.0), y_range=(-42.0, 42.0), max_points: int = 120_000) -> None:
     """Draw points (coloured by height) and box layers on a matplotlib axis, x forward = up."""
     from ss3dctl.geometry.boxes import bev_corners
@@ -72,14 +86,7 @@ def bev_png(path: Path, points: np.ndarray, layers: Sequence[BoxLayer], title: s
     ax.legend(handles=handles, loc="upper right", fontsize=7)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_png(fig, path)
 
 
 def bev_panels_png(path: Path, panels: Sequence[tuple[str, np.ndarray, Sequence[BoxLayer]]], **ranges) -> Path:
@@ -89,11 +96,4 @@ def bev_panels_png(path: Path, panels: Sequence[tuple[str, np.ndarray, Sequence[
     for ax, (title, points, layers) in zip(axes[0], panels):
         draw_bev(ax, points, layers, **ranges)
         ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_png(fig, path)

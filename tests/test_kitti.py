@@ -124,9 +124,9 @@ def test_samples_scenes(samples_out):
     for s_path, b_path in zip(list_shards(out, "scenes"), list_shards(out, "boxes")):
         ids = set(read_shard(s_path, "scenes", ["scene_id"]).column("scene_id").to_pylist())
         assert set(read_shard(b_path, "boxes", ["scene_id"]).column("scene_id").to_pylist()) <= ids
-    assert summary["frames"] == 16 and summary["shards"] == 4 and summary["skipped"] is False
+    assert summary["scenes"] == 16 and summary["shards"] == 4 and summary["skipped"] is False
     assert 110_089 * 16 <= summary["points"] <= 126_891 * 16
-    assert summary["points_per_frame"]["min"] == 110_089 and summary["points_per_frame"]["max"] == 126_891
+    assert summary["points_per_scene"]["min"] == 110_089 and summary["points_per_scene"]["max"] == 126_891
 
 
 @needs_samples
@@ -186,7 +186,7 @@ def test_rerun_is_skipped(samples_out):
     before = _tree_digest(out)
     again = ingest_kitti(SAMPLES, out, per_shard=5)
     assert again["skipped"] is True and again["shards_reused"] == 4
-    for key in ("frames", "points", "boxes_per_label", "boxes_zero_points", "ignored_boxes"):
+    for key in ("scenes", "points", "boxes_per_label", "boxes_zero_points", "ignored_boxes"):
         assert again[key] == first[key]
     assert _tree_digest(out) == before
 
@@ -213,14 +213,14 @@ def test_reduced_samples(tmp_path):
     assert _per_frame(boxes) == REDUCED_FRAMES
     empty = ~(boxes.label == "DontCare") & (boxes.num_points == 0)
     assert list(boxes.scene_id[empty]) == ["002155", "002155"]
-    assert summary["frames"] == 3 and summary["sensor"] == "HDL-64E-reduced" and summary["boxes_zero_points"] == 2
+    assert summary["scenes"] == 3 and summary["sensor"] == "HDL-64E-reduced" and summary["boxes_zero_points"] == 2
 
 
 @needs_reduced
 def test_workers_give_the_same_output(tmp_path):
     one = ingest_kitti(REDUCED, tmp_path / "one", per_shard=2)
     two = ingest_kitti(REDUCED, tmp_path / "two", per_shard=2, workers=2)
-    for key in ("frames", "points", "boxes_per_label", "boxes_zero_points", "difficulty"):
+    for key in ("scenes", "points", "boxes_per_label", "boxes_zero_points", "difficulty_per_class"):
         assert one[key] == two[key]
     for table in ("scenes", "boxes"):
         for a, b in zip(list_shards(tmp_path / "one", table), list_shards(tmp_path / "two", table)):
@@ -233,7 +233,7 @@ def test_split_file(tmp_path):
     split.write_text("000007\n000002\n\n000500\n")
     out = tmp_path / "out"
     summary = ingest_kitti(SAMPLES / "training", out, split=split)
-    assert scene_ids(out) == ["000007", "000002", "000500"] and summary["frames"] == 3
+    assert scene_ids(out) == ["000007", "000002", "000500"] and summary["scenes"] == 3
 
     bad = tmp_path / "bad.txt"
     bad.write_text("000007\n123456\n")
@@ -406,7 +406,7 @@ def test_bad_input_keeps_earlier_output(tmp_path):
     # fixed input: the rerun keeps the complete shards and writes the missing pair
     shutil.copy(SAMPLES / "training/velodyne/000009.bin", root / "training/velodyne/000009.bin")
     summary = ingest_kitti(root, out, per_shard=1)
-    assert summary["skipped"] is False and summary["shards_reused"] == 2 and summary["frames"] == 3
+    assert summary["skipped"] is False and summary["shards_reused"] == 2 and summary["scenes"] == 3
     assert scene_ids(out) == FRAMES
     assert all(before[k] == v for k, v in _tree_digest(out).items() if k in before and k.endswith(".parquet"))
 

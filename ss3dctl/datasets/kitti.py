@@ -20,28 +20,26 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from ss3dctl.dataset import write_scene_shard
+from ss3dctl.dataset import DatasetStats, read_back_shard, scene_shard_done, write_scene_shard
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.executor import run_tasks
 from ss3dctl.records import (
     DEFAULT_SCENES_PER_SHARD,
     Boxes,
     Scene,
-    boxes_from_arrow,
     check_box_values,
     check_scene_points,
     concat_boxes,
     make_boxes,
 )
 from ss3dctl.schema import CLASSES, SOURCE_GROUND_TRUTH
-from ss3dctl.shards import StepOutput, read_shard
+from ss3dctl.shards import StepOutput
 
 __all__ = [
     "STEP",
@@ -536,69 +534,11 @@ def _prepare_tasks(training: Path, velodyne: Path, sensor: str, ids: Sequence[st
 # ---------------------------------------------------------------- summary
 
 
-class _Stats:
-    def __init__(self) -> None:
-        self.frames = 0
-        self.points = 0
-        self.points_min: int | None = None
-        self.points_max = 0
-        self.labels: Counter = Counter()
-        self.zero_points: Counter = Counter()
-        self.ignored = 0
-        self.difficulty = {c: {"easy": 0, "moderate": 0, "hard": 0, "ignored": 0} for c in CLASSES}
-
-    def add(self, scene_points: Sequence[int], boxes: Boxes) -> None:
-        for n in scene_points:
-            n = int(n)
-            self.frames += 1
-            self.points += n
-            self.points_min = n if self.points_min is None else min(self.points_min, n)
-            self.points_max = max(self.points_max, n)
-        names = [str(x) for x in boxes.label]
-        self.labels.update(names)
-        diff = np.asarray(boxes.difficulty)
-        self.ignored += int((diff < 0).sum())
-        keys = {0: "easy", 1: "moderate", 2: "hard"}
-        for name, d, npts in zip(names, diff, boxes.num_points):
-            if name != DONT_CARE and int(npts) == 0:
-                self.zero_points[name] += 1
-            if name in self.difficulty:
-                self.difficulty[name][keys.get(int(d), "ignored")] += 1
-
-    def summary(self, **head) -> dict:
-        return {
-            **head,
-            "frames": self.frames,
-            "points": self.points,
-            "points_per_frame": {
-                "min": self.points_min or 0,
-                "max": self.points_max,
-                "mean": round(self.points / self.frames, 1) if self.frames else 0.0,
-            },
-            "boxes": int(sum(self.labels.values())),
-            "boxes_per_label": dict(sorted(self.labels.items(), key=lambda kv: (-kv[1], kv[0]))),
-            "boxes_zero_points": int(sum(self.zero_points.values())),
-            "boxes_zero_points_per_label": dict(sorted(self.zero_points.items())),
-            "ignored_boxes": self.ignored,
-            "difficulty": self.difficulty,
-        }
-
-
 # ---------------------------------------------------------------- entry point
 
 
 def _ids_digest(ids: Sequence[str]) -> str:
     return hashlib.sha256("\n".join(ids).encode()).hexdigest()
-
-
-def _read_back(out: StepOutput, index: int) -> tuple[list[int], Boxes]:
-    scenes = read_shard(out.path("scenes", index), "scenes", columns=["num_points"])
-    boxes = boxes_from_arrow(read_shard(out.path("boxes", index), "boxes"))
-    return scenes.column("num_points").to_pylist(), boxes
-
-
-def _shard_done(out: StepOutput, index: int) -> bool:
-    return out.complete("scenes", index) and out.complete("boxes", index)
 
 
 def ingest_kitti(
@@ -637,20 +577,20 @@ def ingest_kitti(
     n_shards = (len(ids) + per_shard - 1) // per_shard
     step_out = StepOutput(out, STEP, config=config)  # refuses another step's folder or other settings
 
-    if step_out.finished and all(_shard_done(step_out, i) for i in range(n_shards)):
-        stats = _Stats()
+    if step_out.finished and all(scene_shard_done(step_out, i) for i in range(n_shards)):
+        stats = DatasetStats()
         for index in range(n_shards):
-            stats.add(*_read_back(step_out, index))
+            stats.add(*read_back_shard(step_out, index))
         return stats.summary(**head, shards=n_shards, shards_reused=n_shards, skipped=True)
 
     tasks = _prepare_tasks(training, velodyne, sensor, ids)  # all labels, calibs, .bin sizes
     chunks = [tasks[start : start + per_shard] for start in range(0, len(tasks), per_shard)]
-    stats = _Stats()
+    stats = DatasetStats()
     with step_out:
         todo: list[int] = []
         for index in range(len(chunks)):
-            if _shard_done(step_out, index):
-                stats.add(*_read_back(step_out, index))
+            if scene_shard_done(step_out, index):
+                stats.add(*read_back_shard(step_out, index))
             else:
                 todo.append(index)
         reused = len(chunks) - len(todo)

@@ -64,13 +64,12 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.dataset import write_scene_shard
+from ss3dctl.dataset import DatasetStats, read_back_shard, scene_shard_done, write_scene_shard
 from ss3dctl.datasets import raycast as rc
 from ss3dctl.errors import ConfigError
 from ss3dctl.executor import run_tasks
@@ -81,12 +80,11 @@ from ss3dctl.records import (
     DEFAULT_SCENES_PER_SHARD,
     Boxes,
     Scene,
-    boxes_from_arrow,
     concat_boxes,
     make_boxes,
 )
 from ss3dctl.schema import CLASSES, SOURCE_GROUND_TRUTH
-from ss3dctl.shards import StepOutput, read_shard
+from ss3dctl.shards import StepOutput
 
 __all__ = [
     "STEP",
@@ -941,64 +939,6 @@ def generate_shard(task: tuple[int, SynthConfig]) -> tuple[list[Scene], Boxes]:
 # ---------------------------------------------------------------- the step
 
 
-class _Stats:
-    def __init__(self) -> None:
-        self.scenes = 0
-        self.points = 0
-        self.points_min: int | None = None
-        self.points_max = 0
-        self.labels: Counter = Counter()
-        self.difficulty: Counter = Counter()
-        self.per_class = {c: Counter() for c in CLASSES}
-        self.zero = 0
-
-    def add(self, scene_points, boxes: Boxes) -> None:
-        for n in scene_points:
-            n = int(n)
-            self.scenes += 1
-            self.points += n
-            self.points_min = n if self.points_min is None else min(self.points_min, n)
-            self.points_max = max(self.points_max, n)
-        names = {0: "easy", 1: "moderate", 2: "hard"}
-        for lbl, d, n in zip(boxes.label, boxes.difficulty, boxes.num_points):
-            key = names.get(int(d), "ignored")
-            self.labels[str(lbl)] += 1
-            self.difficulty[key] += 1
-            if str(lbl) in self.per_class:
-                self.per_class[str(lbl)][key] += 1
-            self.zero += int(n) == 0
-
-    def summary(self, **head) -> dict:
-        order = ("easy", "moderate", "hard", "ignored")
-        total = sum(self.difficulty.values())
-        return {
-            **head,
-            "scenes": self.scenes,
-            "points_per_scene": {
-                "mean": round(self.points / self.scenes, 1) if self.scenes else 0.0,
-                "min": self.points_min or 0,
-                "max": self.points_max,
-            },
-            "boxes": int(total),
-            "boxes_per_scene": round(total / self.scenes, 2) if self.scenes else 0.0,
-            "boxes_per_class": {c: int(self.labels.get(c, 0)) for c in CLASSES},
-            "boxes_per_difficulty": {k: int(self.difficulty.get(k, 0)) for k in order},
-            "difficulty_fraction": {k: round(self.difficulty.get(k, 0) / total, 3) if total else 0.0 for k in order},
-            "difficulty_per_class": {c: {k: int(self.per_class[c].get(k, 0)) for k in order} for c in CLASSES},
-            "zero_point_boxes": int(self.zero),
-        }
-
-
-def _read_back(out: StepOutput, index: int) -> tuple[list[int], Boxes]:
-    scenes = read_shard(out.path("scenes", index), "scenes", columns=["num_points"])
-    boxes = boxes_from_arrow(read_shard(out.path("boxes", index), "boxes"))
-    return scenes.column("num_points").to_pylist(), boxes
-
-
-def _shard_done(out: StepOutput, index: int) -> bool:
-    return out.complete("scenes", index) and out.complete("boxes", index)
-
-
 def _write_shard(task: tuple[int, SynthConfig, str]) -> tuple[list[str], list[int], Boxes]:
     """Generate shard ``index`` and write it into the step folder ``out`` (so compression runs in the
     workers too); returns (written paths, points per scene, boxes). On failure it removes what it
@@ -1031,16 +971,16 @@ def synthesize(out: Path, config: SynthConfig, workers: int = 1) -> dict:
     n_shards = config.n_shards
     head = {"step": STEP, "out": str(out), "seed": int(config.seed), "sensor": SENSOR}
     step_out = StepOutput(out, STEP, config=config.to_dict())
-    stats = _Stats()
-    if step_out.finished and all(_shard_done(step_out, i) for i in range(n_shards)):
+    stats = DatasetStats()
+    if step_out.finished and all(scene_shard_done(step_out, i) for i in range(n_shards)):
         for index in range(n_shards):
-            stats.add(*_read_back(step_out, index))
+            stats.add(*read_back_shard(step_out, index))
         return stats.summary(**head, shards=n_shards, shards_reused=n_shards, skipped=True, scenes_per_s=None)
     with step_out:
         todo = []
         for index in range(n_shards):
-            if _shard_done(step_out, index):
-                stats.add(*_read_back(step_out, index))
+            if scene_shard_done(step_out, index):
+                stats.add(*read_back_shard(step_out, index))
             else:
                 todo.append(index)
         t0 = time.perf_counter()

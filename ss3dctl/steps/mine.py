@@ -274,7 +274,7 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
 
 def plot_histograms(report: dict, path: Path) -> None:
     """The histograms behind lambda_u and lambda_v per class, with the chosen breakpoint marked."""
-    from ss3dctl.viz import _pyplot
+    from ss3dctl.viz import _pyplot, save_png
 
     plt = _pyplot()
     fig, axes = plt.subplots(2, len(CLASSES), figsize=(4 * len(CLASSES), 6), dpi=100, squeeze=False)
@@ -291,11 +291,7 @@ def plot_histograms(report: dict, path: Path) -> None:
             else:
                 ax.text(0.5, 0.5, "too few candidates", ha="center", va="center", transform=ax.transAxes)
             ax.set_title(f"{c}: {title}", fontsize=9)
-    fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    save_png(fig, path)
 
 
 def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: float = 0.3, round_: int | None = None) -> dict:

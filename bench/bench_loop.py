@@ -2,6 +2,7 @@
 
     python bench/bench_loop.py [--train-scenes 500 --val-scenes 200 --rounds 3 --size small]
     python bench/bench_loop.py --ablation      # adds RBMM only, CMIM only, and DLF/DCS/DCF off
+    python bench/bench_loop.py --ablation --ablation-rounds 2   # the ablations compared at round 2
 
 Everything runs through the Makefile (pipelines/loop.mk) into runs/bench/, so an interrupted bench
 resumes where it stopped. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
@@ -76,6 +77,7 @@ def main() -> int:
     parser.add_argument("--variants", type=int, default=2)
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench")
     parser.add_argument("--ablation", action="store_true")
+    parser.add_argument("--ablation-rounds", type=int, default=None, help="run the ablations up to this round (default: all)")
     # Sharing work with `make bench-detector` (same data, same sparsify and TrainConfig): point at its
     # datasets and run folders, and their pretrained detectors seed round 0 instead of retraining.
     parser.add_argument("--data", type=Path, help="existing training dataset (default: synthesise)")
@@ -107,18 +109,31 @@ def main() -> int:
     rows.append((f"SS3D++ ({args.rounds} rounds)", last["val_ap"],
                  {"bank_precision": last["bank"]["all"]["precision"], "bank_size": last["bank"]["all"]["instances"], "seconds": time.time() - t0}))
     if args.ablation:
-        ablations = [("RBMM only (no mining)", {"MINE": 0}), ("CMIM only (no RBMM)", {"BREAK_FLAGS": "--keep-points"}),
-                     ("SS3D++ without DLF", {"MINE_FLAGS": "--no-dlf"}), ("SS3D++ without DCS", {"MINE_FLAGS": "--no-dcs"}),
-                     ("SS3D++ without DCF", {"MINE_FLAGS": "--no-dcf"})]
-        for name, extra in ablations:
-            run = out / ("abl-" + name.split()[0].lower() + "-" + "-".join(f"{k}{v}" for k, v in extra.items()).replace("--", "").replace(" ", ""))
-            if not (run / "round-00").exists():  # share the pretrained detector and the sparse split
+        upto = args.ablation_rounds or args.rounds
+        main_round = report["rounds"][upto]
+        rows.append((f"SS3D++ (round {upto} of {args.rounds})", main_round["val_ap"],
+                     {"bank_precision": main_round["bank"]["all"]["precision"], "bank_size": main_round["bank"]["all"]["instances"]}))
+        # Mining starts in round 2, so every ablation but "CMIM only" shares round 1 (and the
+        # predictions of round 2, made by round 1's teacher) with the main run: copy them.
+        ablations = [("RBMM only (no mining)", {"MINE": 0}, True), ("SS3D++ without DLF", {"MINE_FLAGS": "--no-dlf"}, True),
+                     ("SS3D++ without DCS", {"MINE_FLAGS": "--no-dcs"}, True), ("SS3D++ without DCF", {"MINE_FLAGS": "--no-dcf"}, True),
+                     ("CMIM only (no RBMM)", {"BREAK_FLAGS": "--keep-points"}, False)]
+        for name, extra, shares_round1 in ablations:
+            tag = "-".join(f"{k}{v}" for k, v in extra.items()).replace("--", "").replace(" ", "").lower()
+            run = out / f"abl-{tag}"
+            if not (run / "round-00").exists():
                 run.mkdir(parents=True, exist_ok=True)
                 shutil.copytree(out / "ss3d" / "round-00", run / "round-00", copy_function=shutil.copy2)
                 shutil.copy2(out / "ss3d" / "run.json", run / "run.json")
+                if shares_round1:
+                    shutil.copytree(out / "ss3d" / "round-01", run / "round-01", copy_function=shutil.copy2)
+                    if upto >= 2:
+                        shutil.copytree(out / "ss3d" / "round-02" / "pred", run / "round-02" / "pred", copy_function=shutil.copy2)
             t0 = time.time()
-            make("rounds", RUN=run, SPARSE=args.sparse or out / "ss3d" / "sparse", **data, **extra)
-            rep = json.loads((run / "report" / "report.json").read_text())["rounds"][-1]
+            for n in range(1, upto + 1):
+                make(f"round-{n}", RUN=run, SPARSE=args.sparse or out / "ss3d" / "sparse", **data, **extra)
+            make("report", RUN=run)
+            rep = json.loads((run / "report" / "report.json").read_text())["rounds"][upto]
             rows.append((name, rep["val_ap"], {"bank_precision": rep.get("bank", {}).get("all", {}).get("precision"),
                                                "bank_size": rep.get("bank", {}).get("all", {}).get("instances"), "seconds": time.time() - t0}))
     table = print_table(rows)

@@ -30,7 +30,9 @@ TRAIN_EPOCHS ?= 6
 BATCH ?= 4
 PRETRAIN_LR ?= 3e-3
 TRAIN_LR ?= 1.5e-3
-EMA ?= 0.999
+# A round trains ~1000 steps here (the paper's runs are far longer): with alpha = 0.999 the teacher
+# would still be 37% the pretrained weights after round 1, so the default window is ~100 steps.
+EMA ?= 0.99
 
 # Curation thresholds.
 SCORE_THRESH ?= 0.1

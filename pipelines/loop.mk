@@ -3,7 +3,7 @@
 #
 #   sparsify DATA                       -> RUN/sparse                 (Alg. 1 line 1: initial bank)
 #   pretrain RUN/sparse                 -> RUN/round-00/model         (line 2)
-#   round t = 1..T, teacher M = model of round t-1:
+#   round t = 1..T, teacher M = teacher of round t-1 (the student carries on from round t-1's student):
 #     predict plain / aug / no-NMS      -> RUN/round-t/pred/{plain,aug,nonms}
 #     init-density (t = 1)              -> RUN/round-00/d0.json       (line 3, from the pretrained teacher)
 #     mine (t > 1)                      -> RUN/round-t/mined          (lines 5-7, Algorithm 2)
@@ -45,6 +45,8 @@ $(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
 define ROUND_RULES
 R$(1) := $(RUN)/round-$(call pad,$(1))
 M$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model/teacher.pt
+# Student and teacher both carry on from the previous round (Algorithm 1: one F_s, one F_m).
+I$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model
 
 $$(R$(1))/pred/plain/manifest.json: | $$(M$(1))
 	$(SS3DCTL) $(QUIET) predict $(SPARSE) --model $$(M$(1)) --out $$(R$(1))/pred/plain --round $(1) --score-thresh $(SCORE_THRESH)
@@ -73,7 +75,7 @@ $$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
 	  --variants $(VARIANTS) --seed $(1) --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
 $$(R$(1))/model/student.pt: $$(R$(1))/composed/manifest.json
-	$(SS3DCTL) $(QUIET) train $$(R$(1))/composed --init $$(M$(1)) --out $$(R$(1))/model --epochs $(TRAIN_EPOCHS) \
+	$(SS3DCTL) $(QUIET) train $$(R$(1))/composed --init $$(I$(1)) --out $$(R$(1))/model --epochs $(TRAIN_EPOCHS) \
 	  --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json

@@ -201,7 +201,8 @@ def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precisio
 
 @main.command(context_settings=CONTEXT)
 @click.argument("datasets", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--init", required=True, type=click.Path(path_type=Path), help="Checkpoint to start student and teacher from.")
+@click.option("--init", required=True, type=click.Path(path_type=Path),
+              help="Run folder with student.pt and teacher.pt to continue (or one checkpoint for both).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder.")
 @click.option("--epochs", type=click.IntRange(1), default=10, show_default=True)
 @click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)

@@ -17,11 +17,13 @@ install:
 test:
 	$(PYTHON) -m pytest -q
 
-# The main job on the embedded synthetic example: 60 training and 40 validation scenes, the sparse
-# split, pretraining and 2 rounds of SS3D++ with the tiny detector, ending in the round table.
+# The main job on the embedded synthetic example: 100 training and 50 validation scenes, the sparse
+# split, pretraining and 2 rounds of SS3D++ with the small detector, ending in the round table.
+# (A weaker detector makes a poor teacher: with the tiny one on 60 scenes the mined bank was
+# mostly wrong, so the demo uses the detector the benchmarks use.)
 demo:
 	$(MAKE) --no-print-directory rounds RUN=$(DEMO_RUN) DATA=$(DEMO_RUN)/data/train VAL=$(DEMO_RUN)/data/val \
-	  TRAIN_SCENES=60 VAL_SCENES=40 T=2 SIZE=tiny PRETRAIN_EPOCHS=8 TRAIN_EPOCHS=3
+	  TRAIN_SCENES=100 VAL_SCENES=50 T=2 SIZE=small PRETRAIN_EPOCHS=10 TRAIN_EPOCHS=3
 	$(SS3DCTL) view $(DEMO_RUN)/sparse --out $(DEMO_RUN)/report/sparse-scene.png --table boxes --table gt_boxes
 
 # The whole loop on 10 synthetic scenes, 2 rounds, the smallest detector; then check every artifact.

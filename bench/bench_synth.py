@@ -91,7 +91,7 @@ def main(argv=None) -> int:
         total = summary["boxes_per_difficulty"]
         print(f"| all        | {total['easy']:>5} | {total['moderate']:>8} | {total['hard']:>5} | {total['ignored']:>12} |")
         print(f"| fraction   | {frac['easy']:>5.2f} | {frac['moderate']:>8.2f} | {frac['hard']:>5.2f} | {frac['ignored']:>12.2f} |")
-        print(f"zero-point boxes: {summary['zero_point_boxes']}")
+        print(f"zero-point boxes: {summary['boxes_zero_points']}")
     return 0
 
 

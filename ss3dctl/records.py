@@ -250,3 +250,38 @@ def check_box_values(b: Boxes, where: str) -> None:
         raise InputError(f"{where}: box with NaN or infinite values")
     if (boxes[:, 3:6] <= 0).any():
         raise InputError(f"{where}: box with non-positive size")
+
+
+def bank_to_table(instance_id, scene_id, label, boxes, source, round_added, score, num_points, difficulty, points,
+                  cls_loss=None, consistency=None) -> pa.Table:
+    """A ``bank`` table: one row per instance, ``boxes (N, 7)``, ``points[i] (n_i, 4)`` in the box frame.
+
+    Scalars broadcast to every row; ``cls_loss`` / ``consistency`` None means null (not measured).
+    """
+    boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 7)
+    n = len(boxes)
+
+    def col(value, dtype, arrow_type):
+        if value is None:
+            return pa.nulls(n, arrow_type)
+        arr = np.asarray(value, dtype=dtype)
+        return pa.array(np.full(n, arr.item(), dtype=dtype) if arr.ndim == 0 else arr, arrow_type)
+
+    def strings(value):
+        return pa.array([value] * n if isinstance(value, str) else list(value), pa.string())
+
+    cols = {"instance_id": strings(instance_id), "scene_id": strings(scene_id), "label": strings(label)}
+    cols.update({name: pa.array(values, pa.float32()) for name, values in box_columns(boxes).items()})
+    cols.update(
+        {
+            "source": strings(source),
+            "round_added": col(round_added, np.int32, pa.int32()),
+            "score": col(score, np.float32, pa.float32()),
+            "cls_loss": col(cls_loss, np.float32, pa.float32()),
+            "consistency": col(consistency, np.float32, pa.float32()),
+            "num_points": col(num_points, np.int32, pa.int32()),
+            "difficulty": col(difficulty, np.int8, pa.int8()),
+            "points": points_to_arrow(points),
+        }
+    )
+    return pa.table(cols)

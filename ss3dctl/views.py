@@ -8,8 +8,8 @@ from typing import Sequence
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.records import boxes_from_arrow, scenes_from_arrow
-from ss3dctl.shards import has_table, list_shards, read_shard, read_table
+from ss3dctl.records import scenes_from_arrow
+from ss3dctl.shards import boxes_from_table, has_table, list_shards, read_shard, read_table
 
 LINESTYLES = {"boxes": "-", "gt_boxes": ":", "predictions": "--"}
 
@@ -36,17 +36,12 @@ def view_scene(dataset: Path, out: Path, scene_id: str | None = None, tables: Se
             raise InputError(f"--table must be one of {', '.join(LINESTYLES)}, got '{name}'")
         if not has_table(dataset, name):
             raise InputError(f"{dataset}: no '{name}' table")
-        b = boxes_from_arrow(read_table(dataset, name)) if name != "predictions" else None
-        if b is None:
-            table = read_table(dataset, name)
-            rows = np.nonzero(np.asarray(table.column("scene_id").to_pylist()) == scene.scene_id)[0]
-            table = table.take(rows)
-            from ss3dctl.shards import boxes_from_table
-
-            boxes, labels = boxes_from_table(table), table.column("label").to_pylist()
-        else:
-            keep = np.nonzero((b.scene_id == scene.scene_id) & (b.label != "DontCare"))[0]
-            boxes, labels = b.boxes[keep], list(b.label[keep])
+        table = read_table(dataset, name)
+        ids = np.asarray(table.column("scene_id").to_pylist(), dtype=object)
+        labels_all = np.asarray(table.column("label").to_pylist(), dtype=object)
+        # DontCare rows are 2D-only regions (NaN boxes): nothing to draw.
+        table = table.take(np.nonzero((ids == scene.scene_id) & (labels_all != "DontCare"))[0])
+        boxes, labels = boxes_from_table(table), table.column("label").to_pylist()
         layers.append(BoxLayer(f"{name} ({len(boxes)})", boxes, labels, linestyle=LINESTYLES[name]))
     suffix = out.suffix.lower()
     if suffix == ".png":

@@ -26,7 +26,8 @@ import pyarrow as pa
 
 from ss3dctl.errors import InputError, StepOrderError
 from ss3dctl.schema import CLASSES, SOURCE_PSEUDO
-from ss3dctl.shards import StepOutput, boxes_from_table, points_to_arrow, read_table
+from ss3dctl.records import bank_to_table
+from ss3dctl.shards import StepOutput, boxes_from_table, read_table
 
 DEFAULT_D_MIN: tuple[tuple[str, float], ...] = (("Car", 10.0), ("Pedestrian", 5.0), ("Cyclist", 5.0))
 
@@ -224,22 +225,19 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
     selected = suppress_overlaps(cand, selected, config.overlap_iou)
     dropped["overlaps_selected"] = before - int(selected.sum())
     rows = np.nonzero(selected)[0]
-    new_table = pa.table(
-        {
-            "instance_id": pa.array([f"{cand.scene_id[i]}/p{k}/r{config.round}" for k, i in enumerate(rows)], pa.string()),
-            "scene_id": pa.array([cand.scene_id[i] for i in rows], pa.string()),
-            "label": pa.array([cand.label[i] for i in rows], pa.string()),
-            **{name: pa.array(np.array([cand.boxes[i][j] for i in rows], np.float32), pa.float32())
-               for j, name in enumerate(("x", "y", "z", "dx", "dy", "dz", "heading"))},
-            "source": pa.array([SOURCE_PSEUDO] * len(rows), pa.string()),
-            "round_added": pa.array(np.full(len(rows), config.round, np.int32), pa.int32()),
-            "score": pa.array(np.array([cand.score[i] for i in rows], np.float32), pa.float32()),
-            "cls_loss": pa.array(np.array([cand.cls_loss[i] for i in rows], np.float32), pa.float32()),
-            "consistency": pa.array(np.array([cand.consistency[i] for i in rows], np.float32), pa.float32()),
-            "num_points": pa.array(np.array([cand.num_points[i] for i in rows], np.int32), pa.int32()),
-            "difficulty": pa.array(np.full(len(rows), -1, np.int8), pa.int8()),
-            "points": points_to_arrow([cand.points[i] for i in rows]),
-        }
+    new_table = bank_to_table(
+        [f"{cand.scene_id[i]}/p{k}/r{config.round}" for k, i in enumerate(rows)],
+        [cand.scene_id[i] for i in rows],
+        [cand.label[i] for i in rows],
+        np.array([cand.boxes[i] for i in rows]).reshape(-1, 7),
+        SOURCE_PSEUDO,
+        round_added=config.round,
+        score=[cand.score[i] for i in rows],
+        num_points=[cand.num_points[i] for i in rows],
+        difficulty=-1,
+        points=[cand.points[i] for i in rows],
+        cls_loss=[cand.cls_loss[i] for i in rows],
+        consistency=[cand.consistency[i] for i in rows],
     )
     settings = {"dataset": str(dataset.resolve()), "bank": str(bank.resolve()), "plain": str(Path(plain_pred).resolve()),
                 "aug": str(Path(aug_pred).resolve()), "d0": str(Path(d0_path).resolve()),

@@ -31,9 +31,9 @@ import numpy as np
 import pyarrow as pa
 
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.records import Boxes, boxes_from_arrow, boxes_to_table, check_box_values, scenes_from_arrow
+from ss3dctl.records import Boxes, bank_to_table, boxes_from_arrow, boxes_to_table, check_box_values, scenes_from_arrow
 from ss3dctl.schema import CLASSES, SOURCE_SPARSE
-from ss3dctl.shards import StepOutput, list_shards, points_to_arrow, read_shard, read_table
+from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
 
 STRATEGIES = ("random", "easy", "hard")
 NOISE_IOU_RANGE = (0.45, 0.55)
@@ -145,26 +145,8 @@ def _bank_table(kept: Boxes, points_by_scene: dict[str, np.ndarray]) -> pa.Table
         clouds.append(local)
         counts.append(len(local))
     ids = [f"{kept.scene_id[i]}/{int(kept.box_index[i])}/r0" for i in range(len(kept))]
-    cols = {
-        "instance_id": pa.array(ids, pa.string()),
-        "scene_id": pa.array(list(kept.scene_id), pa.string()),
-        "label": pa.array(list(kept.label), pa.string()),
-    }
-    for j, name in enumerate(("x", "y", "z", "dx", "dy", "dz", "heading")):
-        cols[name] = pa.array(kept.boxes[:, j].astype(np.float32), pa.float32())
-    cols.update(
-        {
-            "source": pa.array([SOURCE_SPARSE] * len(kept), pa.string()),
-            "round_added": pa.array(np.zeros(len(kept), np.int32), pa.int32()),
-            "score": pa.array(np.ones(len(kept), np.float32), pa.float32()),
-            "cls_loss": pa.nulls(len(kept), pa.float32()),
-            "consistency": pa.nulls(len(kept), pa.float32()),
-            "num_points": pa.array(np.asarray(counts, np.int32), pa.int32()),
-            "difficulty": pa.array(kept.difficulty, pa.int8()),
-            "points": points_to_arrow(clouds),
-        }
-    )
-    return pa.table(cols)
+    return bank_to_table(ids, kept.scene_id, kept.label, kept.boxes, SOURCE_SPARSE, round_added=0, score=1.0,
+                         num_points=counts, difficulty=kept.difficulty, points=clouds)
 
 
 def sparsify_shard(out: StepOutput, index: int, scenes_path: Path, boxes_path: Path, labeled: set[str], config: SparsifyConfig) -> ShardResult:

@@ -28,9 +28,9 @@ import re
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 
 from ss3dctl.errors import InputError
+from ss3dctl.predictions import predictions_to_table
 from ss3dctl.records import boxes_from_arrow, scenes_from_arrow
 from ss3dctl.schema import CLASSES
 from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
@@ -221,19 +221,8 @@ def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, rou
                     rows["augment"] += [aug_json] * len(b)
             boxes = np.concatenate(rows["boxes"]) if rows["boxes"] else np.zeros((0, 7))
             scores = np.concatenate(rows["score"]) if rows["score"] else np.zeros(0, np.float32)
-            n = len(boxes)
-            table = pa.table({
-                "scene_id": pa.array(rows["scene_id"], pa.string()),
-                "label": pa.array(rows["label"], pa.string()),
-                **{c: pa.array(boxes[:, j].astype(np.float32), pa.float32()) for j, c in enumerate(("x", "y", "z", "dx", "dy", "dz", "heading"))},
-                "score": pa.array(scores, pa.float32()),
-                "cls_loss": pa.array(-np.log(np.clip(scores, 1e-6, 1.0)).astype(np.float32), pa.float32()),
-                "round": pa.array(np.full(n, round_, np.int32), pa.int32()),
-                "pass_id": pa.array(["external"] * n, pa.string()),
-                "frame": pa.array(rows["frame"], pa.string()),
-                "augment": pa.array(rows["augment"], pa.string()),
-                "model_id": pa.array([model_id] * n, pa.string()),
-            })
+            table = predictions_to_table(rows["scene_id"], rows["label"], boxes, scores, round_=round_, pass_id="external",
+                                         frame=rows["frame"], augment=rows["augment"], model_id=model_id)
             out.write("predictions", index, table)
         summary = {"step": "import-predictions", "output": str(out_dir), "files": len(files), "boxes": total,
                    "dropped_other_classes": other, "round": round_, "model_id": model_id}

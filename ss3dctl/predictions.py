@@ -1,4 +1,4 @@
-"""Reading the ``predictions`` table the curation steps consume (from any detector)."""
+"""The ``predictions`` table: its one builder and the reader the curation steps use (any detector)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,56 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 
 from ss3dctl.errors import InputError
-from ss3dctl.shards import boxes_from_table, list_shards, read_shard, shard_meta
+from ss3dctl.schema import CLASSES
+from ss3dctl.shards import box_columns, boxes_from_table, list_shards, read_shard, shard_meta
+
+
+def _per_row(value, n: int) -> list:
+    """A scalar repeated ``n`` times, or a sequence of ``n`` values checked for length."""
+    if isinstance(value, (str, type(None))):
+        return [value] * n
+    values = list(value)
+    if len(values) != n:
+        raise ValueError(f"expected {n} values, got {len(values)}")
+    return values
+
+
+def predictions_to_table(scene_ids, labels, boxes: np.ndarray, scores: np.ndarray, *, round_: int, pass_id: str, frame,
+                         model_id: str, augment=None, cls_loss: np.ndarray | None = None,
+                         class_probs: np.ndarray | None = None, classes: tuple[str, ...] = CLASSES) -> pa.Table:
+    """Rows of the ``predictions`` table, the one builder every producer uses (torch-free).
+
+    ``boxes`` ``(N, 7) [x, y, z, dx, dy, dz, heading]``; ``scene_ids`` and ``labels`` one per row;
+    ``frame`` and ``augment`` (A's JSON) one per row or one for all. Without ``cls_loss`` the loss is
+    the binary cross-entropy of each box taken as its own label, -log(score); without
+    ``class_probs`` ``(N, len(classes))`` the column is null (an external detector gives scores only).
+    """
+    boxes = np.asarray(boxes, np.float32).reshape(-1, 7)
+    n = len(boxes)
+    scores = np.asarray(scores, np.float32).reshape(-1)
+    if cls_loss is None:
+        cls_loss = -np.log(np.clip(scores, 1e-6, 1.0))
+    cols = {
+        "scene_id": pa.array(_per_row(scene_ids, n), pa.string()),
+        "label": pa.array(_per_row(labels, n), pa.string()),
+        **{name: pa.array(values, pa.float32()) for name, values in box_columns(boxes).items()},
+        "score": pa.array(scores, pa.float32()),
+    }
+    if class_probs is not None:
+        probs = np.asarray(class_probs, np.float32).reshape(n, len(classes))
+        cols["class_probs"] = pa.FixedSizeListArray.from_arrays(pa.array(probs.reshape(-1), pa.float32()), len(classes))
+    cols.update({
+        "cls_loss": pa.array(np.asarray(cls_loss, np.float32).reshape(-1), pa.float32()),
+        "round": pa.array(np.full(n, round_, np.int32), pa.int32()),
+        "pass_id": pa.array([pass_id] * n, pa.string()),
+        "frame": pa.array(_per_row(frame, n), pa.string()),
+        "augment": pa.array(_per_row(augment, n), pa.string()),
+        "model_id": pa.array([model_id] * n, pa.string()),
+    })
+    return pa.table(cols)
 
 
 @dataclass

@@ -32,7 +32,7 @@ from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment
 from ss3dctl.geometry.augment import scene_augment as geometry_scene_augment
 from ss3dctl.progress import progress
-from ss3dctl.shards import StepOutput, box_columns
+from ss3dctl.shards import StepOutput
 
 __all__ = ["PredictConfig", "predict", "predict_with", "scene_augment", "detections_table"]
 
@@ -72,26 +72,19 @@ def scene_augment(augment_seed: int, scene_id: str, config: AugmentConfig = Augm
 def detections_table(scene_ids: Sequence[str], dets: Sequence[Detections], classes: Sequence[str], *, round_: int, pass_id: str,
                      frame: str, augments: Sequence[str | None], model_id: str) -> pa.Table:
     """Rows of the ``predictions`` table for detections of several scenes."""
+    from ss3dctl.predictions import predictions_to_table
+
     n = [len(d) for d in dets]
     total = int(sum(n))
     boxes = np.concatenate([d.boxes for d in dets]).reshape(-1, 7) if total else np.zeros((0, 7), np.float32)
     labels = np.concatenate([d.labels for d in dets]) if total else np.zeros(0, np.int64)
     probs = np.concatenate([d.class_probs for d in dets]).reshape(-1, len(classes)) if total else np.zeros((0, len(classes)), np.float32)
-    cols = {
-        "scene_id": pa.array([sid for sid, k in zip(scene_ids, n) for _ in range(k)], pa.string()),
-        "label": pa.array([classes[int(i)] for i in labels], pa.string()),
-    }
-    for name, values in box_columns(boxes).items():
-        cols[name] = pa.array(values, pa.float32())
-    cols["score"] = pa.array(np.concatenate([d.scores for d in dets]).astype(np.float32) if total else np.zeros(0, np.float32), pa.float32())
-    cols["class_probs"] = pa.FixedSizeListArray.from_arrays(pa.array(probs.astype(np.float32).reshape(-1), pa.float32()), len(classes))
-    cols["cls_loss"] = pa.array(np.concatenate([d.cls_loss for d in dets]).astype(np.float32) if total else np.zeros(0, np.float32), pa.float32())
-    cols["round"] = pa.array(np.full(total, round_, np.int32), pa.int32())
-    cols["pass_id"] = pa.array([pass_id] * total, pa.string())
-    cols["frame"] = pa.array([frame] * total, pa.string())
-    cols["augment"] = pa.array([a for a, k in zip(augments, n) for _ in range(k)], pa.string())
-    cols["model_id"] = pa.array([model_id] * total, pa.string())
-    return pa.table(cols)
+    scores = np.concatenate([d.scores for d in dets]) if total else np.zeros(0, np.float32)
+    losses = np.concatenate([d.cls_loss for d in dets]) if total else np.zeros(0, np.float32)
+    return predictions_to_table(
+        [sid for sid, k in zip(scene_ids, n) for _ in range(k)], [classes[int(i)] for i in labels], boxes, scores,
+        round_=round_, pass_id=pass_id, frame=frame, model_id=model_id,
+        augment=[a for a, k in zip(augments, n) for _ in range(k)], cls_loss=losses, class_probs=probs, classes=tuple(classes))
 
 
 def _invert(det: Detections, aug: GlobalAugment) -> Detections:

@@ -39,6 +39,10 @@ SCORE_THRESH ?= 0.1
 TAU_LOW ?= 0.01
 MARGIN ?= 0.0
 MINE_MIN_SCORE ?= 0.1
+# Caps on the adaptive thresholds (a weak teacher's breakpoints can admit nearly everything):
+# lambda_u <= -ln 0.5 (a mined box scores >= ~0.5), lambda_v <= 0.5 (paired IoU >= 0.5).
+MAX_CLS_LOSS ?= 0.6931471805599453
+MAX_REG_LOSS ?= 0.5
 # Ablations: MINE_FLAGS=--no-dlf (or --no-dcs, --no-dcf) switches one criterion off;
 # MINE=0 mines nothing, so the bank stays the sparse annotations ("RBMM only");
 # BREAK_FLAGS=--keep-points deletes no background ("CMIM only").

@@ -306,13 +306,18 @@ def init_density_cmd(predictions, dataset, out, min_score, round_):
 @click.option("--no-dcs", is_flag=True, help="Switch off dynamic consistency-guided suppression.")
 @click.option("--no-dcf", is_flag=True, help="Switch off density-aware curriculum filtering.")
 @click.option("--min-score", type=float, default=0.1, show_default=True, help="Candidates need at least this score.")
+@click.option("--max-cls-loss", type=click.FloatRange(min=0, min_open=True), default=0.6931471805599453, show_default="0.693 = -ln 0.5",
+              help="Cap on the adaptive lambda_u.")
+@click.option("--max-reg-loss", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
+              help="Cap on the adaptive lambda_v (1 - paired IoU).")
 @quiet_option
 @reports_errors
-def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score):
+def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss):
     """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
     from ss3dctl.steps.mine import MineConfig, mine as run
 
-    config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score)
+    config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score,
+                        max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss)
     summary = run(dataset, bank, plain, aug, d0_path, out, config)
     click.echo(f"round {round_}: mined {summary['selected_total']} of {summary['candidates']} candidates; bank {summary['bank_before']} -> {summary['bank_after']}")
     print_summary(summary, ["selected", "dropped"])

@@ -204,6 +204,28 @@ def test_mine_inconsistent_predictions_are_suppressed(tmp_path, sparse_dir):
     assert summary_off["selected_total"] > summary["selected_total"]
 
 
+def test_mine_caps_a_weak_teachers_thresholds(tmp_path, sparse_dir):
+    # A weak teacher: right boxes, but every score in [0.15, 0.45], so every loss is above -ln 0.5.
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    rows = np.nonzero(np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
+    scores = np.random.default_rng(1).uniform(0.15, 0.45, len(rows)).astype(np.float32)
+    plain = write_predictions(tmp_path / "plain", [predictions_table(gt.scene_id[rows], gt.label[rows], gt.boxes[rows], scores, round_=2)], round_=2)
+    pred1 = truth_predictions(sparse_dir, tmp_path, "pred1", round_=1)
+    init_density(sparse_dir, pred1, tmp_path / "d0.json", round_=1)
+    only_dlf = dict(round=2, total_rounds=10, use_dcs=False, use_dcf=False)
+    capped = mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "capped", MineConfig(**only_dlf))
+    assert capped["selected_total"] == 0
+    thresholds = json.loads((tmp_path / "capped" / "thresholds.json").read_text())["classes"]
+    for c, entry in thresholds.items():
+        if entry["candidates"] >= 4:
+            assert entry["dlf"]["capped"] and entry["dlf"]["lambda_u"] == pytest.approx(-np.log(0.5))
+            assert entry["dlf"]["breakpoint"] > entry["dlf"]["lambda_u"]
+    # without the cap the breakpoint alone admits some of them
+    uncapped = mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "uncapped",
+                    MineConfig(**only_dlf, max_cls_loss=10.0))
+    assert uncapped["selected_total"] > 0
+
+
 def test_mine_order_checks(tmp_path, sparse_dir):
     plain = truth_predictions(sparse_dir, tmp_path, "plain", round_=2)
     with pytest.raises(StepOrderError, match="round 2 on"):

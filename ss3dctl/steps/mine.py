@@ -11,6 +11,12 @@ instance already in the bank. Three criteria, each switchable for ablations, sel
 - DCF, density-aware curriculum filtering: the candidate must hold at least
   lambda_k(t) = max(d_min, d0 - (d0 - d_min) t / T_down) points, T_down = 4/5 of the rounds.
 
+Each adaptive threshold is capped by an absolute bound (``max_cls_loss``, ``max_reg_loss``): the
+breakpoint follows the teacher's loss distribution, and a weak teacher's distribution is a broad
+hump whose steepest fall can sit far to the right, admitting nearly every candidate. The caps keep
+"confident" meaning confident: by default a mined box scores at least ~0.5 and pairs with its
+augmented twin at IoU >= 0.5. A strong teacher's breakpoints lie below them, so they do not bind.
+
 Selected instances join the bank with their points in the box frame, the round, the score and each
 criterion's value; nothing already in the bank is replaced or dropped, so the bank only grows.
 """
@@ -40,6 +46,8 @@ class MineConfig:
     use_dcs: bool = True
     use_dcf: bool = True
     min_score: float = 0.1  # candidates below this score are not considered at all
+    max_cls_loss: float = 0.6931471805599453  # lambda_u never above -ln(0.5): a mined box scores >= ~0.5
+    max_reg_loss: float = 0.5  # lambda_v never above 0.5: paired IoU >= 0.5
     overlap_iou: float = 0.1  # BEV IoU above which a candidate is "already known"
     bins: int = 20
     d_min: tuple[tuple[str, float], ...] = DEFAULT_D_MIN
@@ -156,11 +164,15 @@ def select(cand: Candidates, d0: dict[str, float], config: MineConfig) -> tuple[
         dlf = histogram_breakpoint(loss[m], bins=config.bins, value_range=(0.0, loss_hi))
         dcs = histogram_breakpoint(reg[m], bins=config.bins, value_range=(0.0, 1.0))
         lam_k = density_threshold(d0[c], d_min.get(c, 5.0), config.round, config.total_rounds, config.down_fraction)
-        pass_u = loss < dlf.threshold
-        pass_v = reg < dcs.threshold
+        lam_u = min(dlf.threshold, config.max_cls_loss)
+        lam_v = min(dcs.threshold, config.max_reg_loss)
+        pass_u = loss < lam_u
+        pass_v = reg < lam_v
         pass_k = density >= lam_k
-        entry["dlf"] = {"enabled": config.use_dlf, "lambda_u": dlf.threshold, "passed": int((m & pass_u).sum()), "histogram": dlf.to_dict()}
-        entry["dcs"] = {"enabled": config.use_dcs, "lambda_v": dcs.threshold, "passed": int((m & pass_v).sum()), "histogram": dcs.to_dict()}
+        entry["dlf"] = {"enabled": config.use_dlf, "lambda_u": lam_u, "breakpoint": dlf.threshold, "capped": bool(dlf.threshold > lam_u),
+                        "passed": int((m & pass_u).sum()), "histogram": dlf.to_dict()}
+        entry["dcs"] = {"enabled": config.use_dcs, "lambda_v": lam_v, "breakpoint": dcs.threshold, "capped": bool(dcs.threshold > lam_v),
+                        "passed": int((m & pass_v).sum()), "histogram": dcs.to_dict()}
         entry["dcf"] = {"enabled": config.use_dcf, "lambda_k": lam_k, "d0": d0[c], "d_min": d_min.get(c, 5.0), "passed": int((m & pass_k).sum())}
         mask = m.copy()
         if config.use_dlf:
@@ -242,7 +254,8 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
     settings = {"dataset": str(dataset.resolve()), "bank": str(bank.resolve()), "plain": str(Path(plain_pred).resolve()),
                 "aug": str(Path(aug_pred).resolve()), "d0": str(Path(d0_path).resolve()),
                 "criteria": {"dlf": config.use_dlf, "dcs": config.use_dcs, "dcf": config.use_dcf},
-                "total_rounds": config.total_rounds, "min_score": config.min_score, "overlap_iou": config.overlap_iou}
+                "total_rounds": config.total_rounds, "min_score": config.min_score, "overlap_iou": config.overlap_iou,
+                "max_cls_loss": config.max_cls_loss, "max_reg_loss": config.max_reg_loss}
     with StepOutput(out_dir, "mine", round_=config.round, config=settings) as out:
         from ss3dctl.schema import conform
 
@@ -284,7 +297,10 @@ def plot_histograms(report: dict, path: Path) -> None:
                 edges = np.asarray(hist["edges"])
                 ax.bar(edges[:-1], hist["counts"], width=np.diff(edges), align="edge", color="#9ecae1", edgecolor="#3182bd")
                 if np.isfinite(report[c][key][lam]):
-                    ax.axvline(report[c][key][lam], color="blue", linestyle="--", label=f"{lam} = {report[c][key][lam]:.3f}")
+                    capped = " (capped)" if report[c][key].get("capped") else ""
+                    ax.axvline(report[c][key][lam], color="blue", linestyle="--", label=f"{lam} = {report[c][key][lam]:.3f}{capped}")
+                    if report[c][key].get("capped") and np.isfinite(report[c][key]["breakpoint"]):
+                        ax.axvline(report[c][key]["breakpoint"], color="grey", linestyle=":", label=f"breakpoint {report[c][key]['breakpoint']:.3f}")
                     ax.legend(fontsize=7)
             else:
                 ax.text(0.5, 0.5, "too few candidates", ha="center", va="center", transform=ax.transAxes)

@@ -46,5 +46,8 @@ bench-detector:
 bench:
 	$(PYTHON) bench/bench_loop.py
 
+# The ablations run to round ABLATION_ROUNDS (each of the four that share round 1 with the main run
+# costs one round from there, "CMIM only" all of its rounds); ABLATION_ROUNDS=3 compares final rounds.
+ABLATION_ROUNDS ?= 2
 bench-ablation:
-	$(PYTHON) bench/bench_loop.py --ablation
+	$(PYTHON) bench/bench_loop.py --ablation --ablation-rounds $(ABLATION_ROUNDS)

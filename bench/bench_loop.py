@@ -88,6 +88,7 @@ def main() -> int:
     parser.add_argument("--pretrained-full", type=Path, help="run folder of a detector pretrained on --full-sparse")
     args = parser.parse_args()
 
+    bench_start = time.time()
     out = args.out
     data = dict(DATA=args.data or out / "data" / "train", VAL=args.val or out / "data" / "val", TRAIN_SCENES=args.train_scenes,
                 VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
@@ -138,7 +139,9 @@ def main() -> int:
                                                "bank_size": rep.get("bank", {}).get("all", {}).get("instances"), "seconds": time.time() - t0}))
     table = print_table(rows)
     print(table)
-    (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "rows": [
+    total = time.time() - bench_start
+    print(f"whole bench (this call, steps already done are skipped): {total:.0f} s")
+    (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "seconds": total, "rows": [
         {"name": n, "ap": ap, **extra} for n, ap, extra in rows]}, indent=2))
     return 0
 

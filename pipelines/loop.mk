@@ -64,12 +64,12 @@ $(RUN)/round-00/d0.json: $$(R1)/pred/plain/manifest.json
 $$(R$(1))/mined/manifest.json: $$(R$(1))/pred/plain/manifest.json $$(R$(1))/pred/aug/manifest.json $(RUN)/round-00/d0.json | $(call bank_of,$(call prev,$(1)))/manifest.json
 	$(SS3DCTL) $(QUIET) mine $(SPARSE) --bank $(call bank_of,$(call prev,$(1))) --plain $$(R$(1))/pred/plain --aug $$(R$(1))/pred/aug \
 	  --d0 $(RUN)/round-00/d0.json --out $$(R$(1))/mined --round $(1) --rounds $(T) --min-score $(MINE_MIN_SCORE) \
-	  --max-cls-loss $(MAX_CLS_LOSS) --max-reg-loss $(MAX_REG_LOSS) $(MINE_FLAGS)
+	  --max-cls-loss $(MAX_CLS_LOSS) --max-reg-loss $(MAX_REG_LOSS) --teacher $$(M$(1)) $(MINE_FLAGS)
 )
 
 $$(R$(1))/broken/manifest.json: $$(R$(1))/pred/nonms/manifest.json $(call bank_of,$(1))/manifest.json $(if $(filter 1,$(1)),$(RUN)/round-00/d0.json)
 	$(SS3DCTL) $(QUIET) break-background $(SPARSE) --pred $$(R$(1))/pred/nonms --bank $(call bank_of,$(1)) --out $$(R$(1))/broken \
-	  --round $(1) --margin $(MARGIN) --score-thresh $(TAU_LOW) $(BREAK_FLAGS)
+	  --round $(1) --margin $(MARGIN) --score-thresh $(TAU_LOW) --teacher $$(M$(1)) $(BREAK_FLAGS)
 
 $$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
 	$(SS3DCTL) $(QUIET) compose $$(R$(1))/broken --bank $(call bank_of,$(1)) --out $$(R$(1))/composed --round $(1) \

@@ -310,14 +310,17 @@ def init_density_cmd(predictions, dataset, out, min_score, round_):
               help="Cap on the adaptive lambda_u.")
 @click.option("--max-reg-loss", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
               help="Cap on the adaptive lambda_v (1 - paired IoU).")
+@click.option("--teacher", type=click.Path(path_type=Path), default=None,
+              help="The round's teacher checkpoint: refuse predictions another model made.")
 @quiet_option
 @reports_errors
-def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss):
+def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss, teacher):
     """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
+    from ss3dctl.predictions import teacher_model_id
     from ss3dctl.steps.mine import MineConfig, mine as run
 
     config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score,
-                        max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss)
+                        max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss, teacher_id=teacher_model_id(teacher))
     summary = run(dataset, bank, plain, aug, d0_path, out, config)
     click.echo(f"round {round_}: mined {summary['selected_total']} of {summary['candidates']} candidates; bank {summary['bank_before']} -> {summary['bank_after']}")
     print_summary(summary, ["selected", "dropped"])
@@ -332,13 +335,18 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
 @click.option("--margin", type=float, default=0.0, show_default=True, help="Metres added around predicted boxes.")
 @click.option("--score-thresh", type=float, default=0.01, show_default=True, help="tau_low.")
 @click.option("--keep-points", is_flag=True, help="Delete nothing (ablation: no reliable background mining).")
+@click.option("--teacher", type=click.Path(path_type=Path), default=None,
+              help="The round's teacher checkpoint: refuse predictions another model made.")
 @quiet_option
 @reports_errors
-def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh, keep_points):
+def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh, keep_points, teacher):
     """Delete points in every low-threshold prediction, put the bank's instances back (Algorithm 3)."""
+    from ss3dctl.predictions import teacher_model_id
     from ss3dctl.steps.background import BackgroundConfig, break_background
 
-    summary = break_background(dataset, pred, bank, out, BackgroundConfig(score_thresh=score_thresh, margin=margin, round=round_, delete_predicted=not keep_points))
+    config = BackgroundConfig(score_thresh=score_thresh, margin=margin, round=round_, delete_predicted=not keep_points,
+                              teacher_id=teacher_model_id(teacher))
+    summary = break_background(dataset, pred, bank, out, config)
     click.echo(f"broke {summary['scenes']} scenes into {out}: deleted {summary['points_deleted']} points, restored {summary['points_restored']}")
     print_summary(summary, ["predicted_boxes", "bank_instances", "deleted_share", "shards_skipped"])
 

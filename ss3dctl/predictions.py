@@ -68,6 +68,7 @@ class ScenePredictions:
     scores: np.ndarray
     cls_loss: np.ndarray
     augment: dict | None = None
+    model_id: str | None = None
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -77,13 +78,35 @@ class ScenePredictions:
         return ScenePredictions(np.zeros((0, 7)), np.zeros(0, dtype=object), np.zeros(0, np.float32), np.zeros(0, np.float32))
 
 
-def load_predictions(pred_dir: Path, frame: str = "original", round_: int | None = None, min_score: float = 0.0) -> dict[str, ScenePredictions]:
+def model_id_of(path: Path) -> str:
+    """The id a checkpoint's predictions carry: its file stem and the sha256 (first 16 hex) of its first MB."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        h.update(fh.read(1 << 20))
+    return f"{Path(path).stem}:{h.hexdigest()[:16]}"
+
+
+def teacher_model_id(checkpoint: Path | None) -> str | None:
+    """``model_id_of`` a teacher checkpoint given on the command line (None passes through)."""
+    if checkpoint is None:
+        return None
+    if not Path(checkpoint).is_file():
+        raise InputError(f"{checkpoint}: no such teacher checkpoint")
+    return model_id_of(Path(checkpoint))
+
+
+def load_predictions(pred_dir: Path, frame: str = "original", round_: int | None = None, min_score: float = 0.0,
+                     model_id: str | None = None) -> dict[str, ScenePredictions]:
     """Predictions of ``pred_dir`` in ``frame``, grouped by scene.
 
     ``round_`` given: every file must say it serves that round, else InputError (predictions of
-    another round must not leak into this one).
+    another round must not leak into this one). Every row must come from one model, and from
+    ``model_id`` where that is given (the teacher of this round), else InputError.
     """
     out: dict[str, ScenePredictions] = {}
+    seen_model: str | None = None
     for path in list_shards(Path(pred_dir), "predictions"):
         meta = shard_meta(path, "predictions")
         if round_ is not None and meta.round != round_:
@@ -91,6 +114,12 @@ def load_predictions(pred_dir: Path, frame: str = "original", round_: int | None
         table = read_shard(path, "predictions")
         if table.num_rows == 0:
             continue
+        for mid in sorted(set(table.column("model_id").to_pylist())):
+            if model_id is not None and mid != model_id:
+                raise InputError(f"{path}: predictions of model '{mid}', expected the teacher '{model_id}'")
+            if seen_model is not None and mid != seen_model:
+                raise InputError(f"{path}: predictions of two models ('{seen_model}' and '{mid}') in one folder")
+            seen_model = mid
         frames = np.asarray(table.column("frame").to_pylist(), dtype=object)
         scores = table.column("score").to_numpy().astype(np.float32)
         keep = np.nonzero((frames == frame) & (scores >= min_score))[0]
@@ -113,5 +142,6 @@ def load_predictions(pred_dir: Path, frame: str = "original", round_: int | None
             rows = order[s:e]
             sid = ids_sorted[s]
             aug = augments[rows[0]]
-            out[sid] = ScenePredictions(boxes[rows], labels[rows], scores[rows], losses[rows], json.loads(aug) if aug else None)
+            out[sid] = ScenePredictions(boxes[rows], labels[rows], scores[rows], losses[rows], json.loads(aug) if aug else None,
+                                        model_id=seen_model)
     return out

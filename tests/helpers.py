@@ -13,12 +13,12 @@ from ss3dctl.schema import CLASSES
 from ss3dctl.shards import StepOutput
 
 
-def predictions_table(scene_ids, labels, boxes, scores, frame="original", augment=None, round_=1, pass_id="plain") -> pa.Table:
+def predictions_table(scene_ids, labels, boxes, scores, frame="original", augment=None, round_=1, pass_id="plain", model_id="test") -> pa.Table:
     probs = np.zeros((len(labels), len(CLASSES)), np.float32)
     for i, lbl in enumerate(labels):
         probs[i, CLASSES.index(lbl)] = scores[i]
     return predictions_to_table(list(scene_ids), list(labels), boxes, scores, round_=round_, pass_id=pass_id, frame=frame,
-                                model_id="test", augment=json.dumps(augment) if augment else None, class_probs=probs)
+                                model_id=model_id, augment=json.dumps(augment) if augment else None, class_probs=probs)
 
 
 def write_predictions(out: Path, tables, round_=1) -> Path:

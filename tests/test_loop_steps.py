@@ -226,6 +226,29 @@ def test_mine_caps_a_weak_teachers_thresholds(tmp_path, sparse_dir):
     assert uncapped["selected_total"] > 0
 
 
+def test_steps_refuse_predictions_of_another_model(tmp_path, sparse_dir):
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    rows = np.nonzero(np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
+    augment = {"flip_x": True, "flip_y": False, "scale": 1.0, "rotation": 0.0}
+    scores = np.full(len(rows), 0.9, np.float32)
+    plain = write_predictions(tmp_path / "plain", [predictions_table(gt.scene_id[rows], gt.label[rows], gt.boxes[rows], scores, round_=2, model_id="teacher:aaaa")], round_=2)
+    aug = write_predictions(tmp_path / "aug", [predictions_table(gt.scene_id[rows], gt.label[rows], GlobalAugment(**augment).apply_boxes(gt.boxes[rows]), scores,
+                                                                 frame="augmented", augment=augment, round_=2, model_id="teacher:bbbb")], round_=2)
+    pred1 = truth_predictions(sparse_dir, tmp_path, "pred1", round_=1)
+    init_density(sparse_dir, pred1, tmp_path / "d0.json", round_=1)
+    with pytest.raises(InputError, match="same teacher"):
+        mine(sparse_dir, sparse_dir, plain, aug, tmp_path / "d0.json", tmp_path / "m", MineConfig(round=2, total_rounds=10))
+    with pytest.raises(InputError, match="expected the teacher 'teacher:bbbb'"):
+        mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "m", MineConfig(round=2, total_rounds=10, teacher_id="teacher:bbbb"))
+    with pytest.raises(InputError, match="expected the teacher"):
+        break_background(sparse_dir, plain, sparse_dir, tmp_path / "b", BackgroundConfig(round=2, teacher_id="teacher:bbbb"))
+    assert not (tmp_path / "m").exists() and not (tmp_path / "b").exists()
+    # the right teacher passes (no augmented pass of its own here, so DCS is off)
+    summary = mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "m",
+                   MineConfig(round=2, total_rounds=10, teacher_id="teacher:aaaa", use_dcs=False))
+    assert summary["selected_total"] > 0
+
+
 def test_mine_order_checks(tmp_path, sparse_dir):
     plain = truth_predictions(sparse_dir, tmp_path, "plain", round_=2)
     with pytest.raises(StepOrderError, match="round 2 on"):

@@ -330,13 +330,10 @@ def load_detector(path: Path, detector: str | None = None, **runtime) -> "BaseDe
 
 
 def model_id_of(path: Path, extra: Mapping | None = None) -> str:
-    """The id predictions carry: sha256 (first 16 hex) of the checkpoint file's first MB."""
-    import hashlib
+    """The id predictions carry (see :func:`ss3dctl.predictions.model_id_of`)."""
+    from ss3dctl.predictions import model_id_of as file_model_id
 
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        h.update(fh.read(1 << 20))
-    return f"{Path(path).stem}:{h.hexdigest()[:16]}"
+    return file_model_id(Path(path))
 
 
 # ---------------------------------------------------------------- shared base class

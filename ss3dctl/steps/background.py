@@ -32,6 +32,7 @@ class BackgroundConfig:
     margin: float = 0.0  # metres added on every side of a predicted box before deleting its points
     round: int = 1
     delete_predicted: bool = True  # False: keep every point (the "CMIM only" ablation: no RBMM)
+    teacher_id: str | None = None  # model id the predictions must carry
 
 
 def load_bank(bank_dir: Path, scene_ids: set[str] | None = None) -> InstancePool:
@@ -69,7 +70,7 @@ def break_background(dataset: Path, predictions: Path, bank: Path, out_dir: Path
     dataset, predictions, bank, out_dir = Path(dataset), Path(predictions), Path(bank), Path(out_dir)
     scene_files = list_shards(dataset, "scenes")
     all_ids = set(read_table(dataset, "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
-    preds = load_predictions(predictions, frame="original", round_=config.round, min_score=config.score_thresh)
+    preds = load_predictions(predictions, frame="original", round_=config.round, min_score=config.score_thresh, model_id=config.teacher_id)
     unknown = set(preds) - all_ids
     if unknown:
         raise InputError(f"{predictions}: predictions for scene '{sorted(unknown)[0]}' which is not in {dataset}")
@@ -79,7 +80,8 @@ def break_background(dataset: Path, predictions: Path, bank: Path, out_dir: Path
         by_scene.setdefault(sid, []).append(i)
 
     settings = {"dataset": str(dataset.resolve()), "predictions": str(predictions.resolve()), "bank": str(bank.resolve()),
-                "score_thresh": config.score_thresh, "margin": config.margin, "delete_predicted": config.delete_predicted}
+                "score_thresh": config.score_thresh, "margin": config.margin, "delete_predicted": config.delete_predicted,
+                "teacher_id": config.teacher_id}
     totals = {"scenes": 0, "points_before": 0, "points_after": 0, "points_deleted": 0, "points_restored": 0,
               "predicted_boxes": 0, "bank_instances": 0, "shards_skipped": 0}
     with StepOutput(out_dir, "break-background", round_=config.round, config=settings) as out:

@@ -48,6 +48,7 @@ class MineConfig:
     min_score: float = 0.1  # candidates below this score are not considered at all
     max_cls_loss: float = 0.6931471805599453  # lambda_u never above -ln(0.5): a mined box scores >= ~0.5
     max_reg_loss: float = 0.5  # lambda_v never above 0.5: paired IoU >= 0.5
+    teacher_id: str | None = None  # model id the predictions must carry (None: plain and aug just agree)
     overlap_iou: float = 0.1  # BEV IoU above which a candidate is "already known"
     bins: int = 20
     d_min: tuple[tuple[str, float], ...] = DEFAULT_D_MIN
@@ -224,8 +225,13 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
     if len(rounds) and rounds.max() >= config.round:
         raise StepOrderError(f"{bank}: bank already holds instances of round {int(rounds.max())}; mine round {config.round} needs the bank of round {config.round - 1}")
     d0 = read_d0(d0_path)
-    plain = load_predictions(Path(plain_pred), frame="original", round_=config.round)
-    aug = load_predictions(Path(aug_pred), frame="augmented", round_=config.round)
+    plain = load_predictions(Path(plain_pred), frame="original", round_=config.round, model_id=config.teacher_id)
+    aug = load_predictions(Path(aug_pred), frame="augmented", round_=config.round, model_id=config.teacher_id)
+    plain_model = next((p.model_id for p in plain.values()), None)
+    aug_model = next((p.model_id for p in aug.values()), None)
+    if plain_model and aug_model and plain_model != aug_model:
+        raise InputError(f"{aug_pred}: predictions of model '{aug_model}', but {plain_pred} holds model '{plain_model}': "
+                         "both passes must come from the same teacher")
     for name, preds in (("plain", plain), ("augmented", aug)):
         unknown = set(preds) - scene_ids
         if unknown:
@@ -255,7 +261,7 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
                 "aug": str(Path(aug_pred).resolve()), "d0": str(Path(d0_path).resolve()),
                 "criteria": {"dlf": config.use_dlf, "dcs": config.use_dcs, "dcf": config.use_dcf},
                 "total_rounds": config.total_rounds, "min_score": config.min_score, "overlap_iou": config.overlap_iou,
-                "max_cls_loss": config.max_cls_loss, "max_reg_loss": config.max_reg_loss}
+                "max_cls_loss": config.max_cls_loss, "max_reg_loss": config.max_reg_loss, "teacher_id": config.teacher_id}
     with StepOutput(out_dir, "mine", round_=config.round, config=settings) as out:
         from ss3dctl.schema import conform
 

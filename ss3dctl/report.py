@@ -5,6 +5,8 @@ Per round t:
 - bank precision and recall per class: a bank instance is correct if its 3D IoU with a ground-truth
   box of its class is at least 0.7 (Car) / 0.5 (Pedestrian, Cyclist); recall is over the
   ground-truth boxes that hold at least one point;
+- what the newly mined instances of round t are: correct, misplaced (on an object of their class,
+  below the IoU), another class's object, or background (on no object at all);
 - removal by break-background: the share of the points of missing-annotated objects (ground-truth
   boxes no bank instance matches) that the broken scenes no longer hold (the paper reports 98%),
   and the share of background points (outside every ground-truth box) removed.
@@ -77,6 +79,44 @@ def bank_quality(bank_table, gt) -> dict:
     return out
 
 
+MINED_KINDS = ("correct", "misplaced", "other_class", "background")
+
+
+def mined_errors(bank_table, gt, round_: int) -> dict:
+    """The instances a round added to the bank, per class, by kind (``MINED_KINDS``).
+
+    correct: 3D IoU >= the class threshold with a ground-truth box of its class; misplaced: BEV
+    IoU > 0.1 with one of its class but below that; other_class: BEV IoU > 0.1 only with a box of
+    another label; background: overlaps no ground-truth box at all.
+    """
+    from ss3dctl.geometry.iou import bev_iou, iou3d
+    from ss3dctl.shards import boxes_from_table
+
+    added = np.asarray(bank_table.column("round_added").to_numpy()) == round_
+    table = bank_table.filter(added)
+    boxes = boxes_from_table(table)
+    labels = np.asarray(table.column("label").to_pylist(), dtype=object)
+    scenes = np.asarray(table.column("scene_id").to_pylist(), dtype=object)
+    out = {c: dict.fromkeys(MINED_KINDS, 0) for c in CLASSES}
+    for i in range(len(labels)):
+        if labels[i] not in out:
+            continue
+        g = np.nonzero(gt.scene_id == scenes[i])[0]
+        kind = "background"
+        if len(g):
+            box = boxes[i : i + 1].astype(np.float64)
+            same = gt.label[g] == labels[i]
+            bev = bev_iou(box, gt.boxes[g].astype(np.float64))[0]
+            if same.any() and iou3d(box, gt.boxes[g[same]].astype(np.float64))[0].max() >= IOU_THRESH[labels[i]]:
+                kind = "correct"
+            elif (bev[same] > 0.1).any():
+                kind = "misplaced"
+            elif (bev > 0.1).any():
+                kind = "other_class"
+        out[labels[i]][kind] += 1
+    return out
+
+
 def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
     """Share of missing-annotated objects' points and of background points break-background removed."""
     from ss3dctl.dataset import iter_scenes
@@ -138,6 +178,8 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
         if bank_dir is not None and t >= 1:
             bank = read_table(bank_dir, "bank")
             entry["bank"] = bank_quality(bank, gt)
+            if t >= 2 and bank_dir != sparse:
+                entry["mined"] = mined_errors(bank, gt, t)
             if (folder / "broken" / "manifest.json").exists():
                 entry["removal"] = removal_stats(sparse, folder / "broken", bank, gt)
         if (folder / "mined" / "thresholds.json").exists():
@@ -164,6 +206,12 @@ def format_rounds(report: dict) -> str:
         n = bank.get("all", {}).get("instances", "-") if bank else "-"
         rem = r.get("removal", {})
         lines.append(f"{r['round']:5d} | {aps:25s} | {p:21s} | {rc:21s} | {str(n):6s} | {f(rem.get('missing_points_removed')):>19s} | {f(rem.get('background_points_removed')):>14s}")
+    mined = [r for r in report["rounds"] if r.get("mined")]
+    if mined:
+        lines += ["", "mined in the round: correct / misplaced / other class / background"]
+        for r in mined:
+            cells = "   ".join(f"{c[:3]} " + "/".join(str(r["mined"][c][k]) for k in MINED_KINDS) for c in CLASSES)
+            lines.append(f"{r['round']:5d} | {cells}")
     return "\n".join(lines)
 
 

@@ -281,3 +281,25 @@ def test_unlabeled_scenes_go_through_the_loop(tmp_path, toy_data_dir):
     composed = read_boxes(tmp_path / "composed")
     for sid in split["unlabeled"]:
         assert (composed.scene_id == f"{sid}#0").any()
+
+
+def test_report_sorts_mined_instances_by_kind():
+    from ss3dctl.records import bank_to_table, make_boxes
+    from ss3dctl.report import mined_errors
+
+    car = [10.0, 0.0, -0.8, 4.0, 1.8, 1.5, 0.0]
+    ped = [15.0, 5.0, -0.9, 0.6, 0.6, 1.7, 0.0]
+    gt = make_boxes(["s0", "s0"], ["Car", "Pedestrian"], np.array([car, ped]))
+    mined = np.array([
+        ped,                                   # correct
+        [15.2, 5.15, -0.9, 0.6, 0.6, 1.7, 0.0],  # on the pedestrian, IoU 0.33: misplaced
+        car,                                   # a "pedestrian" on the car: other class
+        [30.0, -8.0, -0.9, 0.6, 0.6, 1.7, 0.0],  # on nothing: background
+        car,                                   # a correct car, but of round 1: not counted
+    ])
+    table = bank_to_table([f"i{k}" for k in range(5)], "s0", ["Pedestrian"] * 4 + ["Car"], mined, "pseudo",
+                          round_added=[2, 2, 2, 2, 1], score=0.9, num_points=10, difficulty=-1,
+                          points=[np.zeros((10, 4), np.float32)] * 5)
+    out = mined_errors(table, gt, 2)
+    assert out["Pedestrian"] == {"correct": 1, "misplaced": 1, "other_class": 1, "background": 1}
+    assert sum(out["Car"].values()) == 0

@@ -97,11 +97,14 @@ def mined_errors(bank_table, gt, round_: int) -> dict:
     boxes = boxes_from_table(table)
     labels = np.asarray(table.column("label").to_pylist(), dtype=object)
     scenes = np.asarray(table.column("scene_id").to_pylist(), dtype=object)
+    gt_rows: dict[str, list[int]] = {}
+    for j, sid in enumerate(gt.scene_id):
+        gt_rows.setdefault(sid, []).append(j)
     out = {c: dict.fromkeys(MINED_KINDS, 0) for c in CLASSES}
     for i in range(len(labels)):
         if labels[i] not in out:
             continue
-        g = np.nonzero(gt.scene_id == scenes[i])[0]
+        g = np.asarray(gt_rows.get(scenes[i], []), dtype=np.int64)
         kind = "background"
         if len(g):
             box = boxes[i : i + 1].astype(np.float64)

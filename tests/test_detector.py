@@ -113,6 +113,13 @@ def pretrained(toy, tmp_path_factory) -> Path:
 # ---------------------------------------------------------------- registry / protocol
 
 
+def assert_same_weights(path_a, path_b, atol):
+    a = torch.load(path_a, weights_only=True)["state_dict"]
+    b = torch.load(path_b, weights_only=True)["state_dict"]
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=atol), k
+
+
 def test_registry_roundtrip():
     @dataclass(frozen=True)
     class DummyConfig:
@@ -260,10 +267,7 @@ def test_rerun_skip_resume_and_config_clash(toy, pretrained, tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     pretrain(toy, one, tiny_train_config())
     pretrain(toy, two, tiny_train_config())
-    a = torch.load(one / "student.pt", weights_only=True)["state_dict"]
-    b = torch.load(two / "student.pt", weights_only=True)["state_dict"]
-    for k in a:
-        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
+    assert_same_weights(one / "student.pt", two / "student.pt", atol=1e-5)
 
 
 def test_resume_after_interruption(toy, tmp_path, monkeypatch):
@@ -290,10 +294,7 @@ def test_resume_after_interruption(toy, tmp_path, monkeypatch):
     assert [e["epoch"] for e in log] == [1, 2]
     ref = tmp_path / "ref"
     pretrain(toy, ref, cfg)
-    a = torch.load(ref / "student.pt", weights_only=True)["state_dict"]
-    b = torch.load(run / "student.pt", weights_only=True)["state_dict"]
-    for k in a:
-        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-4), k
+    assert_same_weights(ref / "student.pt", run / "student.pt", atol=1e-4)
 
 
 def test_train_ema_teacher(toy, pretrained, tmp_path):

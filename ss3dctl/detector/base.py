@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from ss3dctl.errors import ConfigError, InputError
+from ss3dctl.predictions import model_id_of
 from ss3dctl.schema import SCHEMA_VERSION
 
 CHECKPOINT_FORMAT = "ss3dctl-detector"
@@ -325,15 +326,8 @@ def load_detector(path: Path, detector: str | None = None, **runtime) -> "BaseDe
     det = cls(config)
     det._load_state(ckpt.state_dict, path)
     det.extra = ckpt.extra
-    det.model_id = model_id_of(path, ckpt.extra)
+    det.model_id = model_id_of(path)
     return det
-
-
-def model_id_of(path: Path, extra: Mapping | None = None) -> str:
-    """The id predictions carry (see :func:`ss3dctl.predictions.model_id_of`)."""
-    from ss3dctl.predictions import model_id_of as file_model_id
-
-    return file_model_id(Path(path))
 
 
 # ---------------------------------------------------------------- shared base class
@@ -385,7 +379,7 @@ class BaseDetector:
             raise InputError(f"{path}: checkpoint config differs from this detector's in {', '.join(diff)}")
         self._load_state(ckpt.state_dict, path)
         self.extra = ckpt.extra
-        self.model_id = model_id_of(path, ckpt.extra)
+        self.model_id = model_id_of(path)
         return self
 
     def _load_state(self, state: Mapping[str, torch.Tensor], path: Path) -> None:

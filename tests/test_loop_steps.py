@@ -303,3 +303,15 @@ def test_report_sorts_mined_instances_by_kind():
     out = mined_errors(table, gt, 2)
     assert out["Pedestrian"] == {"correct": 1, "misplaced": 1, "other_class": 1, "background": 1}
     assert sum(out["Car"].values()) == 0
+
+
+def test_missing_teacher_checkpoint_is_one_clear_line(tmp_path, sparse_dir):
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    result = CliRunner().invoke(main, ["break-background", str(sparse_dir), "--pred", str(tmp_path / "pred"), "--bank", str(sparse_dir),
+                                       "--out", str(tmp_path / "b"), "--round", "1", "--teacher", str(tmp_path / "missing.pt")])
+    assert result.exit_code == 2
+    assert "missing.pt: no such teacher checkpoint" in result.output
+    assert not (tmp_path / "b").exists()

@@ -1,6 +1,9 @@
 # ss3dctl: the commands people and CI run. The SS3D++ loop is pipelines/loop.mk; its settings are
 # pipelines/defaults.mk and can be overridden on the command line (make rounds T=10 RUN=runs/x).
-PYTHON ?= python3
+# Everything runs in the checkout's own virtual environment (made by `make install`), so nothing
+# depends on what the machine's Python has installed or on a PATH entry.
+VENV ?= .venv
+PYTHON ?= $(VENV)/bin/python
 
 include pipelines/defaults.mk
 include pipelines/smoke.mk
@@ -8,9 +11,12 @@ include pipelines/loop.mk
 
 DEMO_RUN ?= runs/demo
 
-.PHONY: install test demo smoke check-smoke bench bench-ablation bench-kernels bench-synth bench-detector schemas
+.PHONY: install test demo smoke check-smoke bench bench-ablation bench-kernels bench-eval bench-synth bench-detector bench-round bench-faults bench-review schemas bench-world bench-scale
 
-install:
+$(VENV)/bin/python:
+	python3 -m venv $(VENV)
+
+install: $(VENV)/bin/python
 	$(PYTHON) -m pip install -q torch==2.13.0
 	$(PYTHON) -m pip install -q -e '.[test]'
 
@@ -37,14 +43,46 @@ schemas:
 bench-kernels:
 	$(PYTHON) bench/bench_kernels.py
 
+bench-eval:
+	$(PYTHON) bench/bench_eval.py
+
 bench-synth:
 	$(PYTHON) bench/bench_synth.py
 
 bench-detector:
 	$(PYTHON) bench/bench_detector.py
 
+# The reliability corpus (tests/test_reliability.py): per kind of corruption, cases tried and held.
+bench-faults:
+	$(PYTHON) bench/bench_faults.py
+
+# review on 200 synthetic scenes with 5% of the labels deleted and 2% shifted (targets: precision@50 >= 80%, recall@200 >= 70%).
+bench-review:
+	$(PYTHON) bench/bench_review.py
+
 bench:
 	$(PYTHON) bench/bench_loop.py
+
+# One SS3D++ round, seconds per step (round 2 on 500/200 synthetic scenes; issue 8: at most half of
+# the time before). E.g. make bench-round BENCH_ROUND_ARGS="--pretrain-epochs 8 --train-epochs 4"
+BENCH_ROUND_ARGS ?=
+bench-round:
+	$(PYTHON) bench/bench_round.py $(BENCH_ROUND_ARGS)
+
+# How hard a world is: full labels vs one box per scene, moderate 3D AP per class and the gap
+# (issue 9: >= 10 points on every class). Default: the street world; e.g.
+# make bench-world BENCH_WORLD_ARGS="--world kind street --train-scenes 500 --val-scenes 200"
+BENCH_WORLD_ARGS ?=
+bench-world:
+	$(PYTHON) bench/bench_world.py $(BENCH_WORLD_ARGS)
+
+# The curation steps on 500 and 2,000 synthetic scenes: time per scene and peak RSS at both sizes,
+# --workers 1 vs 2 and Ray vs local workers, each next to its target (issue 8). Resumable: steps
+# measured before are not rerun (--fresh redoes them); a quick check:
+# make bench-scale BENCH_SCALE_ARGS="--scenes 20 80 --per-shard 8 --size micro --pretrain-epochs 1 --out runs/bench-scale-tiny"
+BENCH_SCALE_ARGS ?=
+bench-scale:
+	$(PYTHON) bench/bench_scale.py $(BENCH_SCALE_ARGS)
 
 # The ablations run to round ABLATION_ROUNDS (each of the four that share round 1 with the main run
 # costs one round from there, "CMIM only" all of its rounds); ABLATION_ROUNDS=3 compares final rounds.

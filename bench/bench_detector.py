@@ -27,8 +27,9 @@ if str(ROOT) not in sys.path:
 
 from ss3dctl.datasets.synth import SynthConfig, synthesize  # noqa: E402
 from ss3dctl.detector.fit import TrainConfig, pretrain  # noqa: E402
-from ss3dctl.detector.infer import PredictConfig, predict  # noqa: E402
-from ss3dctl.evaluate import evaluate, format_table, frames_from_tables  # noqa: E402
+from ss3dctl.steps.predict import PredictConfig, predict  # noqa: E402
+from ss3dctl.eval.ap import evaluate, format_table  # noqa: E402
+from ss3dctl.eval.entry import frames_from_tables  # noqa: E402
 from ss3dctl.shards import read_table  # noqa: E402
 
 

@@ -1,7 +1,14 @@
 # Settings of the SS3D++ loop. Override any of them on the make command line:
 #   make rounds T=10 RUN=runs/exp1 DATA=data/train VAL=data/val SIZE=small
-SS3DCTL ?= ss3dctl
+# The CLI through the checkout's virtual environment (PYTHON, set by the Makefile), not a PATH entry.
+SS3DCTL ?= $(PYTHON) -m ss3dctl
 QUIET ?= --quiet
+# Where the sharded steps run: WORKERS local processes (each with cores/WORKERS threads), or
+# EXECUTOR=ray (pip install -e '.[ray]'; RAY_ADDRESS=... joins a cluster, else a local Ray starts).
+WORKERS ?= 1
+EXECUTOR ?= local
+RAY_ADDRESS ?=
+ENGINE = --workers $(WORKERS) --executor $(EXECUTOR)$(if $(RAY_ADDRESS), --ray-address $(RAY_ADDRESS))
 
 # Datasets: DATA is fully annotated (its truth is hidden by sparsify), VAL is for AP only.
 DATA ?= runs/data/train
@@ -12,6 +19,9 @@ DATA_SEED ?= 1
 VAL_SEED ?= 2
 # The built-in detector looks forward (x in [0, 70.4]); the front half of the sweep is all it sees.
 SYNTH_FOV ?= 180
+# The synthetic world: kind (the original one, which the README's benchmarks measured) or street
+# (ignored vans/trucks/buses, parked rows, unlabeled bicycles and clutter, far objects, crowds).
+WORLD ?= kind
 
 # The run folder: RUN/sparse, RUN/round-00 (pretrain), RUN/round-01 ... RUN/report.
 RUN ?= runs/default

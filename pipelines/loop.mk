@@ -1,5 +1,7 @@
 # Algorithm 1 of SS3D++ as make rules. Every step writes its own folder; its manifest.json (or the
 # checkpoint) is the target, so completed steps are skipped on rerun and nothing earlier is overwritten.
+# These folders are the run layout of ss3dctl/layout.py (report and check-run read it from there);
+# tests/test_layout.py checks that these rules agree with it.
 #
 #   sparsify DATA                       -> RUN/sparse                 (Alg. 1 line 1: initial bank)
 #   pretrain RUN/sparse                 -> RUN/round-00/model         (line 2)
@@ -13,6 +15,8 @@
 #     eval on VAL                       -> RUN/round-t/eval.json
 #   report                              -> RUN/report
 
+# eval --json and init-density --out refuse to replace a file unless --force: make remakes those
+# targets only when they are out of date, so here replacing is what is wanted.
 pad = $(shell printf '%02d' $(1))
 prev = $(shell echo $$(( $(1) - 1 )))
 # The bank of round t: the sparse annotations in round 1, then what round t mined.
@@ -20,13 +24,13 @@ prev = $(shell echo $$(( $(1) - 1 )))
 bank_of = $(if $(or $(filter 1,$(1)),$(filter 0,$(MINE))),$(SPARSE),$(RUN)/round-$(call pad,$(1))/mined)
 
 $(DATA)/manifest.json:
-	$(SS3DCTL) $(QUIET) synth --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --azimuth-fov $(SYNTH_FOV)
+	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
 
 $(VAL)/manifest.json:
-	$(SS3DCTL) $(QUIET) synth --scenes $(VAL_SCENES) --seed $(VAL_SEED) --out $(VAL) --azimuth-fov $(SYNTH_FOV)
+	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(VAL_SCENES) --seed $(VAL_SEED) --out $(VAL) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
 
 $(SPARSE)/manifest.json: $(DATA)/manifest.json
-	$(SS3DCTL) $(QUIET) sparsify $(DATA) --out $(SPARSE) --per-scene $(PER_SCENE) --strategy $(STRATEGY) \
+	$(SS3DCTL) $(QUIET) sparsify $(DATA) $(ENGINE) --out $(SPARSE) --per-scene $(PER_SCENE) --strategy $(STRATEGY) \
 	  --labeled-fraction $(LABELED_FRACTION) --noise-ratio $(NOISE_RATIO) --seed $(SPARSE_SEED)
 
 $(RUN)/run.json: $(SPARSE)/manifest.json
@@ -38,8 +42,8 @@ $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
 
 $(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) --model $(RUN)/round-00/model/student.pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
-	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $(RUN)/round-00/val-pred --json $@
+	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/student.pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $(RUN)/round-00/val-pred --json $@ --force
 
 # The rules of round t ($(1)), made for t = 1..T.
 define ROUND_RULES
@@ -48,31 +52,42 @@ M$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model/teacher.pt
 # Student and teacher both carry on from the previous round (Algorithm 1: one F_s, one F_m).
 I$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model
 
+# One forward pass writes the plain and the no-NMS predictions (they differ only after the network).
+PLAIN_NONMS$(1) = $(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/plain --round $(1) \
+	  --score-thresh $(SCORE_THRESH) --no-nms-out $$(R$(1))/pred/nonms --no-nms-score-thresh $(TAU_LOW)
+
 $$(R$(1))/pred/plain/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) --model $$(M$(1)) --out $$(R$(1))/pred/plain --round $(1) --score-thresh $(SCORE_THRESH)
+	$$(PLAIN_NONMS$(1))
 
 $$(R$(1))/pred/aug/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1)
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1)
 
+# Made with the plain pass where a later step reads the plain one (init-density in round 1, mine);
+# the same command again (all shards reused) only if it went missing. Otherwise (MINE=0, t > 1) alone.
+$(if $(or $(filter 1,$(1)),$(filter-out 0,$(MINE))),
+$$(R$(1))/pred/nonms/manifest.json: $$(R$(1))/pred/plain/manifest.json
+	$$(PLAIN_NONMS$(1))
+,
 $$(R$(1))/pred/nonms/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) --model $$(M$(1)) --out $$(R$(1))/pred/nonms --round $(1) --no-nms --score-thresh $(TAU_LOW)
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/nonms --round $(1) --no-nms --score-thresh $(TAU_LOW)
+)
 
 $(if $(filter 1,$(1)),
 $(RUN)/round-00/d0.json: $$(R1)/pred/plain/manifest.json
-	$(SS3DCTL) $(QUIET) init-density $$(R1)/pred/plain --dataset $(SPARSE) --out $$@ --round 1
+	$(SS3DCTL) $(QUIET) init-density $$(R1)/pred/plain $(ENGINE) --dataset $(SPARSE) --out $$@ --round 1 --force
 ,
 $$(R$(1))/mined/manifest.json: $$(R$(1))/pred/plain/manifest.json $$(R$(1))/pred/aug/manifest.json $(RUN)/round-00/d0.json | $(call bank_of,$(call prev,$(1)))/manifest.json
-	$(SS3DCTL) $(QUIET) mine $(SPARSE) --bank $(call bank_of,$(call prev,$(1))) --plain $$(R$(1))/pred/plain --aug $$(R$(1))/pred/aug \
+	$(SS3DCTL) $(QUIET) mine $(SPARSE) $(ENGINE) --bank $(call bank_of,$(call prev,$(1))) --plain $$(R$(1))/pred/plain --aug $$(R$(1))/pred/aug \
 	  --d0 $(RUN)/round-00/d0.json --out $$(R$(1))/mined --round $(1) --rounds $(T) --min-score $(MINE_MIN_SCORE) \
 	  --max-cls-loss $(MAX_CLS_LOSS) --max-reg-loss $(MAX_REG_LOSS) --teacher $$(M$(1)) $(MINE_FLAGS)
 )
 
 $$(R$(1))/broken/manifest.json: $$(R$(1))/pred/nonms/manifest.json $(call bank_of,$(1))/manifest.json $(if $(filter 1,$(1)),$(RUN)/round-00/d0.json)
-	$(SS3DCTL) $(QUIET) break-background $(SPARSE) --pred $$(R$(1))/pred/nonms --bank $(call bank_of,$(1)) --out $$(R$(1))/broken \
+	$(SS3DCTL) $(QUIET) break-background $(SPARSE) $(ENGINE) --pred $$(R$(1))/pred/nonms --bank $(call bank_of,$(1)) --out $$(R$(1))/broken \
 	  --round $(1) --margin $(MARGIN) --score-thresh $(TAU_LOW) --teacher $$(M$(1)) $(BREAK_FLAGS)
 
 $$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
-	$(SS3DCTL) $(QUIET) compose $$(R$(1))/broken --bank $(call bank_of,$(1)) --out $$(R$(1))/composed --round $(1) \
+	$(SS3DCTL) $(QUIET) compose $$(R$(1))/broken $(ENGINE) --bank $(call bank_of,$(1)) --out $$(R$(1))/composed --round $(1) \
 	  --variants $(VARIANTS) --seed $(1) --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
 $$(R$(1))/model/student.pt: $$(R$(1))/composed/manifest.json
@@ -80,8 +95,8 @@ $$(R$(1))/model/student.pt: $$(R$(1))/composed/manifest.json
 	  --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) --model $$(R$(1))/model/student.pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
-	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $$(R$(1))/val-pred --json $$@
+	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/student.pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $$(R$(1))/val-pred --json $$@ --force
 
 $$(R$(1))/model/teacher.pt: $$(R$(1))/model/student.pt
 

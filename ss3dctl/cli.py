@@ -6,6 +6,7 @@ click is imported only here, and library modules are imported inside each comman
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import sys
 from pathlib import Path
@@ -27,7 +28,8 @@ class StepFailed(click.ClickException):
 
 
 def reports_errors(fn):
-    """Turn library exceptions into one clear line and a non-zero exit (no traceback)."""
+    """Turn every failure into one clear line and exit code 2: a command never prints a traceback,
+    and never exits 0 after one. SS3DCTL_TRACEBACK=1 re-raises unexpected errors (for debugging)."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -35,13 +37,48 @@ def reports_errors(fn):
 
         try:
             return fn(*args, **kwargs)
+        except (click.ClickException, click.exceptions.Exit, click.Abort):
+            raise
         except SS3DError as exc:
             raise StepFailed(str(exc)) from None
         except OSError as exc:
             where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
             raise StepFailed(f"{where}{exc.strerror or exc}") from None
+        except ImportError as exc:
+            raise StepFailed(f"a dependency is missing ({exc}); reinstall with `make install`") from None
+        except Exception as exc:
+            import os
+            import traceback
+
+            if os.environ.get("SS3DCTL_TRACEBACK") == "1":
+                raise
+            frame = traceback.extract_tb(exc.__traceback__)[-1]
+            text = (str(exc).strip().splitlines() or [""])[0][:300]
+            raise StepFailed(f"unexpected {type(exc).__name__} at {Path(frame.filename).name}:{frame.lineno}: {text} "
+                             "(SS3DCTL_TRACEBACK=1 shows the traceback)") from None
 
     return wrapper
+
+
+class ConfigDefault:
+    """A click default read from a library config (a dataclass, or a typed instance of one) when
+    click needs it, so the library stays the one place for each default and ``ss3dctl --help``
+    imports no torch. ``ConfigDefault("ss3dctl.steps.train:ROUND_TRAINING", "epochs")``; without a
+    field, the module constant itself; with ``key``, that entry of the field's (key, value) pairs."""
+
+    def __init__(self, target: str, field: str | None = None, key: str | None = None):
+        self.target, self.field, self.key = target, field, key
+
+    def __call__(self):
+        import importlib
+
+        module, name = self.target.split(":")
+        value = getattr(importlib.import_module(module), name)
+        value = value if self.field is None else getattr(value, self.field)
+        return value if self.key is None else dict(value)[self.key]
+
+    def __str__(self) -> str:  # what --help shows
+        return str(self())
 
 
 def quiet_option(fn):
@@ -55,8 +92,43 @@ def quiet_option(fn):
     return click.option("--quiet", "-q", is_flag=True, expose_value=False, callback=set_quiet, is_eager=True, help="No progress bars.")(fn)
 
 
-def workers_option(fn):
-    return click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True, help="Worker processes for per-shard work.")(fn)
+def engine_options(fn):
+    """The step engine's options (every sharded step), passed on as ``executor`` (an ExecutorConfig)
+    and ``force``. Goes below ``reports_errors`` so a bad combination is one line, exit 2."""
+    options = [
+        click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True,
+                     help="Local worker processes; each gets cores/N torch, numba and BLAS threads."),
+        click.option("--executor", "executor_kind", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+                     help="Run shards here, or as Ray tasks (pip install -e '.[ray]')."),
+        click.option("--ray-address", default=None, help="Ray cluster to join (default: start a local Ray)."),
+        click.option("--rank", type=click.IntRange(0), default=0, show_default=True, help="Run only shards[rank::world-size]."),
+        click.option("--world-size", type=click.IntRange(1), default=1, show_default=True,
+                     help="Machines sharing this step; it finalizes in the run that finds every shard present."),
+        click.option("--force", is_flag=True, help="Replace an --out that holds files this step did not make."),
+    ]
+
+    @functools.wraps(fn)
+    def wrapper(*args, workers, executor_kind, ray_address, rank, world_size, **kwargs):
+        from ss3dctl.executor import ExecutorConfig
+
+        kwargs["executor"] = ExecutorConfig(workers=workers, kind=executor_kind, ray_address=ray_address, rank=rank, world_size=world_size)
+        return fn(*args, **kwargs)
+
+    for option in reversed(options):
+        wrapper = option(wrapper)
+    return wrapper
+
+
+def finished(summary: dict) -> bool:
+    """False, after saying which shards other ranks still owe, when the step could not finalize yet."""
+    if summary.get("finalized", True):
+        return True
+    missing = summary["missing"]
+    shown = ", ".join(missing[:4]) + (", ..." if len(missing) > 4 else "")
+    click.echo(f"rank {summary['rank']} of {summary['world_size']}: wrote {summary['shards_written']} shard(s), reused "
+               f"{summary['shards_reused']}; {len(missing)} of {summary['shards']} still missing ({shown}); "
+               "the step finalizes in the run that finds every shard present")
+    return False
 
 
 def print_summary(summary: dict, keys: list[str] | None = None) -> None:
@@ -93,15 +165,35 @@ def ingest() -> None:
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataset folder.")
 @click.option("--split", type=click.Path(path_type=Path), help="File of frame ids, one per line (default: every frame).")
 @click.option("--per-shard", type=click.IntRange(1), default=32, show_default=True, help="Scenes per shard.")
-@workers_option
 @quiet_option
 @reports_errors
-def ingest_kitti_cmd(root, out, split, per_shard, workers):
+@engine_options
+def ingest_kitti_cmd(root, out, split, per_shard, executor, force):
     """Ingest a KITTI object ROOT (training/{velodyne|velodyne_reduced,label_2,calib})."""
     from ss3dctl.datasets.kitti import ingest_kitti
 
-    summary = ingest_kitti(root, out, split=split, workers=workers, per_shard=per_shard)
+    summary = ingest_kitti(root, out, split=split, per_shard=per_shard, executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"ingested KITTI into {out}")
+    print_summary(summary)
+
+
+@ingest.command("av2", context_settings=CONTEXT)
+@click.argument("root", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataset folder.")
+@click.option("--per-shard", type=click.IntRange(1), default=32, show_default=True, help="Scenes per shard.")
+@quiet_option
+@reports_errors
+@engine_options
+def ingest_av2_cmd(root, out, per_shard, executor, force):
+    """Ingest Argoverse 2 sensor logs: ROOT/<log>/{lidar/<ts>.bin, labels/<ts>.json, poses.json}."""
+    from ss3dctl.datasets.av2 import ingest_av2
+
+    summary = ingest_av2(root, out, per_shard=per_shard, executor=executor, force=force)
+    if not finished(summary):
+        return
+    click.echo(f"ingested Argoverse 2 into {out}")
     print_summary(summary)
 
 
@@ -113,15 +205,22 @@ def ingest_kitti_cmd(root, out, split, per_shard, workers):
 @click.option("--azimuth-fov", type=click.FloatRange(1, 360), default=360.0, show_default=True,
               help="Horizontal field of view in degrees, centred on +x (180 = the front half).")
 @click.option("--per-shard", type=click.IntRange(1), default=32, show_default=True, help="Scenes per shard.")
-@workers_option
+@click.option("--world", type=click.Choice(["kind", "street"]), default="kind", show_default=True,
+              help="kind = the original world; street = the harder one (ignored vans/trucks/buses, parked rows, "
+                   "unlabeled bicycles and pedestrian-sized clutter, far objects, crowded scenes).")
 @quiet_option
 @reports_errors
-def synth(scenes, seed, out, frames_per_sequence, azimuth_fov, per_shard, workers):
+@engine_options
+def synth(scenes, seed, out, frames_per_sequence, azimuth_fov, per_shard, world, executor, force):
     """Generate synthetic LiDAR scenes with full ground truth (ray-cast, 64 beams)."""
     from ss3dctl.datasets.synth import SynthConfig, synthesize
+    from ss3dctl.datasets.world import world_named
 
-    config = SynthConfig(scenes=scenes, seed=seed, frames_per_sequence=frames_per_sequence, azimuth_fov_deg=azimuth_fov, scenes_per_shard=per_shard)
-    summary = synthesize(out, config, workers=workers)
+    config = SynthConfig(scenes=scenes, seed=seed, frames_per_sequence=frames_per_sequence, azimuth_fov_deg=azimuth_fov,
+                         scenes_per_shard=per_shard, world=world_named(world))
+    summary = synthesize(out, config, executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"synthesised {scenes} scenes into {out}")
     print_summary(summary)
 
@@ -129,19 +228,22 @@ def synth(scenes, seed, out, frames_per_sequence, azimuth_fov, per_shard, worker
 @main.command(context_settings=CONTEXT)
 @click.argument("in_dir", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output (sparse) dataset folder.")
-@click.option("--per-scene", type=int, default=1, show_default=True, help="Boxes kept per labeled scene (K).")
-@click.option("--strategy", type=click.Choice(["random", "easy", "hard"]), default="random", show_default=True)
-@click.option("--labeled-fraction", type=float, default=1.0, show_default=True, help="Share of scenes that keep boxes.")
-@click.option("--noise-ratio", type=float, default=0.0, show_default=True, help="Share of kept boxes perturbed to IoU 0.45-0.55.")
+@click.option("--per-scene", type=int, default=ConfigDefault("ss3dctl.steps.sparsify:SparsifyConfig", "per_scene"), show_default=True, help="Boxes kept per labeled scene (K).")
+@click.option("--strategy", type=click.Choice(["random", "easy", "hard"]), default=ConfigDefault("ss3dctl.steps.sparsify:SparsifyConfig", "strategy"), show_default=True)
+@click.option("--labeled-fraction", type=float, default=ConfigDefault("ss3dctl.steps.sparsify:SparsifyConfig", "labeled_fraction"), show_default=True, help="Share of scenes that keep boxes.")
+@click.option("--noise-ratio", type=float, default=ConfigDefault("ss3dctl.steps.sparsify:SparsifyConfig", "noise_ratio"), show_default=True, help="Share of kept boxes perturbed to IoU 0.45-0.55.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @quiet_option
 @reports_errors
-def sparsify(in_dir, out, per_scene, strategy, labeled_fraction, noise_ratio, seed):
+@engine_options
+def sparsify(in_dir, out, per_scene, strategy, labeled_fraction, noise_ratio, seed, executor, force):
     """Keep K boxes per scene (the sparse split), write the initial instance bank and cost report."""
     from ss3dctl.steps.sparsify import SparsifyConfig, sparsify as run
 
     config = SparsifyConfig(per_scene=per_scene, strategy=strategy, labeled_fraction=labeled_fraction, noise_ratio=noise_ratio, seed=seed)
-    summary = run(in_dir, out, config)
+    summary = run(in_dir, out, config, executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"sparse split in {out}: kept {summary['kept_total']} of {summary['class_boxes_total']} boxes "
                f"(annotation cost {100 * summary['annotation_cost']:.1f}%)")
     print_summary(summary, ["scenes", "labeled_scenes", "unlabeled_scenes", "kept", "dropped", "perturbed", "shards_skipped"])
@@ -167,7 +269,8 @@ def view(dataset, scene_id, out, tables):
 @reports_errors
 def schemas_cmd(out):
     """Write the Arrow schema of every table as JSON (the machine-readable data contract)."""
-    from ss3dctl.schema import TABLES, schema_as_json
+    from ss3dctl.tables.common import schema_as_json
+    from ss3dctl.tables.registry import TABLES
 
     out.mkdir(parents=True, exist_ok=True)
     for name in TABLES:
@@ -177,23 +280,29 @@ def schemas_cmd(out):
 
 # ------------------------------------------------------------------ detector
 
+_PRETRAIN = "ss3dctl.detector.fit:TrainConfig"  # pretrain's defaults
+_TRAIN = "ss3dctl.steps.train:ROUND_TRAINING"  # a round's training defaults
+_SAMPLING = "ss3dctl.gt_sampling:SamplingConfig"  # compose's GT-sampling defaults
+
 
 @main.command(context_settings=CONTEXT)
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder (student.pt, teacher.pt, logs).")
-@click.option("--epochs", type=click.IntRange(1), default=20, show_default=True)
-@click.option("--detector-size", type=click.Choice(["micro", "tiny", "small"]), default="small", show_default=True)
-@click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)
-@click.option("--lr", type=float, default=3e-3, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True)
+@click.option("--epochs", type=click.IntRange(1), default=ConfigDefault(_PRETRAIN, "epochs"), show_default=True)
+@click.option("--detector-size", type=click.Choice(["micro", "tiny", "small"]), default=ConfigDefault(_PRETRAIN, "size"), show_default=True)
+@click.option("--batch-size", type=click.IntRange(1), default=ConfigDefault(_PRETRAIN, "batch_size"), show_default=True)
+@click.option("--lr", type=float, default=ConfigDefault(_PRETRAIN, "lr"), show_default=True)
+@click.option("--seed", type=int, default=ConfigDefault(_PRETRAIN, "seed"), show_default=True)
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=ConfigDefault(_PRETRAIN, "precision"), show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=ConfigDefault(_PRETRAIN, "device"), show_default=True,
+              help="auto: CUDA when torch sees one.")
 @quiet_option
 @reports_errors
-def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precision):
+def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precision, device):
     """Train the detector from scratch on a (sparse) dataset (Algorithm 1, line 2)."""
-    from ss3dctl.detector.fit import TrainConfig, pretrain as run
+    from ss3dctl.steps.pretrain import TrainConfig, pretrain as run
 
-    config = TrainConfig(epochs=epochs, size=detector_size, batch_size=batch_size, lr=lr, seed=seed, precision=precision)
+    config = TrainConfig(epochs=epochs, size=detector_size, batch_size=batch_size, lr=lr, seed=seed, precision=precision, device=device)
     summary = run(dataset, out, config)
     click.echo(f"pretrained detector in {out}")
     print_summary(summary)
@@ -204,19 +313,23 @@ def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precisio
 @click.option("--init", required=True, type=click.Path(path_type=Path),
               help="Run folder with student.pt and teacher.pt to continue (or one checkpoint for both).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Run folder.")
-@click.option("--epochs", type=click.IntRange(1), default=10, show_default=True)
-@click.option("--batch-size", type=click.IntRange(1), default=4, show_default=True)
-@click.option("--lr", type=float, default=1.5e-3, show_default=True)
-@click.option("--ema", "ema_alpha", type=float, default=0.999, show_default=True, help="Teacher EMA coefficient alpha.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True)
+@click.option("--epochs", type=click.IntRange(1), default=ConfigDefault(_TRAIN, "epochs"), show_default=True)
+@click.option("--batch-size", type=click.IntRange(1), default=ConfigDefault(_TRAIN, "batch_size"), show_default=True)
+@click.option("--lr", type=float, default=ConfigDefault(_TRAIN, "lr"), show_default=True)
+@click.option("--ema", "ema_alpha", type=float, default=ConfigDefault(_TRAIN, "ema_alpha"), show_default=True,
+              help="Teacher EMA coefficient alpha.")
+@click.option("--seed", type=int, default=ConfigDefault(_TRAIN, "seed"), show_default=True)
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=ConfigDefault(_TRAIN, "precision"), show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=ConfigDefault(_TRAIN, "device"), show_default=True,
+              help="auto: CUDA when torch sees one.")
 @quiet_option
 @reports_errors
-def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precision):
+def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precision, device):
     """Train the student on composed scenes, keeping the teacher as its EMA (architecture from --init)."""
-    from ss3dctl.detector.fit import TrainConfig, train as run
+    from ss3dctl.steps.train import ROUND_TRAINING, train as run
 
-    config = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, precision=precision, ema_alpha=ema_alpha)
+    config = dataclasses.replace(ROUND_TRAINING, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, precision=precision,
+                                 ema_alpha=ema_alpha, device=device)
     summary = run(list(datasets), out, init, config)
     click.echo(f"trained student/teacher in {out}")
     print_summary(summary)
@@ -227,23 +340,33 @@ def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precisio
 @click.option("--model", required=True, type=click.Path(path_type=Path), help="Checkpoint (.pt).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder (OUT/predictions).")
 @click.option("--no-nms", is_flag=True, help="Keep near-duplicate boxes (for background mining).")
-@click.option("--score-thresh", type=float, default=0.1, show_default=True)
+@click.option("--score-thresh", type=float, default=ConfigDefault("ss3dctl.detector.infer:PredictConfig", "score_thresh"), show_default=True)
 @click.option("--augment-seed", type=int, default=None, help="Predict on A(P) with this seed; store both frames.")
 @click.option("--round", "round_", type=int, default=0, show_default=True)
 @click.option("--pass-id", default=None, help="Pass name stored with each row (default: plain/aug/nonms).")
 @click.option("--max-dets", type=click.IntRange(1), default=None, help="Boxes kept per scene (default 100, 500 with --no-nms).")
+@click.option("--no-nms-out", type=click.Path(path_type=Path), default=None,
+              help="Also write the no-NMS predictions of the same forward pass here (for break-background).")
+@click.option("--no-nms-score-thresh", type=float, default=ConfigDefault("ss3dctl.steps.break_background:TAU_LOW"),
+              show_default=True, help="Score threshold of --no-nms-out (tau_low).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when torch sees one.")
 @quiet_option
 @reports_errors
-def predict(dataset, model, out, no_nms, score_thresh, augment_seed, round_, pass_id, max_dets):
+@engine_options
+def predict(dataset, model, out, no_nms, score_thresh, augment_seed, round_, pass_id, max_dets, no_nms_out, no_nms_score_thresh, device,
+            executor, force):
     """Run a checkpoint on a dataset's scenes and write the predictions table."""
-    from ss3dctl.detector.infer import PredictConfig, predict as run
+    from ss3dctl.steps.predict import PredictConfig, predict as run
 
     if pass_id is None:
         pass_id = "nonms" if no_nms else ("aug" if augment_seed is not None else "plain")
     caps = {} if max_dets is None else ({"nonms_max_dets": max_dets} if no_nms else {"max_dets": max_dets})
     config = PredictConfig(score_thresh=score_thresh, nms=not no_nms, augment_seed=augment_seed, round=round_, pass_id=pass_id, **caps)
-    summary = run(dataset, model, out, config)
-    click.echo(f"wrote predictions to {out}/predictions")
+    summary = run(dataset, model, out, config, nonms_out=no_nms_out, nonms_score_thresh=no_nms_score_thresh, executor=executor,
+                  force=force, device=device)
+    if not finished(summary):
+        return
+    click.echo(f"wrote predictions to {out}/predictions" + (f" and {no_nms_out}/predictions (no NMS)" if no_nms_out else ""))
     print_summary(summary)
 
 
@@ -254,13 +377,17 @@ def predict(dataset, model, out, no_nms, score_thresh, augment_seed, round_, pas
 @click.option("--split", type=click.Path(path_type=Path), help="KITTI: file of frame ids to evaluate.")
 @click.option("--pass-id", default=None, help="Only predictions of this pass (default: all rows in the original frame).")
 @click.option("--json", "json_out", type=click.Path(path_type=Path), help="Write the AP table as JSON here.")
+@click.option("--force", is_flag=True, help="Replace an existing --json file.")
 @quiet_option
 @reports_errors
-def eval_cmd(gt, pred, fmt, split, pass_id, json_out):
+def eval_cmd(gt, pred, fmt, split, pass_id, json_out, force):
     """KITTI-protocol AP (3D and BEV, R40 and R11, easy/moderate/hard) for Car, Pedestrian, Cyclist."""
-    from ss3dctl.evaluation import evaluate_kitti_dirs, evaluate_dataset
-    from ss3dctl.evaluate import format_table
+    from ss3dctl.eval.entry import evaluate_kitti_dirs, evaluate_dataset
+    from ss3dctl.eval.ap import format_table
+    from ss3dctl.outputs import check_file_output
 
+    if json_out:
+        check_file_output(json_out, force)
     if fmt == "kitti":
         results = evaluate_kitti_dirs(gt, pred, split)
     else:
@@ -273,6 +400,29 @@ def eval_cmd(gt, pred, fmt, split, pass_id, json_out):
         click.echo(f"wrote {json_out}")
 
 
+@main.command(context_settings=CONTEXT)
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--model", required=True, type=click.Path(path_type=Path), help="Checkpoint (.pt) of the detector to review with.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder (review table, index.html, items/).")
+@click.option("--bank", type=click.Path(path_type=Path), default=None, help="Review this bank's instances (on DATASET's scenes) instead of the labels.")
+@click.option("--top", type=click.IntRange(1), default=None, help="Items on the page (default 200; the table holds all).")
+@click.option("--min-missing-score", type=click.FloatRange(0, 1), default=None, help="Detections listed as missing labels need this score (default 0.3).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when torch sees one.")
+@quiet_option
+@reports_errors
+@engine_options
+def review(dataset, model, out, bank, top, min_missing_score, device, executor, force):
+    """Rank suspected label errors (missing labels, labels the detector does not support) into a table and an offline page."""
+    from ss3dctl.steps.review import ReviewConfig, review as run
+
+    given = {k: v for k, v in {"top": top, "min_missing_score": min_missing_score}.items() if v is not None}
+    summary = run(dataset, model, out, ReviewConfig(**given), bank=bank, device=device, executor=executor, force=force)
+    if not finished(summary):
+        return
+    click.echo(f"review: {summary['items']} items, top {summary['shown']} on {summary['page']}")
+    print_summary(summary, ["by_reason", "labels_reviewed", "labels_not_reviewed", "detections", "shards_reused"])
+
+
 # ------------------------------------------------------------------ the loop
 
 
@@ -282,13 +432,21 @@ def eval_cmd(gt, pred, fmt, split, pass_id, json_out):
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="d0.json to write.")
 @click.option("--min-score", type=float, default=0.3, show_default=True, help="Boxes counted in the mean.")
 @click.option("--round", "round_", type=int, default=None, help="Require predictions of this round.")
+@click.option("--force", is_flag=True, help="Replace an existing --out file.")
+@click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True, help="Local worker processes (cores/N threads each).")
+@click.option("--executor", "executor_kind", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--ray-address", default=None, help="Ray cluster to join (default: start a local Ray).")
 @quiet_option
 @reports_errors
-def init_density_cmd(predictions, dataset, out, min_score, round_):
+def init_density_cmd(predictions, dataset, out, min_score, round_, force, workers, executor_kind, ray_address):
     """d0 per class: mean points in the pretrained detector's boxes (Eq. con:init, once after pretrain)."""
-    from ss3dctl.steps.mine import init_density
+    from ss3dctl.outputs import check_file_output
+    from ss3dctl.executor import ExecutorConfig
+    from ss3dctl.steps.init_density import init_density
 
-    result = init_density(dataset, predictions, out, min_score=min_score, round_=round_)
+    check_file_output(out, force)
+    executor = ExecutorConfig(workers=workers, kind=executor_kind, ray_address=ray_address)
+    result = init_density(dataset, predictions, out, min_score=min_score, round_=round_, executor=executor)
     click.echo(f"wrote {out}")
     print_summary(result, ["d0", "boxes", "fallback_to_bank"])
 
@@ -305,25 +463,54 @@ def init_density_cmd(predictions, dataset, out, min_score, round_):
 @click.option("--no-dlf", is_flag=True, help="Switch off dynamic loss-based filtering.")
 @click.option("--no-dcs", is_flag=True, help="Switch off dynamic consistency-guided suppression.")
 @click.option("--no-dcf", is_flag=True, help="Switch off density-aware curriculum filtering.")
-@click.option("--min-score", type=float, default=0.1, show_default=True, help="Candidates need at least this score.")
-@click.option("--max-cls-loss", type=click.FloatRange(min=0, min_open=True), default=0.6931471805599453, show_default="0.693 = -ln 0.5",
+@click.option("--min-score", type=float, default=ConfigDefault("ss3dctl.steps.mine:MineConfig", "min_score"), show_default=True, help="Candidates need at least this score.")
+@click.option("--max-cls-loss", type=click.FloatRange(min=0, min_open=True), default=ConfigDefault("ss3dctl.steps.mine:MineConfig", "max_cls_loss"), show_default="0.693 = -ln 0.5",
               help="Cap on the adaptive lambda_u.")
-@click.option("--max-reg-loss", type=click.FloatRange(0, 1, min_open=True), default=0.5, show_default=True,
+@click.option("--max-reg-loss", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault("ss3dctl.steps.mine:MineConfig", "max_reg_loss"), show_default=True,
               help="Cap on the adaptive lambda_v (1 - paired IoU).")
 @click.option("--teacher", type=click.Path(path_type=Path), default=None,
               help="The round's teacher checkpoint: refuse predictions another model made.")
 @quiet_option
 @reports_errors
-def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss, teacher):
+@engine_options
+def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss, teacher,
+         executor, force):
     """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
-    from ss3dctl.predictions import teacher_model_id
+    from ss3dctl.tables.predictions import teacher_model_id
     from ss3dctl.steps.mine import MineConfig, mine as run
 
     config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score,
                         max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss, teacher_id=teacher_model_id(teacher))
-    summary = run(dataset, bank, plain, aug, d0_path, out, config)
+    summary = run(dataset, bank, plain, aug, d0_path, out, config, executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"round {round_}: mined {summary['selected_total']} of {summary['candidates']} candidates; bank {summary['bank_before']} -> {summary['bank_after']}")
     print_summary(summary, ["selected", "dropped"])
+
+
+@main.command("refine-temporal", context_settings=CONTEXT)
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of this round (mine's output).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder (OUT/bank, OUT/refinement).")
+@click.option("--round", "round_", required=True, type=click.IntRange(1), help="This round t.")
+@click.option("--iou-threshold", type=click.FloatRange(0, 1, min_open=True), default=0.1, show_default=True, help="BEV IoU a track match needs.")
+@click.option("--max-age", type=click.IntRange(0), default=2, show_default=True, help="Frames a track may go unmatched.")
+@click.option("--anchor", type=click.Choice(["centre", "near_face"]), default="centre", show_default=True,
+              help="What stays in place when a box is resized (then clamped to cover its points).")
+@quiet_option
+@reports_errors
+@engine_options
+def refine_temporal_cmd(dataset, bank, out, round_, iou_threshold, max_age, anchor, executor, force):
+    """Track bank instances across each sequence and align their sizes within a track (appendix, Algorithm "refine")."""
+    from ss3dctl.steps.refine_temporal import RefineConfig, TrackerConfig, refine_temporal
+
+    config = RefineConfig(round=round_, tracker=TrackerConfig(iou_threshold=iou_threshold, max_age=max_age), anchor=anchor)
+    summary = refine_temporal(dataset, bank, out, config, executor=executor, force=force)
+    if not finished(summary):
+        return
+    click.echo(f"round {round_}: {summary['tracks']} tracks; resized {summary['resized']}, moved {summary['moved']}, "
+               f"unchanged {summary['unchanged']} of {summary['instances']} instances")
+    print_summary(summary, ["tracks_per_class", "tracks_with_annotation", "by_reason", "points_do_not_fit"])
 
 
 @main.command("break-background", context_settings=CONTEXT)
@@ -332,21 +519,24 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
 @click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of this round.")
 @click.option("--out", required=True, type=click.Path(path_type=Path))
 @click.option("--round", "round_", required=True, type=click.IntRange(1))
-@click.option("--margin", type=float, default=0.0, show_default=True, help="Metres added around predicted boxes.")
-@click.option("--score-thresh", type=float, default=0.01, show_default=True, help="tau_low.")
+@click.option("--margin", type=float, default=ConfigDefault("ss3dctl.steps.break_background:BackgroundConfig", "margin"), show_default=True, help="Metres added around predicted boxes.")
+@click.option("--score-thresh", type=float, default=ConfigDefault("ss3dctl.steps.break_background:BackgroundConfig", "score_thresh"), show_default=True, help="tau_low.")
 @click.option("--keep-points", is_flag=True, help="Delete nothing (ablation: no reliable background mining).")
 @click.option("--teacher", type=click.Path(path_type=Path), default=None,
               help="The round's teacher checkpoint: refuse predictions another model made.")
 @quiet_option
 @reports_errors
-def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh, keep_points, teacher):
+@engine_options
+def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh, keep_points, teacher, executor, force):
     """Delete points in every low-threshold prediction, put the bank's instances back (Algorithm 3)."""
-    from ss3dctl.predictions import teacher_model_id
-    from ss3dctl.steps.background import BackgroundConfig, break_background
+    from ss3dctl.tables.predictions import teacher_model_id
+    from ss3dctl.steps.break_background import BackgroundConfig, break_background
 
     config = BackgroundConfig(score_thresh=score_thresh, margin=margin, round=round_, delete_predicted=not keep_points,
                               teacher_id=teacher_model_id(teacher))
-    summary = break_background(dataset, pred, bank, out, config)
+    summary = break_background(dataset, pred, bank, out, config, executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"broke {summary['scenes']} scenes into {out}: deleted {summary['points_deleted']} points, restored {summary['points_restored']}")
     print_summary(summary, ["predicted_boxes", "bank_instances", "deleted_share", "shards_skipped"])
 
@@ -356,21 +546,24 @@ def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh,
 @click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of this round.")
 @click.option("--out", required=True, type=click.Path(path_type=Path))
 @click.option("--round", "round_", required=True, type=click.IntRange(1))
-@click.option("--variants", type=click.IntRange(1), default=2, show_default=True, help="Composed scenes per broken scene.")
+@click.option("--variants", type=click.IntRange(1), default=ConfigDefault("ss3dctl.steps.compose:ComposeConfig", "variants"), show_default=True, help="Composed scenes per broken scene.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--min-points", type=click.IntRange(0), default=5, show_default=True, help="Sampled instances need this many points.")
-@click.option("--cars", type=click.IntRange(0), default=15, show_default=True, help="Cars wanted per scene.")
-@click.option("--pedestrians", type=click.IntRange(0), default=10, show_default=True)
-@click.option("--cyclists", type=click.IntRange(0), default=10, show_default=True)
+@click.option("--min-points", type=click.IntRange(0), default=ConfigDefault(_SAMPLING, "min_points"), show_default=True, help="Sampled instances need this many points.")
+@click.option("--cars", type=click.IntRange(0), default=ConfigDefault(_SAMPLING, "targets", "Car"), show_default=True, help="Cars wanted per scene.")
+@click.option("--pedestrians", type=click.IntRange(0), default=ConfigDefault(_SAMPLING, "targets", "Pedestrian"), show_default=True)
+@click.option("--cyclists", type=click.IntRange(0), default=ConfigDefault(_SAMPLING, "targets", "Cyclist"), show_default=True)
 @quiet_option
 @reports_errors
-def compose(broken, bank, out, round_, variants, seed, min_points, cars, pedestrians, cyclists):
+@engine_options
+def compose(broken, bank, out, round_, variants, seed, min_points, cars, pedestrians, cyclists, executor, force):
     """GT-sample bank instances into broken scenes: confident fully-annotated scenes."""
     from ss3dctl.gt_sampling import SamplingConfig
     from ss3dctl.steps.compose import ComposeConfig, compose as run
 
     sampling = SamplingConfig(targets=(("Car", cars), ("Pedestrian", pedestrians), ("Cyclist", cyclists)), min_points=min_points)
-    summary = run(broken, bank, out, ComposeConfig(variants=variants, seed=seed, sampling=sampling, round=round_))
+    summary = run(broken, bank, out, ComposeConfig(variants=variants, seed=seed, sampling=sampling, round=round_), executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"composed {summary['scenes_out']} scenes from {summary['scenes_in']} into {out}")
     print_summary(summary, ["bank_instances", "pasted", "shards_skipped"])
 
@@ -386,15 +579,20 @@ def export() -> None:
 @click.option("--table", default="boxes", show_default=True, help="Box table to write as labels.")
 @click.option("--augment-seed", type=int, default=None, help="Write A(P) (no labels) for an external augmented pass.")
 @click.option("--allow-x-flip", is_flag=True, help="Let A flip x (only for a 360-degree external detector).")
+@click.option("--split", "split_file", type=click.Path(path_type=Path), help="Lines '<scene_id> train|val|test', every scene once.")
+@click.option("--val-fraction", type=float, default=None, help="Share of scene groups for val.txt without --split (default 0.1).")
+@click.option("--fov", type=click.Choice(["camera", "all"]), default=None, help="camera (default): leave out boxes outside the image; all: keep them.")
 @quiet_option
 @reports_errors
-def export_kitti_cmd(dataset, out, table, augment_seed, allow_x_flip):
+def export_kitti_cmd(dataset, out, table, augment_seed, allow_x_flip, split_file, val_fraction, fov):
     """Export scenes and boxes as training/{velodyne,label_2,calib,image_2} + ImageSets (OpenPCDet)."""
-    from ss3dctl.interop import export_kitti
+    from ss3dctl.interop import ExportConfig, export_kitti
 
-    summary = export_kitti(dataset, out, table=table, augment_seed=augment_seed, forward_only=not allow_x_flip)
+    given = {"val_fraction": val_fraction, "fov": fov, "split_file": None if split_file is None else str(split_file)}
+    config = ExportConfig(table=table, augment_seed=augment_seed, forward_only=not allow_x_flip, **{k: v for k, v in given.items() if v is not None})
+    summary = export_kitti(dataset, out, config)
     click.echo(f"exported {summary['scenes']} scenes to {out}")
-    print_summary(summary, ["boxes", "ids"])
+    print_summary(summary, ["splits", "boxes", "outside_camera", "empty_scenes", "difficulty_differs_from_table", "ids"])
 
 
 @main.group("import-predictions", context_settings=CONTEXT)
@@ -441,16 +639,16 @@ def report(run_dir, dataset):
 @click.argument("run_dir", type=click.Path(path_type=Path))
 @reports_errors
 def check_run_cmd(run_dir):
-    """Verify a run: every file's schema, every manifest, and that the bank only grows."""
+    """Verify a run: manifests and checksums, every file's schema, JSON files, checkpoints, a bank that only grows."""
     from ss3dctl.checks import check_run
 
     result = check_run(run_dir)
+    for problem in result["problems"]:
+        click.echo(f"problem: {problem}", err=True)
+    if result["problems"]:
+        raise StepFailed(f"{run_dir}: {len(result['problems'])} problem(s) found")
     click.echo(f"run {run_dir} is sound: {result['parquet_files']} Parquet files, {result['manifests']} manifests, "
-               f"bank sizes by round {result['bank_sizes']}")
-
-
-def _entry() -> None:  # pragma: no cover - console script shim
-    main()
+               f"{result['json_files']} JSON files, {result['checkpoints']} checkpoints, bank sizes by round {result['bank_sizes']}")
 
 
 if __name__ == "__main__":  # pragma: no cover

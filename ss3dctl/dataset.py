@@ -8,16 +8,8 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.records import (
-    DEFAULT_SCENES_PER_SHARD,
-    Boxes,
-    Scene,
-    boxes_from_arrow,
-    boxes_to_table,
-    concat_boxes,
-    scenes_from_arrow,
-    scenes_to_table,
-)
+from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, concat_boxes
+from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
 
 
@@ -96,7 +88,7 @@ class DatasetStats:
     def __init__(self) -> None:
         from collections import Counter
 
-        from ss3dctl.schema import CLASSES
+        from ss3dctl.tables.common import CLASSES
 
         self.scenes = 0
         self.points = 0
@@ -147,15 +139,3 @@ class DatasetStats:
             "boxes_zero_points_per_label": dict(sorted(self.zero_points.items())),
             "ignored_boxes": int(self.difficulty.get("ignored", 0)),
         }
-
-
-def scene_shard_done(out: StepOutput, index: int) -> bool:
-    """Both halves of an aligned scenes/boxes shard are complete files of ``out``'s step."""
-    return out.complete("scenes", index) and out.complete("boxes", index)
-
-
-def read_back_shard(out: StepOutput, index: int) -> tuple[list[int], Boxes]:
-    """Point counts and boxes of a shard ``out`` already wrote (a rerun's summary counts them)."""
-    scenes = read_shard(out.path("scenes", index), "scenes", columns=["num_points"])
-    boxes = boxes_from_arrow(read_shard(out.path("boxes", index), "boxes"))
-    return scenes.column("num_points").to_pylist(), boxes

@@ -1,51 +1,176 @@
-"""Run a pure per-shard function over tasks, locally.
+"""Run a pure per-shard function over tasks: in this process, on a local process pool, or as Ray tasks.
 
-The per-shard function is the unit a distributed executor would schedule: it takes a picklable task
-(shard in) and returns a picklable result (shard out), with no shared state. ``workers=1`` runs in
-this process (easier to debug, no pickling); ``workers>1`` uses a process pool.
+The per-shard function takes a picklable task and returns a picklable result, with no shared state,
+so any executor gives the same files. ``workers=1`` runs in this process (easy to debug, no pickling);
+``workers>1`` uses a process pool whose workers each get ``max(1, cores // workers)`` torch, numba
+and BLAS threads, so N workers never oversubscribe the machine. ``kind="ray"`` submits every task
+to a Ray cluster (``ray_address``, or a local Ray started here); ``ray`` is an optional extra
+(``pip install -e '.[ray]'``) imported only then. ``rank``/``world_size`` (for clusters without Ray)
+are applied by the engine: ``tasks[rank::world_size]`` of the sorted task list run here.
 """
 
 from __future__ import annotations
 
-from collections import deque
-from concurrent.futures import ProcessPoolExecutor
+import os
+import sys
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence, TypeVar
 
+from ss3dctl.errors import ConfigError
 from ss3dctl.progress import progress
 
 Task = TypeVar("Task")
 Result = TypeVar("Result")
 
-
-def shard_slice(items: Sequence, rank: int, world_size: int) -> list:
-    """The items this rank owns: ``sorted(items)[rank::world_size]``."""
-    if world_size < 1 or not 0 <= rank < world_size:
-        raise ValueError(f"rank {rank} out of range for world size {world_size}")
-    return list(sorted(items))[rank::world_size]
+EXECUTORS = ("local", "ray")
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
 
 
-def run_tasks(fn: Callable[[Task], Result], tasks: Sequence[Task], workers: int = 1, desc: str = "", unit: str = "shard") -> Iterator[Result]:
-    """Yield ``fn(task)`` for each task, in task order, with a progress bar.
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Where a step's shards run. Never part of a result's identity: every executor writes the same bytes."""
 
-    At most ``2 * workers`` tasks are in flight, so finished results cannot pile up in memory
-    while the caller is still writing earlier ones.
+    workers: int = 1
+    kind: str = "local"
+    ray_address: str | None = None
+    rank: int = 0
+    world_size: int = 1
+
+    def __post_init__(self) -> None:
+        if int(self.workers) < 1:
+            raise ConfigError(f"--workers must be >= 1, got {self.workers}")
+        if self.kind not in EXECUTORS:
+            raise ConfigError(f"--executor must be one of {', '.join(EXECUTORS)}, got '{self.kind}'")
+        if int(self.world_size) < 1 or not 0 <= int(self.rank) < int(self.world_size):
+            raise ConfigError(f"--rank {self.rank} is out of range for --world-size {self.world_size} (0 <= rank < world size)")
+        if self.ray_address is not None and self.kind != "ray":
+            raise ConfigError("--ray-address needs --executor ray")
+
+
+def available_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def threads_per_worker(workers: int) -> int:
+    return max(1, available_cores() // max(1, int(workers)))
+
+
+def bound_threads(threads: int) -> None:
+    """Bound this process's compute threads: environment first (read when torch/numba/BLAS load),
+    then the libraries already loaded."""
+    for name in THREAD_ENV:
+        os.environ[name] = str(int(threads))
+    bound_loaded_libraries(threads)
+
+
+def bound_loaded_libraries(threads: int) -> None:
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(threads))
+    if "numba" in sys.modules:
+        numba = sys.modules["numba"]
+        try:
+            numba.set_num_threads(max(1, min(int(threads), int(numba.config.NUMBA_NUM_THREADS))))
+        except (AttributeError, ValueError):  # pragma: no cover - numba without a threading layer
+            pass
+
+
+def _call_bounded(fn: Callable, task, threads: int):
+    bound_loaded_libraries(threads)  # the task's unpickling may have loaded torch or numba just now
+    return fn(task)
+
+
+def execute(fn: Callable[[Task], Result], tasks: Sequence[Task], config: ExecutorConfig = ExecutorConfig(), desc: str = "",
+            unit: str = "shard", keyed: bool = False) -> Iterator:
+    """Yield ``fn(task)`` for every task as each finishes (any order), with a progress bar.
+
+    ``keyed``: tasks are ``(key, task)`` pairs and ``(key, fn(task))`` pairs are yielded.
     """
-    if workers <= 1 or len(tasks) <= 1:
-        for task in progress(tasks, desc=desc, total=len(tasks), unit=unit):
-            yield fn(task)
-        return
+    tasks = list(tasks)
+    if not tasks:
+        return iter(())
+    if config.kind == "ray":
+        it = _ray(fn, tasks, config, keyed)
+    elif int(config.workers) <= 1 or len(tasks) == 1:
+        it = ((t[0], fn(t[1])) if keyed else fn(t) for t in tasks)
+    else:
+        it = _pool(fn, tasks, int(config.workers), keyed)
+    return progress(it, desc=desc, total=len(tasks), unit=unit)
+
+
+def _pool(fn, tasks, workers: int, keyed: bool) -> Iterator:
     import multiprocessing as mp
 
-    def ordered() -> Iterator[Result]:
-        ctx = mp.get_context("forkserver")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            pending: deque = deque()
-            it = iter(tasks)
-            for task in it:
-                pending.append(pool.submit(fn, task))
-                if len(pending) >= 2 * workers:
-                    yield pending.popleft().result()
-            while pending:
-                yield pending.popleft().result()
+    threads = threads_per_worker(workers)
+    ctx = mp.get_context("forkserver")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=bound_threads, initargs=(threads,)) as pool:
+        pending: dict = {}
+        it = iter(tasks)
+        # At most 2 * workers tasks in flight: results cannot pile up while earlier ones are consumed.
+        for item in it:
+            key, task = item if keyed else (None, item)
+            pending[pool.submit(_call_bounded, fn, task, threads)] = key
+            if len(pending) >= 2 * workers:
+                break
+        try:
+            yield from _drain(pool, pending, it, fn, threads, keyed)
+        except BaseException:
+            pool.shutdown(wait=True, cancel_futures=True)  # a failed shard stops the rest before rollback
+            raise
 
-    yield from progress(ordered(), desc=desc, total=len(tasks), unit=unit)
+
+def _drain(pool, pending: dict, it, fn, threads: int, keyed: bool) -> Iterator:
+    while pending:
+        done, _ = wait(pending, return_when=FIRST_COMPLETED)
+        for future in done:
+            key = pending.pop(future)
+            result = future.result()
+            yield (key, result) if keyed else result
+            nxt = next(it, None)
+            if nxt is not None:
+                k2, t2 = nxt if keyed else (None, nxt)
+                pending[pool.submit(_call_bounded, fn, t2, threads)] = k2
+
+
+def require_ray():
+    """The ``ray`` module, or a one-line ConfigError saying how to install it (checked before any work)."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--executor ray needs the 'ray' package: pip install -e '.[ray]'") from None
+    return ray
+
+
+def _ray(fn, tasks, config: ExecutorConfig, keyed: bool) -> Iterator:
+    ray = require_ray()
+    started = False
+    if not ray.is_initialized():
+        env = {name: "1" for name in THREAD_ENV}  # one CPU per task (Ray's own default for OMP)
+        try:
+            ray.init(address=config.ray_address, runtime_env={"env_vars": env}, log_to_driver=False,
+                     include_dashboard=False, configure_logging=False)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            where = config.ray_address or "a local Ray"
+            raise ConfigError(f"could not start or reach {where}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}") from None
+        started = True
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(_call_bounded)
+        refs = {}
+        for item in tasks:
+            key, task = item if keyed else (None, item)
+            refs[remote.remote(fn, task, 1)] = key
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            key = refs.pop(done[0])
+            try:
+                result = ray.get(done[0])
+            except ray.exceptions.RayTaskError as exc:
+                cause = getattr(exc, "cause", None)
+                raise (cause if isinstance(cause, BaseException) else exc.as_instanceof_cause()) from None
+            yield (key, result) if keyed else result
+    finally:
+        if started:
+            ray.shutdown()

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
-from ss3dctl.schema import CLASSES
 
 DEFAULT_TARGETS: tuple[tuple[str, int], ...] = (("Car", 15), ("Pedestrian", 10), ("Cyclist", 10))
 
@@ -40,14 +40,41 @@ class InstancePool:
     boxes: np.ndarray
     points: list
     source: np.ndarray
+    num_points: np.ndarray | None = None  # (N,) len(points[i]); None: counted here once, not per sampled scene
+
+    def __post_init__(self) -> None:
+        if self.num_points is None:
+            self.num_points = np.array([len(p) for p in self.points], dtype=np.int64)
+        self._eligible: dict = {}  # (class, min_points) -> pool rows; built once, read for every scene
+        self._scene_code: dict | None = None
 
     def __len__(self) -> int:
         return len(self.label)
 
-    @staticmethod
-    def from_bank(table: pa.Table) -> "InstancePool":
-        from ss3dctl.shards import boxes_from_table, points_from_arrow
+    def eligible(self, cls: str, min_points: int, exclude_scene: str | None = None) -> np.ndarray:
+        """Rows of class ``cls`` with at least ``min_points`` points, not of ``exclude_scene``, in pool
+        order. The class mask is computed once per pool; the scene test compares integer codes, so a
+        draw costs no Python work per bank instance."""
+        key = (cls, int(min_points))
+        if key not in self._eligible:
+            self._eligible[key] = np.nonzero((self.label == cls) & (self.num_points >= min_points))[0]
+        rows = self._eligible[key]
+        if exclude_scene is None or len(rows) == 0:
+            return rows
+        if self._scene_code is None:
+            names, codes = np.unique(self.scene_id.astype(str), return_inverse=True)
+            self._scene_code = {"codes": codes.reshape(-1), "of": {str(n): i for i, n in enumerate(names)}}
+        code = self._scene_code["of"].get(exclude_scene, -1)
+        return rows[self._scene_code["codes"][rows] != code]
 
+    @staticmethod
+    def from_bank(table: pa.Table, where: str = "bank table") -> "InstancePool":
+        """The pool of a whole ``bank`` table (its shards were validated on read; a repeated
+        instance_id across them is refused here, one SchemaError line)."""
+        from ss3dctl.tables.common import check_unique
+        from ss3dctl.tables.common import boxes_from_table, points_from_arrow
+
+        check_unique(table, "bank", where)
         return InstancePool(
             instance_id=np.asarray(table.column("instance_id").to_pylist(), dtype=object),
             scene_id=np.asarray(table.column("scene_id").to_pylist(), dtype=object),
@@ -55,6 +82,7 @@ class InstancePool:
             boxes=boxes_from_table(table),
             points=points_from_arrow(table.column("points")),
             source=np.asarray(table.column("source").to_pylist(), dtype=object),
+            num_points=pc.list_value_length(table.column("points")).to_numpy(zero_copy_only=False).astype(np.int64),
         )
 
     def world_points(self, i: int) -> np.ndarray:
@@ -87,14 +115,11 @@ def sample_into_scene(
     labels = np.asarray(labels, dtype=object)
     occupied = [np.asarray(boxes, np.float64).reshape(-1, 7)]
     chosen: list[int] = []
-    counts = np.array([len(p) for p in pool.points], dtype=np.int64) if len(pool) else np.zeros(0, np.int64)
     for cls, target in config.targets:
         need = int(target) - int((labels == cls).sum())
         if need <= 0:
             continue
-        eligible = np.nonzero((pool.label == cls) & (counts >= config.min_points))[0]
-        if exclude_scene is not None and len(eligible):
-            eligible = eligible[pool.scene_id[eligible] != exclude_scene]
+        eligible = pool.eligible(cls, config.min_points, exclude_scene)
         if len(eligible) == 0:
             continue
         draws = rng.choice(eligible, size=min(need, len(eligible)), replace=False)
@@ -115,10 +140,3 @@ def sample_into_scene(
         scene_points = points[~under]
     new_points = np.concatenate([scene_points] + [pool.world_points(i) for i in chosen_arr]).astype(np.float32)
     return Pasted(new_points, pasted_boxes, pool.label[chosen_arr], chosen_arr)
-
-
-def class_targets(targets: tuple[tuple[str, int], ...]) -> dict[str, int]:
-    unknown = [c for c, _ in targets if c not in CLASSES]
-    if unknown:
-        raise ValueError(f"unknown class in sampling targets: {unknown[0]}")
-    return dict(targets)

@@ -1,20 +1,39 @@
 """The door to any other detector: KITTI-format export of a curated dataset, import of KITTI results.
 
-``export kitti DATASET --out ROOT`` writes a KITTI object root OpenPCDet can train on::
+``export kitti DATASET --out ROOT`` writes a KITTI object root that OpenPCDet's (and
+mmdetection3d's) KITTI preparation reads as is::
 
     ROOT/training/velodyne/<id>.bin   float32 x, y, z, intensity (the dataset's, e.g. composed, points)
-    ROOT/training/label_2/<id>.txt    the dataset's boxes of Car/Pedestrian/Cyclist, camera frame
+    ROOT/training/label_2/<id>.txt    every label line of the scene (Car, Van, DontCare, ...), camera frame
     ROOT/training/calib/<id>.txt      the scene's calib, or a KITTI-like default for LiDAR-only data
-    ROOT/training/image_2/<id>.png    a blank 1242x375 image (KITTI tools read the image size)
-    ROOT/ImageSets/train.txt          the ids
+    ROOT/training/image_2/<id>.png    a blank RGB 1242x375 image (KITTI tools read the image size)
+    ROOT/testing/...                  the same for the scenes of the test split
+    ROOT/ImageSets/{train,val,test}.txt   the ids of each split (a file may be empty; all three exist)
     ROOT/scene_ids.txt                "<id> <scene_id>" per line (ids are the scene ids when they are
                                       already 6-digit KITTI ids, else sequential)
 
-With ``--augment-seed S`` the points are A(P) with the same per-scene A as ``predict
---augment-seed S`` and labels are omitted: run the external detector on it and import its results
-with the same seed to get the augmented pass the consistency criterion needs. As for the built-in
-detector, A never flips x for a forward-looking (KITTI front-view) detector; ``--allow-x-flip``
-draws that flip too, for a 360-degree detector.
+Labels. Each line carries the table's ``truncation``, ``occlusion`` and ``bbox_2d`` where the table
+has them (ingested KITTI); for boxes without them (composed scenes) they are computed as KITTI
+defines them (:mod:`ss3dctl.kitti_fields`). DontCare lines come last (OpenPCDet's info builder
+takes the first non-DontCare lines as the objects). A scene with no line at all gets one
+:data:`EMPTY_SCENE_LINE` (a DontCare far away with a zero-size 2D box): OpenPCDet's and
+mmdetection3d's readers need at least one line, and both drop DontCare from the objects. With
+``fov="camera"`` (default) a box with nothing in the camera image (a 360-degree scan's sides and
+back) is left out; ``fov="all"`` writes it too (2D box ``0 0 0 0``, truncation 1: ignored by
+KITTI's difficulty) for a 360-degree detector. The summary counts both, and the boxes whose
+difficulty as written differs from the table's.
+
+Splits. ``split_file`` lists ``<scene_id> train|val|test`` per line (``#`` comments, every scene
+exactly once); without one, ``val_fraction`` of the scene groups go to val, the rest to train, and
+test.txt is empty. A group is a sequence when the dataset has several (frames of one street stay
+together), else a source scene (composed variants ``<id>#k`` stay together); groups are drawn by
+a hash of their name, so the split does not depend on order.
+
+Files get mode ``0o666 & ~umask``. With ``augment_seed`` the points are A(P) with the same
+per-scene A as ``predict --augment-seed S`` and labels are omitted (every label file is the empty
+scene line): run the external detector on it and import its results with the same seed to get the
+augmented pass the consistency criterion needs. As for the built-in detector, A never flips x for a
+forward-looking (KITTI front-view) detector; ``--allow-x-flip`` draws that flip too.
 
 ``import-predictions kitti RESULT_DIR --dataset DATASET --out PRED_DIR`` reads OpenPCDet-style
 result files (16 columns, the 16th the score), converts them to LiDAR boxes with each scene's calib
@@ -24,27 +43,57 @@ and writes our ``predictions`` table (``pass_id`` "external").
 from __future__ import annotations
 
 import json
+import os
 import re
+import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.errors import InputError
-from ss3dctl.predictions import predictions_to_table
-from ss3dctl.records import boxes_from_arrow, scenes_from_arrow
-from ss3dctl.schema import CLASSES
+from ss3dctl.errors import ConfigError, InputError
+from ss3dctl.kitti_fields import DEFAULT_CALIB, IMAGE_SIZE, KittiFields, computed_fields, difficulty_of
+from ss3dctl.tables.predictions import predictions_to_table
+from ss3dctl.tables.boxes import Boxes, boxes_from_arrow
+from ss3dctl.tables.scenes import scenes_from_arrow
+from ss3dctl.tables.common import CLASSES
 from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
 
-IMAGE_SIZE = (1242, 375)  # width, height
+__all__ = ["DEFAULT_CALIB", "IMAGE_SIZE", "EMPTY_SCENE_LINE", "ExportConfig", "export_kitti", "kitti_lines",
+           "scene_label_lines", "import_kitti_predictions"]
 
-# A KITTI-like calibration for LiDAR-only data (camera 0.27 m behind... aligned with the LiDAR axes).
-DEFAULT_CALIB = {
-    "P2": [[721.5377, 0.0, 609.5593, 44.85728], [0.0, 721.5377, 172.854, 0.2163791], [0.0, 0.0, 1.0, 0.002745884]],
-    "R0_rect": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-    "Tr_velo_to_cam": [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0]],
-}
+SPLITS = ("train", "val", "test")
+SPLIT_FOLDER = {"train": "training", "val": "training", "test": "testing"}
+FOV_CHOICES = ("camera", "all")
+DONT_CARE = "DontCare"
+EMPTY_SCENE_LINE = "DontCare -1 -1 -10 0.00 0.00 0.00 0.00 -1 -1 -1 -1000 -1000 -1000 -10"
 
 _KITTI_ID = re.compile(r"^\d{6}$")
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Settings of ``export kitti`` (module docstring)."""
+
+    table: str = "boxes"
+    augment_seed: int | None = None
+    forward_only: bool = True
+    fov: str = "camera"
+    val_fraction: float = 0.1
+    split_file: str | None = None
+
+
+@dataclass
+class SceneLabels:
+    """One scene's label lines and what they hold."""
+
+    lines: list[str]
+    written: dict = field(default_factory=dict)  # label -> lines (DontCare included)
+    outside: int = 0  # boxes with nothing in the image (left out unless fov="all")
+    from_table: int = 0  # written boxes whose fields come from the table
+    computed: int = 0  # written boxes whose fields were computed
+    differs: int = 0  # written boxes whose difficulty as written differs from the table's
+    empty: bool = False
 
 
 def _blank_png() -> bytes:
@@ -53,123 +102,226 @@ def _blank_png() -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.new("L", IMAGE_SIZE, 0).save(buf, format="PNG", optimize=True)
+    Image.new("RGB", IMAGE_SIZE, (0, 0, 0)).save(buf, format="PNG", optimize=True)
     return buf.getvalue()
 
 
-def image_boxes(boxes: np.ndarray, calib) -> np.ndarray:
-    """Image boxes ``(N, 4) left, top, right, bottom`` of LiDAR boxes, clipped to the image."""
-    from ss3dctl.datasets.kitti import project_to_image
-    from ss3dctl.geometry.boxes import box_corners
+def _as_written(values) -> np.ndarray:
+    """The values a label file gives back: each one through its two-decimal text."""
+    arr = np.asarray(values, np.float64)
+    return np.array([float(f"{v:.2f}") for v in arr.reshape(-1)]).reshape(arr.shape)
 
-    out = np.zeros((len(boxes), 4))
+
+def _line(label, truncation, occlusion, alpha, bbox, cam, score=None) -> str:
+    x, y, z, h, w, l, ry = cam
+    fields = [label, f"{truncation:.2f}", str(int(occlusion)), f"{alpha:.2f}", *(f"{v:.2f}" for v in bbox),
+              f"{h:.2f}", f"{w:.2f}", f"{l:.2f}", f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{ry:.2f}"]
+    if score is not None:
+        fields.append(f"{score:.4f}")
+    return " ".join(fields)
+
+
+def _dont_care_line(bbox) -> str:
+    return "DontCare -1 -1 -10 " + " ".join(f"{v:.2f}" for v in bbox) + " -1 -1 -1 -1000 -1000 -1000 -10"
+
+
+def _camera(boxes: np.ndarray, calib) -> tuple[np.ndarray, np.ndarray]:
+    """Camera boxes ``(N, 7) [x, y, z, h, w, l, ry]`` and KITTI's observation angle alpha of LiDAR boxes."""
+    from ss3dctl.eval.kitti_format import lidar_to_camera_boxes
+    from ss3dctl.geometry.boxes import wrap_angle
+
     if len(boxes) == 0:
-        return out
-    corners = box_corners(boxes).reshape(-1, 3)
-    uv, depth = project_to_image(corners, calib)
-    uv = uv.reshape(len(boxes), 8, 2)
-    depth = depth.reshape(len(boxes), 8)
-    for i in range(len(boxes)):
-        front = depth[i] > 0.1
-        if not front.any():
-            continue
-        pts = uv[i][front]
-        out[i] = [np.clip(pts[:, 0].min(), 0, IMAGE_SIZE[0] - 1), np.clip(pts[:, 1].min(), 0, IMAGE_SIZE[1] - 1),
-                  np.clip(pts[:, 0].max(), 0, IMAGE_SIZE[0] - 1), np.clip(pts[:, 1].max(), 0, IMAGE_SIZE[1] - 1)]
-    return out
+        return np.zeros((0, 7)), np.zeros(0)
+    cam = lidar_to_camera_boxes(boxes, calib)
+    alpha = np.asarray(wrap_angle(cam[:, 6] - np.arctan2(cam[:, 0], cam[:, 2])), np.float64).reshape(-1)
+    return cam, alpha
 
 
-def kitti_lines(labels, boxes: np.ndarray, calib, scores=None) -> list[str]:
-    """KITTI label (or, with scores, result) lines of LiDAR boxes ``(N, 7)``."""
-    from ss3dctl.datasets.kitti import lidar_to_camera_boxes
+def kitti_lines(labels, boxes: np.ndarray, calib, scores=None, fields: KittiFields | None = None) -> list[str]:
+    """KITTI label (or, with scores, result) lines of LiDAR boxes ``(N, 7)``; ``fields`` default to
+    the computed ones (:func:`ss3dctl.kitti_fields.computed_fields`)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    fields = fields or computed_fields(labels, boxes, calib)
+    cam, alpha = _camera(boxes, calib)
+    return [_line(label, fields.truncation[i], fields.occlusion[i], alpha[i], fields.bbox_2d[i], cam[i],
+                  None if scores is None else scores[i]) for i, label in enumerate(labels)]
 
-    cam = lidar_to_camera_boxes(boxes, calib) if len(boxes) else np.zeros((0, 7))
-    bbox = image_boxes(boxes, calib)
+
+def _optional(values, n: int, width: int | None = None) -> np.ndarray:
+    shape = (n,) if width is None else (n, width)
+    return np.full(shape, np.nan) if values is None else np.asarray(values, np.float64).reshape(shape)
+
+
+def scene_label_lines(b: Boxes, calib, fov: str = "camera") -> SceneLabels:
+    """The label lines of one scene's rows ``b`` (module docstring: fields, order, fov, empty scene)."""
+    n = len(b)
+    labels = np.asarray(b.label, dtype=object)
+    boxes = np.asarray(b.boxes, np.float64).reshape(-1, 7)
+    dont_care = labels == DONT_CARE
+    real = np.isfinite(boxes).all(1) & ~dont_care
+    trunc, occ, bbox = _optional(b.truncation, n), _optional(b.occlusion, n), _optional(b.bbox_2d, n, 4)
+    from_table = np.isfinite(trunc) & np.isfinite(occ) & np.isfinite(bbox).all(1)
+    need = real & ~from_table
+    if need.any():
+        # Every box of the scene may hide a box that needs its fields.
+        comp = computed_fields(labels[real], boxes[real], calib)
+        pick = need[real]
+        rows = np.nonzero(need)[0]
+        trunc[rows], occ[rows], bbox[rows] = comp.truncation[pick], comp.occlusion[pick], comp.bbox_2d[pick]
+    bbox = np.where(np.isfinite(bbox), bbox, 0.0)
+    bbox_w, trunc_w = _as_written(bbox), _as_written(np.where(dont_care, -1.0, trunc))
+    occ_w = np.where(dont_care, -1, np.nan_to_num(occ, nan=3)).astype(np.int64)
+    outside = real & ~((bbox_w[:, 2] > bbox_w[:, 0]) & (bbox_w[:, 3] > bbox_w[:, 1]))
+    keep = (real & (~outside | (fov == "all"))) | dont_care
+    cam, alpha = _camera(boxes[real], calib)
+    cam_of = dict(zip(np.nonzero(real)[0].tolist(), range(len(cam))))
     lines = []
-    for i, label in enumerate(labels):
-        x, y, z, h, w, l, ry = cam[i]
-        alpha = -np.arctan2(-boxes[i, 1], boxes[i, 0]) + ry
-        alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
-        fields = [label, "0.00", "0", f"{alpha:.2f}", *(f"{v:.2f}" for v in bbox[i]), f"{h:.2f}", f"{w:.2f}", f"{l:.2f}",
-                  f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{ry:.2f}"]
-        if scores is not None:
-            fields.append(f"{scores[i]:.4f}")
-        lines.append(" ".join(fields))
-    return lines
+    for i in [*np.nonzero(keep & ~dont_care)[0], *np.nonzero(keep & dont_care)[0]]:
+        if dont_care[i]:
+            lines.append(_dont_care_line(bbox_w[i]))
+        else:
+            j = cam_of[int(i)]
+            lines.append(_line(labels[i], trunc_w[i], occ_w[i], alpha[j], bbox_w[i], cam[j]))
+    derived = difficulty_of(labels, bbox_w, occ_w, trunc_w)
+    written = {}
+    for lbl in labels[keep]:
+        written[lbl] = written.get(lbl, 0) + 1
+    result = SceneLabels(lines, written, outside=int(outside.sum()), from_table=int((keep & real & from_table).sum()),
+                         computed=int((keep & need).sum()), differs=int((keep & (derived != b.difficulty)).sum()))
+    if not lines:
+        result.lines, result.empty = [EMPTY_SCENE_LINE], True
+    return result
 
 
-def export_kitti(dataset: Path, out_root: Path, table: str = "boxes", augment_seed: int | None = None, forward_only: bool = True) -> dict:
-    """Write ``dataset`` (its scenes and ``table`` boxes) as a KITTI object root."""
-    from ss3dctl.datasets.kitti import write_calib
+# ---------------------------------------------------------------- splits
+
+
+def read_split_file(path: Path, scene_ids: list[str]) -> dict[str, str]:
+    """``{scene_id: split}`` from lines ``<scene_id> train|val|test``; every scene exactly once."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such split file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: unreadable split file ({type(exc).__name__})") from None
+    known = set(scene_ids)
+    split_of: dict[str, str] = {}
+    for lineno, line in enumerate(text.splitlines(), 1):
+        parts = line.split("#", 1)[0].split()
+        if not parts:
+            continue
+        where = f"{path}:{lineno}"
+        if len(parts) != 2 or parts[1] not in SPLITS:
+            raise InputError(f"{where}: expected '<scene_id> train|val|test', got '{line.strip()}'")
+        sid, split = parts
+        if sid not in known:
+            raise InputError(f"{where}: no scene '{sid}' in the dataset")
+        if sid in split_of:
+            raise InputError(f"{where}: scene '{sid}' is listed twice")
+        split_of[sid] = split
+    missing = [s for s in scene_ids if s not in split_of]
+    if missing:
+        raise InputError(f"{path}: scene '{missing[0]}' is not listed ({len(missing)} scenes missing); list every scene once")
+    return split_of
+
+
+def fraction_split(scene_ids: list[str], sequence_ids: list[str], val_fraction: float) -> dict[str, str]:
+    """``{scene_id: "train"|"val"}``: ``val_fraction`` of the scene groups (module docstring) to val."""
+    if not 0.0 <= float(val_fraction) <= 1.0:
+        raise ConfigError(f"--val-fraction must be in [0, 1], got {val_fraction}")
+    by_sequence = len(set(sequence_ids)) > 1
+    group_of = {sid: (seq if by_sequence else sid.split("#", 1)[0]) for sid, seq in zip(scene_ids, sequence_ids)}
+    groups = sorted(set(group_of.values()), key=lambda g: (zlib.crc32(g.encode()), g))
+    n_val = int(round(float(val_fraction) * len(groups)))
+    if 0.0 < val_fraction < 1.0 and len(groups) >= 2:
+        n_val = min(max(n_val, 1), len(groups) - 1)  # both splits get a group
+    val = set(groups[:n_val])
+    return {sid: ("val" if group_of[sid] in val else "train") for sid in scene_ids}
+
+
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+# ---------------------------------------------------------------- export
+
+
+def export_kitti(dataset: Path, out_root: Path, config: ExportConfig = ExportConfig()) -> dict:
+    """Write ``dataset`` (its scenes and ``config.table`` boxes) as a KITTI object root."""
+    from ss3dctl.eval.kitti_format import write_calib
     from ss3dctl.geometry.augment import scene_augment
     from ss3dctl.progress import progress
 
     dataset, out_root = Path(dataset), Path(out_root)
-    if table == "gt_boxes":
+    if config.table == "gt_boxes":
         raise InputError("export kitti never exports gt_boxes: the hidden ground truth is for evaluation only")
-    boxes = boxes_from_arrow(read_table(dataset, table)) if augment_seed is None else None
-    scene_files = list_shards(dataset, "scenes")
-    all_ids = read_table(dataset, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+    if config.fov not in FOV_CHOICES:
+        raise ConfigError(f"--fov must be one of {', '.join(FOV_CHOICES)}, got '{config.fov}'")
+    scenes_meta = read_table(dataset, "scenes", columns=["scene_id", "sequence_id"])
+    all_ids = scenes_meta.column("scene_id").to_pylist()
+    if config.split_file is not None:
+        split_of = read_split_file(Path(config.split_file), all_ids)
+    else:
+        split_of = fraction_split(all_ids, scenes_meta.column("sequence_id").to_pylist(), config.val_fraction)
+    boxes = boxes_from_arrow(read_table(dataset, config.table)) if config.augment_seed is None else None
+    rows_of: dict[str, list[int]] = {}
+    if boxes is not None:
+        for i, sid in enumerate(boxes.scene_id):
+            rows_of.setdefault(sid, []).append(i)
     use_own = all(_KITTI_ID.match(s) for s in all_ids) and len(set(all_ids)) == len(all_ids)
     name_of = {sid: (sid if use_own else f"{i:06d}") for i, sid in enumerate(all_ids)}
     png = _blank_png()
-    counts = {c: 0 for c in CLASSES}
-    settings = {"dataset": str(dataset.resolve()), "table": table, "augment_seed": augment_seed, "forward_only": forward_only}
+    totals = {"boxes": {}, "outside_camera": 0, "empty_scenes": 0, "fields_from_table": 0, "fields_computed": 0,
+              "difficulty_differs_from_table": 0}
+    settings = {"dataset": str(dataset.resolve()), **{k: getattr(config, k) for k in ExportConfig.__dataclass_fields__}}
     with StepOutput(out_root, "export-kitti", config=settings) as out:
-        training = "training"
-        for path in progress(scene_files, desc="export kitti", unit="shard"):
+        for path in progress(list_shards(dataset, "scenes"), desc="export kitti", unit="shard"):
             for scene in scenes_from_arrow(read_shard(path, "scenes")):
-                name = name_of[scene.scene_id]
+                name, folder = name_of[scene.scene_id], SPLIT_FOLDER[split_of[scene.scene_id]]
                 calib = scene.calib or DEFAULT_CALIB
                 points = scene.points
-                if augment_seed is not None:
-                    points = scene_augment(augment_seed, scene.scene_id, forward_only=forward_only).apply_points(points)
-                out.write_file(f"{training}/velodyne/{name}.bin", np.ascontiguousarray(points, np.float32).tobytes())
-                write_calib(out.out / training / "calib" / f"{name}.txt", calib)
-                out.written.append(out.out / training / "calib" / f"{name}.txt")
-                out.write_file(f"{training}/image_2/{name}.png", png)
-                lines = []
-                if boxes is not None:
-                    rows = np.nonzero((boxes.scene_id == scene.scene_id) & np.isin(boxes.label, list(CLASSES)))[0]
-                    lines = kitti_lines(boxes.label[rows], boxes.boxes[rows], calib)
-                    for lbl in boxes.label[rows]:
-                        counts[lbl] += 1
-                out.write_file(f"{training}/label_2/{name}.txt", ("\n".join(lines) + ("\n" if lines else "")).encode())
-        names = [name_of[s] for s in all_ids]
-        out.write_file("ImageSets/train.txt", ("\n".join(names) + "\n").encode())
+                if config.augment_seed is not None:
+                    points = scene_augment(config.augment_seed, scene.scene_id, forward_only=config.forward_only).apply_points(points)
+                out.write_file(f"{folder}/velodyne/{name}.bin", np.ascontiguousarray(points, np.float32).tobytes())
+                write_calib(out.out / folder / "calib" / f"{name}.txt", calib)
+                out.written.append(out.out / folder / "calib" / f"{name}.txt")
+                out.write_file(f"{folder}/image_2/{name}.png", png)
+                if boxes is None:
+                    labels = SceneLabels([EMPTY_SCENE_LINE], empty=True)
+                else:
+                    labels = scene_label_lines(boxes.take(rows_of.get(scene.scene_id, [])), calib, config.fov)
+                out.write_file(f"{folder}/label_2/{name}.txt", ("\n".join(labels.lines) + "\n").encode())
+                for lbl, count in labels.written.items():
+                    totals["boxes"][lbl] = totals["boxes"].get(lbl, 0) + count
+                totals["outside_camera"] += labels.outside
+                totals["empty_scenes"] += int(labels.empty)
+                totals["fields_from_table"] += labels.from_table
+                totals["fields_computed"] += labels.computed
+                totals["difficulty_differs_from_table"] += labels.differs
+        for split in SPLITS:
+            names = [name_of[s] for s in all_ids if split_of[s] == split]
+            out.write_file(f"ImageSets/{split}.txt", "".join(f"{n}\n" for n in names).encode())
         out.write_file("scene_ids.txt", "".join(f"{name_of[s]} {s}\n" for s in all_ids).encode())
-        summary = {"step": "export-kitti", "output": str(out_root), "scenes": len(all_ids), "boxes": counts,
-                   "augment_seed": augment_seed, "ids": "scene ids" if use_own else "sequential (see scene_ids.txt)"}
+        summary = {"step": "export-kitti", "output": str(out_root), "scenes": len(all_ids),
+                   "splits": {s: sum(1 for v in split_of.values() if v == s) for s in SPLITS}, **totals,
+                   "outside_camera_written": config.fov == "all", "labels": "omitted (augmented pass)" if boxes is None else config.table,
+                   "augment_seed": config.augment_seed, "ids": "scene ids" if use_own else "sequential (see scene_ids.txt)"}
         out.write_summary(summary)
         out.finish()
+    mode = _umask_mode()  # atomic writes go through mkstemp (0600): give every file the usual mode
+    for path in out_root.rglob("*"):
+        if path.is_file() and not path.is_symlink():
+            path.chmod(mode)
     return summary
-
-
-def _read_result_file(path: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
-    labels, cam, scores = [], [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        fields = line.split()
-        if len(fields) != 16:
-            raise InputError(f"{path}:{lineno}: KITTI result line has {len(fields)} fields, expected 16 (15 + score)")
-        try:
-            values = [float(v) for v in fields[1:]]
-        except ValueError:
-            raise InputError(f"{path}:{lineno}: non-numeric field in KITTI result line") from None
-        h, w, l, x, y, z, ry, score = values[7:15]
-        if not np.isfinite(values).all() or min(h, w, l) <= 0:
-            raise InputError(f"{path}:{lineno}: box with NaN/inf values or non-positive size")
-        labels.append(fields[0])
-        cam.append([x, y, z, h, w, l, ry])
-        scores.append(score)
-    return labels, np.asarray(cam, np.float64).reshape(-1, 7), np.asarray(scores, np.float32)
 
 
 def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
                              augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True) -> dict:
     """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards."""
-    from ss3dctl.datasets.kitti import Calib, camera_to_lidar_boxes
+    from ss3dctl.eval.kitti_format import Calib, camera_to_lidar_boxes, read_kitti_objects
     from ss3dctl.geometry.augment import scene_augment
 
     result_dir, dataset, out_dir = Path(result_dir), Path(dataset), Path(out_dir)
@@ -199,7 +351,12 @@ def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, rou
             for scene in scenes_from_arrow(read_shard(path, "scenes")):
                 if scene.scene_id not in file_of:
                     continue
-                labels, cam, scores = _read_result_file(file_of[scene.scene_id])
+                objects = read_kitti_objects(file_of[scene.scene_id], with_score=True)
+                labels, cam, scores = objects.names, objects.boxes_cam, objects.scores.astype(np.float32)
+                bad = ~((scores >= 0) & (scores <= 1))  # NaN too; every later reader refuses such scores
+                if bad.any():
+                    raise InputError(f"{file_of[scene.scene_id]}: object {int(np.argmax(bad)) + 1} has score {scores[bad][0]:g}, "
+                                     "not a probability in [0, 1] (apply a sigmoid to logits before importing)")
                 keep = np.array([l in CLASSES for l in labels], dtype=bool)
                 other += int((~keep).sum())
                 labels = [l for l, k in zip(labels, keep) if k]

@@ -9,45 +9,38 @@ Per round t:
   below the IoU), another class's object, or background (on no object at all);
 - removal by break-background: the share of the points of missing-annotated objects (ground-truth
   boxes no bank instance matches) that the broken scenes no longer hold (the paper reports 98%),
-  and the share of background points (outside every ground-truth box) removed.
+  and the share of background points (outside every ground-truth box) removed;
+- the seconds each step of each round took: a step folder's ``manifest.json`` (or ``summary.json``)
+  ``seconds``, training's ``train_summary.json``; else the gap between its file times and those of
+  the artifact made before it (marked as estimated), else n/a.
 
-Run layout read (what ``pipelines/loop.mk`` writes)::
-
-    RUN/run.json                       {"sparse": SPARSE_DIR, "val": VAL_DIR, "rounds": T}
-    RUN/round-00/{student.pt, d0.json, eval.json}
-    RUN/round-t/{pred/{plain,aug,nonms}, mined (t > 1), broken, composed, model, eval.json}
+The run's folders are those of :mod:`ss3dctl.layout`.
 
 Writes ``RUN/report/report.json`` and PNGs: ``ap_rounds.png``, ``bank_quality.png``,
-``stages.png`` (a scene before / after break-background / after compose) and copies nothing else.
+``stages.png`` (a scene before / after break-background / after compose) and copies nothing else:
+all of them or none (they are drawn in a hidden temp folder, then moved into place).
 """
 
 from __future__ import annotations
 
-import json
-import re
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.schema import CLASSES
+from ss3dctl.layout import PRED_PASSES, RunLayout, read_json
+from ss3dctl.tables.common import CLASSES
 
 IOU_THRESH = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
-
-
-def round_dirs(run: Path) -> dict[int, Path]:
-    out = {}
-    for p in sorted(Path(run).glob("round-*")):
-        m = re.fullmatch(r"round-(\d+)", p.name)
-        if m and p.is_dir():
-            out[int(m.group(1))] = p
-    return out
 
 
 def bank_quality(bank_table, gt) -> dict:
     """Precision and recall of a bank against ground truth boxes (``Boxes``), per class."""
     from ss3dctl.geometry.iou import iou3d
-    from ss3dctl.shards import boxes_from_table
+    from ss3dctl.tables.common import boxes_from_table
 
     bank_boxes = boxes_from_table(bank_table)
     bank_labels = np.asarray(bank_table.column("label").to_pylist(), dtype=object)
@@ -90,7 +83,7 @@ def mined_errors(bank_table, gt, round_: int) -> dict:
     another label; background: overlaps no ground-truth box at all.
     """
     from ss3dctl.geometry.iou import bev_iou, iou3d
-    from ss3dctl.shards import boxes_from_table
+    from ss3dctl.tables.common import boxes_from_table
 
     added = np.asarray(bank_table.column("round_added").to_numpy()) == round_
     table = bank_table.filter(added)
@@ -125,7 +118,7 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
     from ss3dctl.dataset import iter_scenes
     from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
     from ss3dctl.geometry.iou import bev_iou
-    from ss3dctl.shards import boxes_from_table
+    from ss3dctl.tables.common import boxes_from_table
 
     broken_scenes = {s.scene_id: s.points for s in iter_scenes(broken)}
     bank_boxes = boxes_from_table(bank_table)
@@ -160,36 +153,107 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
 
 
 def build_report(run: Path, sparse: Path | None = None) -> dict:
-    from ss3dctl.evaluation import ground_truth_table
-    from ss3dctl.records import boxes_from_arrow
+    from ss3dctl.eval.entry import ground_truth_table
+    from ss3dctl.tables.boxes import boxes_from_arrow
     from ss3dctl.shards import has_table, read_table
 
-    run = Path(run)
-    meta = {}
-    if (run / "run.json").exists():
-        meta = json.loads((run / "run.json").read_text())
-    sparse = Path(sparse or meta.get("sparse", ""))
-    if not str(sparse) or not has_table(sparse, "gt_boxes"):
-        raise InputError(f"{run}: need the sparse dataset with gt_boxes (run.json 'sparse' or --dataset)")
+    layout = RunLayout(run)
+    sparse = layout.sparse(sparse)
+    if sparse is None or not has_table(sparse, "gt_boxes"):
+        raise InputError(f"{layout.root}: need the sparse dataset with gt_boxes (run.json 'sparse' or --dataset)")
     gt = boxes_from_arrow(ground_truth_table(sparse))
     rounds = []
-    for t, folder in round_dirs(run).items():
+    for t, r in layout.rounds().items():
         entry: dict = {"round": t}
-        if (folder / "eval.json").exists():
-            entry["val_ap"] = json.loads((folder / "eval.json").read_text())
-        bank_dir = folder / "mined" if has_table(folder / "mined", "bank") else (sparse if t >= 1 else None)
-        if bank_dir is not None and t >= 1:
+        if r.eval_json.exists():
+            entry["val_ap"] = read_json(r.eval_json)
+        # With MINE=0 no round mines, and every round's bank is the sparse one.
+        bank_dir = r.mined if has_table(r.mined, "bank") else (sparse if t >= 1 else None)
+        if bank_dir is not None:
             bank = read_table(bank_dir, "bank")
             entry["bank"] = bank_quality(bank, gt)
             if t >= 2 and bank_dir != sparse:
                 entry["mined"] = mined_errors(bank, gt, t)
-            if (folder / "broken" / "manifest.json").exists():
-                entry["removal"] = removal_stats(sparse, folder / "broken", bank, gt)
-        if (folder / "mined" / "thresholds.json").exists():
-            entry["thresholds"] = {c: {k: v for k, v in d.items() if k != "histogram"} for c, d in
-                                   ((c, json.loads((folder / "mined" / "thresholds.json").read_text())["classes"][c]) for c in CLASSES)}
+            if (r.broken / "manifest.json").exists():
+                entry["removal"] = removal_stats(sparse, r.broken, bank, gt)
+        if r.thresholds.exists():
+            classes = read_json(r.thresholds).get("classes", {})
+            entry["thresholds"] = {c: {k: v for k, v in classes[c].items() if k != "histogram"} for c in CLASSES if c in classes}
         rounds.append(entry)
-    return {"run": str(run), "sparse": str(sparse), "rounds": rounds}
+    seconds = step_seconds(layout)
+    for entry in rounds:
+        entry["seconds"] = seconds.get(entry["round"], {})
+    return {"run": str(layout.root), "sparse": str(sparse), "rounds": rounds}
+
+
+# The timed steps of a round, in loop order: (name shown, kind, path).
+def _timed_steps(layout: RunLayout, t: int) -> list[tuple[str, str, Path]]:
+    r = layout.round(t)
+    if t == 0:
+        steps = [("pretrain", "model", r.model)]
+    else:
+        steps = [(f"predict-{p}", "folder", r.pred(p)) for p in PRED_PASSES]
+        steps += [("init-density", "file", layout.d0)] if t == 1 else [("mine", "folder", r.mined)]
+        steps += [("break-background", "folder", r.broken), ("compose", "folder", r.composed), ("train", "model", r.model)]
+    return steps + [("predict-val", "folder", r.val_pred), ("eval", "file", r.eval_json)]
+
+
+def _marker(kind: str, path: Path) -> Path:
+    """The file a step writes last (its mtime is when the step finished)."""
+    if kind == "folder":
+        return path / "manifest.json"
+    if kind == "model":
+        return path / "train_summary.json"
+    return path
+
+
+def _recorded_seconds(kind: str, path: Path) -> float | None:
+    """Seconds a step recorded itself: a step folder's manifest or summary, training's summary or log."""
+    def number(data, key):
+        value = data.get(key) if isinstance(data, dict) else None
+        return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+    if kind == "folder":
+        for name in ("manifest.json", "summary.json"):
+            if (path / name).exists() and (value := number(read_json(path / name), "seconds")) is not None:
+                return value
+    elif kind == "model":
+        if (path / "train_summary.json").exists() and (value := number(read_json(path / "train_summary.json"), "train_seconds")) is not None:
+            return value
+        log = path / "train_log.jsonl"
+        if log.exists():
+            import json
+
+            try:
+                epochs = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+            except ValueError as exc:
+                raise InputError(f"{log}: not valid JSON lines ({exc})") from None
+            values = [number(e, "seconds") for e in epochs]
+            if values and None not in values:
+                return sum(values)
+    return None
+
+
+def step_seconds(layout: RunLayout) -> dict[int, dict]:
+    """Per round: ``{step: seconds or None}`` and ``estimated``, the steps timed by file times (the gap
+    to the artifact finished just before, so only meaningful for a serial run)."""
+    rounds = sorted(layout.rounds())
+    finished = []  # (mtime, round, step)
+    out: dict[int, dict] = {}
+    for t in rounds:
+        out[t] = {"steps": {}, "estimated": []}
+        for name, kind, path in _timed_steps(layout, t):
+            marker = _marker(kind, path)
+            if marker.exists():
+                out[t]["steps"][name] = _recorded_seconds(kind, path)
+                finished.append((marker.stat().st_mtime, t, name))
+    start = layout.run_json.stat().st_mtime if layout.run_json.exists() else None
+    for mtime, t, name in sorted(finished):
+        if out[t]["steps"][name] is None and start is not None:
+            out[t]["steps"][name] = max(0.0, mtime - start)
+            out[t]["estimated"].append(name)
+        start = mtime
+    return out
 
 
 def format_rounds(report: dict) -> str:
@@ -215,24 +279,61 @@ def format_rounds(report: dict) -> str:
         for r in mined:
             cells = "   ".join(f"{c[:3]} " + "/".join(str(r["mined"][c][k]) for k in MINED_KINDS) for c in CLASSES)
             lines.append(f"{r['round']:5d} | {cells}")
-    return "\n".join(lines)
+    return "\n".join(lines + format_seconds(report))
+
+
+def format_seconds(report: dict) -> list[str]:
+    """The seconds each step of each round took (~: estimated from file times; -: not run; n/a: unknown)."""
+    names = []
+    for r in report["rounds"]:
+        names += [n for n in r.get("seconds", {}).get("steps", {}) if n not in names]
+    if not names:
+        return []
+    order = ["pretrain", *(f"predict-{p}" for p in PRED_PASSES), "init-density", "mine", "break-background", "compose", "train",
+             "predict-val", "eval"]
+    names.sort(key=lambda n: order.index(n) if n in order else len(order))
+    lines = ["", "seconds per step (~ estimated from file times)", "round | " + " | ".join(names) + " | total"]
+    for r in report["rounds"]:
+        timing = r.get("seconds", {})
+        steps, estimated = timing.get("steps", {}), set(timing.get("estimated", []))
+        cells = []
+        for n in names:
+            v = steps.get(n, "-")
+            text = "-" if v == "-" else ("n/a" if v is None else f"{'~' if n in estimated else ''}{v:.1f}")
+            cells.append(f"{text:>{len(n)}s}")
+        known = [v for v in steps.values() if isinstance(v, (int, float))]
+        lines.append(f"{r['round']:5d} | " + " | ".join(cells) + f" | {sum(known):5.1f}")
+    return lines
 
 
 def write_report(run: Path, sparse: Path | None = None) -> dict:
+    """Build the report and write RUN/report: every output or, on failure, nothing (the previous
+    report is left as it was)."""
     from ss3dctl.shards import atomic_write_json
 
-    run = Path(run)
-    report = build_report(run, sparse)
-    out = run / "report"
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "report.json", report)
-    plot_rounds(report, out)
-    stages = plot_stages(run, Path(report["sparse"]))
-    report["pictures"] = sorted(str(p) for p in out.glob("*.png"))
-    if stages:
-        report["pictures"] = sorted(set(report["pictures"]) | {str(stages)})
-    atomic_write_json(out / "report.json", report)
+    layout = RunLayout(run)
+    report = build_report(layout.root, sparse)
+    final = layout.report
+    tmp = Path(tempfile.mkdtemp(prefix=".report-", dir=layout.root))  # same file system: moves are renames
+    try:
+        plot_rounds(report, tmp)
+        plot_stages(layout.root, Path(report["sparse"]), tmp)
+        names = sorted(p.name for p in tmp.glob("*.png"))
+        report["pictures"] = [str(final / n) for n in names]
+        atomic_write_json(tmp / "report.json", report)
+        final.mkdir(exist_ok=True)
+        # Pictures of an earlier report this one does not draw would be stale: remove them.
+        for old in final.glob("*.png"):
+            if old.name in REPORT_PICTURES and old.name not in names:
+                old.unlink()
+        for name in names + ["report.json"]:  # report.json last: it lists the pictures
+            os.replace(tmp / name, final / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return report
+
+
+REPORT_PICTURES = ("ap_rounds.png", "bank_quality.png", "stages.png")
 
 
 def plot_rounds(report: dict, out: Path) -> None:
@@ -253,7 +354,7 @@ def plot_rounds(report: dict, out: Path) -> None:
     ax.set_xlabel("round (0 = pretrain on sparse labels)")
     ax.set_ylabel("moderate 3D AP R40 (%)")
     ax.set_title("val AP across rounds")
-    ax.legend()
+    _legend_or_note(ax, "no round evaluated yet")
     save_png(fig, out / "ap_rounds.png")
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
@@ -266,36 +367,45 @@ def plot_rounds(report: dict, out: Path) -> None:
         ax.set_xlabel("round")
         ax.set_ylabel(f"bank {key} (%)")
         ax.set_ylim(0, 105)
-        ax.legend()
+        _legend_or_note(ax, "no bank yet (round 1 on)")
     save_png(fig, out / "bank_quality.png")
 
 
-def plot_stages(run: Path, sparse: Path) -> Path | None:
+def _legend_or_note(ax, note: str) -> None:
+    """A legend of the plotted classes; with nothing plotted (a run with only round 0), a note instead,
+    since ``legend()`` on an axis without labelled artists warns on stderr."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, note, ha="center", va="center", transform=ax.transAxes, color="grey")
+
+
+def plot_stages(run: Path, sparse: Path, out: Path) -> Path | None:
     """A scene of the last round: original (with hidden truth), broken (with bank), composed."""
-    from ss3dctl.records import boxes_from_arrow
+    from ss3dctl.tables.boxes import boxes_from_arrow
     from ss3dctl.shards import has_table, read_table
     from ss3dctl.views import find_scene
     from ss3dctl.viz import BoxLayer, bev_panels_png
 
-    rounds = [t for t, f in round_dirs(run).items() if has_table(f / "composed", "scenes")]
+    rounds = [r for r in RunLayout(run).rounds().values() if has_table(r.composed, "scenes")]
     if not rounds:
         return None
-    folder = round_dirs(run)[max(rounds)]
-    composed_ids = read_table(folder / "composed", "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+    r = rounds[-1]
+    composed_ids = read_table(r.composed, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
     first = composed_ids[0]
     sid = first.split("#")[0]
     original = find_scene(sparse, sid)
-    broken = find_scene(folder / "broken", sid)
-    composed = find_scene(folder / "composed", first)
+    broken = find_scene(r.broken, sid)
+    composed = find_scene(r.composed, first)
     gt = boxes_from_arrow(read_table(sparse, "gt_boxes"))
     g = gt.take(np.nonzero((gt.scene_id == sid) & np.isin(gt.label, list(CLASSES)))[0])
-    bb = boxes_from_arrow(read_table(folder / "broken", "boxes"))
+    bb = boxes_from_arrow(read_table(r.broken, "boxes"))
     b = bb.take(np.nonzero(bb.scene_id == sid)[0])
-    cb = boxes_from_arrow(read_table(folder / "composed", "boxes"))
+    cb = boxes_from_arrow(read_table(r.composed, "boxes"))
     c = cb.take(np.nonzero(cb.scene_id == first)[0])
-    path = run / "report" / "stages.png"
+    path = out / "stages.png"
     return bev_panels_png(path, [
         (f"{sid}: scene + hidden truth", original.points, [BoxLayer("truth", g.boxes, list(g.label), linestyle=":")]),
-        (f"round {max(rounds)}: broken + bank", broken.points, [BoxLayer("bank", b.boxes, list(b.label))]),
+        (f"round {r.t}: broken + bank", broken.points, [BoxLayer("bank", b.boxes, list(b.label))]),
         (f"composed {first}", composed.points, [BoxLayer("boxes", c.boxes, list(c.label))]),
     ])

@@ -6,8 +6,11 @@ table is the one of that other dataset"; readers follow it. ``sparsify`` uses th
 so point clouds are not copied.
 
 Writes go to a temp file in the same folder and are renamed into place, so a shard file that exists
-is complete. A step writes through :class:`StepOutput`, which removes what *this run* wrote if the
-step fails (files of an earlier complete run are never touched) and writes ``manifest.json``.
+is complete. The sharded steps write through the step engine (:mod:`ss3dctl.pipeline`); the
+single-process ones (pretrain, train, interop) through :class:`StepOutput`, which removes what *this
+run* wrote if the step fails (files of an earlier complete run are never touched) and writes
+``manifest.json``. A step reads an input folder only after :func:`verify_folder` found its manifest
+complete and in agreement with its files (sizes, sha256, no unlisted part file; references followed).
 """
 
 from __future__ import annotations
@@ -19,16 +22,24 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ss3dctl import __version__
-from ss3dctl.errors import InputError, SchemaError, SS3DError
-from ss3dctl.schema import BOX_COLUMNS, check_file_schema, conform, with_metadata
+from ss3dctl.errors import InputError, SS3DError
+from ss3dctl.tables.common import (
+    check_file_schema,
+    columns_added_after,
+    conform,
+    fill_added_columns,
+    validate_values,
+    with_metadata,
+)
 
 REF_FILE = "_ref.json"
 MANIFEST = "manifest.json"
@@ -151,11 +162,16 @@ def open_shard(path: Path, table: str):
 
 
 def read_shard(path: Path, table: str, columns: Sequence[str] | None = None) -> pa.Table:
-    pf, _ = open_shard(path, table)
+    pf, meta = open_shard(path, table)
+    predates = set(columns_added_after(table, meta.schema_version)) - set(pf.schema_arrow.names)
+    present = None if columns is None else [c for c in columns if c not in predates]
     try:
-        return pf.read(columns=list(columns) if columns is not None else None)
+        data = pf.read(columns=present)
     except (pa.ArrowInvalid, OSError) as exc:
         raise InputError(f"{path}: corrupt Parquet data ({_first_line(exc)})") from None
+    data = fill_added_columns(data, table, meta.schema_version, columns)  # an older file: its missing columns as nulls
+    validate_values(data, table, str(path))  # the value rules of tables.registry.VALUE_RULES, on the columns read
+    return data
 
 
 def shard_meta(path: Path, table: str):
@@ -164,7 +180,7 @@ def shard_meta(path: Path, table: str):
 
 def read_table(dataset: Path, table: str, columns: Sequence[str] | None = None, required: bool = True) -> pa.Table:
     """All shards of ``table`` in ``dataset`` concatenated (checked against the contract)."""
-    from ss3dctl.schema import TABLES
+    from ss3dctl.tables.registry import TABLES
 
     shards = list_shards(dataset, table, required=required)
     if not shards:
@@ -172,66 +188,16 @@ def read_table(dataset: Path, table: str, columns: Sequence[str] | None = None, 
         if columns is not None:
             schema = pa.schema([schema.field(c) for c in columns])
         return schema.empty_table()
+    from ss3dctl.tables.common import check_unique_across
+
     parts = [read_shard(p, table, columns) for p in shards]
+    check_unique_across(zip(map(str, shards), parts), table)  # each shard checked its own keys on read
     return pa.concat_tables(parts)
 
 
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return text[0] if text else type(exc).__name__
-
-
-# ---------------------------------------------------------------- array helpers
-
-
-def points_to_arrow(clouds: Sequence[np.ndarray]) -> pa.Array:
-    """List of ``(N_i, 4)`` float32 clouds -> a ``list<fixed_size_list<float32, 4>>`` array."""
-    counts = np.array([len(c) for c in clouds], dtype=np.int64)
-    offsets = np.zeros(len(clouds) + 1, dtype=np.int32)
-    np.cumsum(counts, out=offsets[1:])
-    if len(clouds):
-        flat = np.concatenate([np.ascontiguousarray(c, dtype=np.float32).reshape(-1, 4) for c in clouds])
-    else:
-        flat = np.zeros((0, 4), np.float32)
-    values = pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1), type=pa.float32()), 4)
-    return pa.ListArray.from_arrays(pa.array(offsets, type=pa.int32()), values)
-
-
-def points_from_arrow(column: pa.ChunkedArray | pa.Array) -> list[np.ndarray]:
-    """Inverse of :func:`points_to_arrow`: a list of ``(N_i, 4)`` float32 arrays (zero-copy views)."""
-    if isinstance(column, pa.ChunkedArray):
-        chunks = column.chunks
-    else:
-        chunks = [column]
-    out: list[np.ndarray] = []
-    for chunk in chunks:
-        # ListArray.offsets index into ListArray.values (the unsliced child), so use both together.
-        offsets = chunk.offsets.to_numpy()
-        flat = chunk.values.flatten().to_numpy(zero_copy_only=False).reshape(-1, 4)
-        for i in range(len(chunk)):
-            out.append(flat[offsets[i] : offsets[i + 1]])
-    return out
-
-
-def boxes_from_table(table: pa.Table) -> np.ndarray:
-    """``(N, 7)`` float64 box array from a table with the box columns."""
-    if table.num_rows == 0:
-        return np.zeros((0, 7), np.float64)
-    return np.stack([table.column(c).to_numpy().astype(np.float64) for c in BOX_COLUMNS], axis=1)
-
-
-def box_columns(boxes: np.ndarray) -> dict[str, np.ndarray]:
-    boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 7)
-    return {c: boxes[:, i] for i, c in enumerate(BOX_COLUMNS)}
-
-
-def group_rows(table: pa.Table, key: str = "scene_id") -> dict[str, np.ndarray]:
-    """Row indices of ``table`` grouped by the value of ``key`` (insertion order of first appearance)."""
-    values = table.column(key).to_pylist()
-    groups: dict[str, list[int]] = {}
-    for i, v in enumerate(values):
-        groups.setdefault(v, []).append(i)
-    return {k: np.asarray(v, dtype=np.int64) for k, v in groups.items()}
 
 
 # ---------------------------------------------------------------- step output
@@ -353,6 +319,7 @@ class StepOutput:
                 {
                     "path": str(path.relative_to(self.out)),
                     "rows": pq.ParquetFile(path).metadata.num_rows,
+                    "bytes": path.stat().st_size,
                     "sha256": sha256_file(path),
                 }
             )
@@ -371,20 +338,107 @@ class StepOutput:
         return path
 
 
-def read_manifest(out: Path) -> dict | None:
-    path = Path(out) / MANIFEST
-    if not path.exists():
-        return None
+# ---------------------------------------------------------------- verified inputs
+
+
+@dataclass(frozen=True)
+class VerifiedFolder:
+    """A step output whose ``manifest.json`` agrees with its files (and those it references).
+
+    ``files`` maps every table file a reader of this folder sees (references followed) to its
+    sha256, so a consumer can key its results by content rather than by path.
+    """
+
+    path: Path
+    manifest: dict
+    files: dict  # str(resolved file path) -> sha256
+
+    @property
+    def step(self) -> str:
+        return str(self.manifest.get("step", ""))
+
+    @property
+    def round(self) -> int:
+        return int(self.manifest.get("round", -1))
+
+    def sha256(self, path: Path) -> str:
+        return self.files[str(Path(path).resolve())]
+
+    def table_digest(self, *tables: str) -> str:
+        """sha256 over the (table, file name, sha256) of the given tables' files: their content identity."""
+        h = hashlib.sha256()
+        for table in tables:
+            for shard in list_shards(self.path, table, required=False):
+                h.update(f"{table}/{shard.name}:{self.sha256(shard)}\n".encode())
+        return h.hexdigest()
+
+
+_VERIFIED: dict = {}
+
+
+def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None) -> VerifiedFolder:
+    """Refuse (one-line InputError naming the folder) a step output whose manifest is missing,
+    unreadable, lists an absent file, disagrees with a file's size or sha256, or leaves a part
+    file unlisted (a half-written or foreign shard); tables referenced by ``_ref.json`` are
+    verified against their own folder's manifest. ``step``: the step(s) that must have made it."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such folder")
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise InputError(f"{folder}: no manifest.json, so not a finished ss3dctl step output (rerun the step that makes it)")
     try:
-        return json.loads(path.read_text())
-    except ValueError:
-        raise InputError(f"{path}: unreadable manifest") from None
+        manifest = json.loads(path.read_text())
+        entries = manifest["files"]
+        listed = {str(e["path"]): e for e in entries}
+        if not isinstance(manifest.get("step", ""), str) or any(not isinstance(e.get("sha256"), str) for e in entries):
+            raise TypeError
+    except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError, OSError):
+        raise InputError(f"{path}: unreadable or malformed manifest") from None
+    steps = (step,) if isinstance(step, str) else step
+    if steps and manifest.get("step") not in steps:
+        raise InputError(f"{folder}: made by step '{manifest.get('step')}', expected {' or '.join(repr(s) for s in steps)}")
+    for rel in sorted(str(p.relative_to(folder)) for p in folder.glob("*/part-*.parquet")):
+        if rel not in listed:
+            raise InputError(f"{folder}: {rel} is not listed in manifest.json (a half-written or foreign shard)")
+    stats = []
+    for rel, entry in listed.items():
+        file = folder / rel
+        if Path(rel).is_absolute() or ".." in Path(rel).parts:
+            raise InputError(f"{path}: file path '{rel}' leaves the folder")
+        try:
+            st = file.stat()
+        except FileNotFoundError:
+            raise InputError(f"{folder}: {rel} listed in manifest.json is missing") from None
+        if "bytes" in entry and int(entry["bytes"]) != st.st_size:
+            raise InputError(f"{folder}: {rel} has {st.st_size} bytes, manifest.json says {entry['bytes']}")
+        stats.append((str(file.resolve()), st.st_size, st.st_mtime_ns, entry["sha256"]))
+    key = (str(path.resolve()), path.stat().st_mtime_ns, tuple(stats))
+    if key not in _VERIFIED:
+        digests = _sha256_many([Path(s[0]) for s in stats])
+        for (resolved, _, _, want), got in zip(stats, digests):
+            if got != want:
+                raise InputError(f"{folder}: {Path(resolved).relative_to(folder.resolve())} does not match manifest.json (sha256 differs)")
+        _VERIFIED[key] = True
+    files = {s[0]: s[3] for s in stats}
+    for ref in sorted(folder.glob(f"*/{REF_FILE}")):
+        table = ref.parent.name
+        target = table_dir(folder, table).parent
+        files.update(verify_folder(target).files)
+    return VerifiedFolder(folder, manifest, files)
 
 
-def chunked(items: Sequence, size: int) -> Iterable[Sequence]:
-    for start in range(0, len(items), size):
-        yield items[start : start + size]
+def _sha256_many(paths: Sequence[Path]) -> list[str]:
+    """sha256 of each file, on a few threads (hashlib releases the GIL on large reads)."""
+    if len(paths) <= 1:
+        return [sha256_file(p) for p in paths]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=min(8, len(paths), os.cpu_count() or 1)) as pool:
+        return list(pool.map(sha256_file, paths))
 
 
-def raise_schema(path: Path, problem: str) -> None:
-    raise SchemaError(f"{path}: {problem}")
+def path_within(inner: Path, outer: Path) -> bool:
+    """True if ``inner`` is ``outer`` or lies inside it (symlinks resolved)."""
+    inner, outer = Path(inner).resolve(), Path(outer).resolve()
+    return inner == outer or outer in inner.parents

@@ -8,8 +8,9 @@ from typing import Sequence
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.records import scenes_from_arrow
-from ss3dctl.shards import boxes_from_table, has_table, list_shards, read_shard, read_table
+from ss3dctl.tables.scenes import scenes_from_arrow
+from ss3dctl.shards import has_table, list_shards, read_shard, read_table, verify_folder
+from ss3dctl.tables.common import boxes_from_table
 
 LINESTYLES = {"boxes": "-", "gt_boxes": ":", "predictions": "--"}
 
@@ -29,6 +30,7 @@ def view_scene(dataset: Path, out: Path, scene_id: str | None = None, tables: Se
     from ss3dctl.viz import BoxLayer, bev_png
 
     dataset, out = Path(dataset), Path(out)
+    verify_folder(dataset)  # a half-written or foreign folder is refused, as every step does
     scene = find_scene(dataset, scene_id)
     layers = []
     for name in tables:

@@ -79,6 +79,9 @@ def _check_inputs(points, boxes, labels):
 
 def scene_geometry(points, boxes, labels: Sequence[str] | None = None, color_by: str = "height", translucent: bool = True):
     """A ``trimesh.Scene`` of the points and boxes in the LiDAR frame (no y-up node)."""
+    # trimesh needs scipy for paths and vertex normals; without it some of its fallbacks log a
+    # traceback and go on. Import it here so a broken install fails at once, as one line.
+    import scipy.sparse.csgraph  # noqa: F401
     import trimesh
 
     from ss3dctl.geometry.boxes import box_corners
@@ -161,7 +164,8 @@ def export_dataset_scene(dataset, scene_id: str, path, table: str = "boxes", col
     """Export scene ``scene_id`` of ``dataset`` with its boxes from ``table`` (``boxes``, ``gt_boxes``)
     to ``path`` (what ``ss3dctl view DATASET --scene ID --out FILE`` does). Reads one scenes shard;
     the boxes come from the aligned shard of the same name, or the whole table if that is absent."""
-    from ss3dctl.records import boxes_from_arrow, scenes_from_arrow
+    from ss3dctl.tables.boxes import boxes_from_arrow
+    from ss3dctl.tables.scenes import scenes_from_arrow
     from ss3dctl.shards import list_shards, read_shard, read_table, table_dir
 
     dataset = Path(dataset)

@@ -5,7 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ss3dctl.records import Scene, make_boxes
+from ss3dctl.tables.boxes import make_boxes
+from ss3dctl.tables.scenes import Scene
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
@@ -58,7 +59,7 @@ def toy_dataset(n_scenes: int = 6, seed: int = 0):
                 num_points=count_points_in_boxes(scene.points[:, :3], boxes),
             )
         )
-    from ss3dctl.records import concat_boxes
+    from ss3dctl.tables.boxes import concat_boxes
 
     return scenes, concat_boxes(parts)
 

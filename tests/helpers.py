@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from ss3dctl.predictions import predictions_to_table
-from ss3dctl.schema import CLASSES
+from ss3dctl.tables.predictions import predictions_to_table
+from ss3dctl.tables.common import CLASSES
 from ss3dctl.shards import StepOutput
 
 
@@ -26,3 +26,18 @@ def write_predictions(out: Path, tables, round_=1) -> Path:
         step.write("predictions", 0, pa.concat_tables(tables) if len(tables) > 1 else tables[0])
         step.finish()
     return out
+
+
+def write_manifest(folder: Path, step: str = "synth", round_: int = -1) -> Path:
+    """A proper ``manifest.json`` for the part files now in ``folder`` (what the step engine writes),
+    for tests that build or alter a dataset by hand and still want it to pass input verification."""
+    import pyarrow.parquet as pq
+
+    from ss3dctl.shards import atomic_write_json, sha256_file
+
+    folder = Path(folder)
+    files = [{"path": str(p.relative_to(folder)), "rows": pq.ParquetFile(p).metadata.num_rows, "bytes": p.stat().st_size,
+              "sha256": sha256_file(p)} for p in sorted(folder.glob("*/part-*.parquet"))]
+    path = folder / "manifest.json"
+    atomic_write_json(path, {"step": step, "round": round_, "files": files})
+    return path

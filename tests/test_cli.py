@@ -58,6 +58,9 @@ def test_wrong_table_file_is_one_line(tmp_path, toy_data_dir):
     shutil.copytree(toy_data_dir, bad)
     # a boxes shard where the scenes shard should be
     shutil.copy(bad / "boxes" / "part-00000.parquet", bad / "scenes" / "part-00000.parquet")
+    from helpers import write_manifest
+
+    write_manifest(bad)  # the manifest agrees with the files: the schema check must catch it
     result = CliRunner().invoke(main, ["sparsify", str(bad), "--out", str(tmp_path / "o")])
     assert result.exit_code == 2, result.output
     assert "part-00000.parquet" in result.output and "expected 'scenes'" in result.output

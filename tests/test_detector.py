@@ -24,13 +24,16 @@ from ss3dctl.detector.base import (
     register_detector,
 )
 from ss3dctl.detector.fit import TrainConfig, ema_update, gt_sample, pretrain, read_bank, train, training_labels
-from ss3dctl.detector.infer import PredictConfig, predict, scene_augment
+from ss3dctl.detector.infer import scene_augment
+from ss3dctl.steps.predict import PredictConfig, predict
 from ss3dctl.detector.pillars import PillarConfig, gaussian_radius
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment
-from ss3dctl.records import Scene, make_boxes
-from ss3dctl.schema import SCHEMA_VERSION
-from ss3dctl.shards import StepOutput, boxes_from_table, read_table
+from ss3dctl.tables.boxes import make_boxes
+from ss3dctl.tables.scenes import Scene
+from ss3dctl.tables.common import SCHEMA_VERSION
+from ss3dctl.shards import StepOutput, read_table
+from ss3dctl.tables.common import boxes_from_table
 
 # A tiny range keeps the canvas at 64 x 64 pillars.
 TINY = {"x_range": (0.0, 20.48), "y_range": (-10.24, 10.24), "z_range": (-3.0, 1.0), "point_bucket": 4096}
@@ -325,8 +328,10 @@ def test_predict_table_nms_and_augment(toy, pretrained, tmp_path):
     assert np.allclose(probs.max(1), score, atol=1e-6) or (probs.max(1) >= score - 1e-6).all()
     assert np.allclose(table.column("cls_loss").to_numpy(), -np.log(score), atol=1e-5)
     assert predict(toy, model, plain, PredictConfig(score_thresh=0.05, batch_size=4))["skipped"] is True
-    with pytest.raises(InputError):
-        predict(toy, model, plain, PredictConfig(score_thresh=0.2))
+    # other settings: every shard is recomputed (results are keyed by inputs and settings)
+    higher = predict(toy, model, tmp_path / "higher", PredictConfig(score_thresh=0.2))
+    assert predict(toy, model, plain, PredictConfig(score_thresh=0.2))["shards_written"] == 2
+    assert read_table(plain, "predictions").equals(read_table(tmp_path / "higher", "predictions")) and higher["scenes"] == 6
 
     nonms = tmp_path / "nonms"
     predict(toy, model, nonms, PredictConfig(score_thresh=0.05, nms=False, pass_id="nonms"))
@@ -379,3 +384,106 @@ def test_predict_empty_scene_and_rollback(tmp_path, pretrained):
     assert not out.exists()  # nothing left behind
     with pytest.raises(InputError, match="empty"):
         pretrain(ds, tmp_path / "run", tiny_train_config(epochs=1))
+
+
+# ---------------------------------------------------------------- speed paths that must not change results
+
+
+def _reference_pillar_max(src, point_pillar, pillar_rows, rows):
+    """Per-point loop: the canvas and the gradient rule (every point equal to its pillar's max)."""
+    n_pillars = len(pillar_rows)
+    canvas = torch.zeros(rows, src.shape[1], dtype=src.dtype)
+    for i, p in enumerate(point_pillar.tolist()):
+        if p < n_pillars:
+            r = int(pillar_rows[p])
+            canvas[r] = torch.maximum(canvas[r], src[i])
+    return canvas
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_pillar_max_kernels_agree(dtype):
+    from ss3dctl.detector.pillar_ops import _PillarMaxTorch, pillar_max
+
+    gen = torch.Generator().manual_seed(0)
+    n, c, n_pillars, rows = 300, 5, 40, 64
+    point_pillar = torch.randint(0, n_pillars + 1, (n,), generator=gen)  # value n_pillars = padding
+    pillar_rows = torch.randperm(rows, generator=gen)[:n_pillars].sort().values
+    src = torch.relu(torch.randn(n, c, generator=gen)).to(dtype)
+    src[5] = src[7]  # a tie in one pillar, whatever the draw
+    point_pillar[5] = point_pillar[7] = 3
+    grad = torch.randn(rows, c, generator=gen).to(dtype)
+    outs = []
+    for op in (pillar_max, _PillarMaxTorch.apply):
+        x = src.clone().requires_grad_(True)
+        canvas = op(x, point_pillar, pillar_rows, rows)
+        canvas.backward(grad)
+        outs.append((canvas.detach(), x.grad))
+    ref = _reference_pillar_max(src, point_pillar, pillar_rows, rows)
+    assert torch.equal(outs[0][0], ref) and torch.equal(outs[1][0], ref)
+    assert torch.equal(outs[0][1], outs[1][1])
+    pad = point_pillar == n_pillars
+    assert (outs[0][1][pad] == 0).all() and (outs[0][1][~pad] != 0).any()
+    # Both tied points receive their pillar's gradient where they hold the maximum.
+    r = int(pillar_rows[3])
+    at_max = src[5] == ref[r]
+    assert torch.equal(outs[0][1][5][at_max], grad[r][at_max]) and torch.equal(outs[0][1][7], outs[0][1][5])
+
+
+def test_prefetch_and_fp32_give_the_same_training(toy, tmp_path):
+    # The background batch thread changes when batches are made, not what they are.
+    inline, ahead = tmp_path / "inline", tmp_path / "ahead"
+    pretrain(toy, inline, tiny_train_config(epochs=1, prefetch=0))
+    pretrain(toy, ahead, tiny_train_config(epochs=1, prefetch=2))
+    assert_same_weights(inline / "student.pt", ahead / "student.pt", atol=0)
+    # Execution settings are not part of the run's identity: a rerun with others is the same run.
+    assert pretrain(toy, ahead, tiny_train_config(epochs=1, prefetch=0, device="cpu"))["skipped"] is True
+    fp32 = pretrain(toy, tmp_path / "fp32", tiny_train_config(epochs=1, precision="fp32"))
+    assert fp32["precision"] == "fp32" and math.isfinite(fp32["final_loss"])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without CUDA")
+def test_device_cuda_without_gpu_is_one_line(toy, tmp_path):
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(main, ["--quiet", "pretrain", str(toy), "--out", str(out), "--epochs", "1", "--device", "cuda"])
+    assert result.exit_code == 2, result.output
+    assert result.output.count("\n") == 1 and "no CUDA device" in result.output
+    assert not out.exists()
+    with pytest.raises(ConfigError, match="--device must be one of"):
+        pretrain(toy, out, tiny_train_config(device="tpu"))
+
+
+def _numpy_point_features(clouds, cfg: PillarConfig):
+    """The numpy formulation pillar_features replaced (np.unique + bincount), as the oracle."""
+    ny, nx = cfg.grid
+    ps, per = cfg.pillar_size, ny * nx
+    (x0, x1), (y0, y1), (z0, z1) = cfg.x_range, cfg.y_range, cfg.z_range
+    pts = np.concatenate([c[:, :4] for c in clouds])
+    idx = np.concatenate([b * per + np.clip(((c[:, 1] - y0) / ps).astype(np.int64), 0, ny - 1) * nx
+                          + np.clip(((c[:, 0] - x0) / ps).astype(np.int64), 0, nx - 1) for b, c in enumerate(clouds)])
+    uniq, inv, counts = np.unique(idx, return_inverse=True, return_counts=True)
+    means = np.stack([np.bincount(inv, weights=pts[:, k], minlength=len(uniq)) for k in range(3)], 1) / counts[:, None]
+    hx, hy, hz = 0.5 * (x1 - x0), 0.5 * (y1 - y0), 0.5 * (z1 - z0)
+    feats = np.empty((len(pts), 9), np.float32)
+    feats[:, 0] = (pts[:, 0] - (x0 + hx)) / hx
+    feats[:, 1] = (pts[:, 1] - (y0 + hy)) / hy
+    feats[:, 2] = (pts[:, 2] - (z0 + hz)) / hz
+    feats[:, 3] = pts[:, 3]
+    feats[:, 4:7] = (pts[:, :3] - means[inv]) / ps
+    feats[:, 7] = (pts[:, 0] - (x0 + ((idx % per) % nx + 0.5) * ps)) / ps
+    feats[:, 8] = (pts[:, 1] - (y0 + ((idx % per) // nx + 0.5) * ps)) / ps
+    return feats, inv, uniq
+
+
+def test_pillar_features_match_the_numpy_formulation():
+    det = build_detector("pillars", TINY_CFG)
+    clouds = [det._crop(make_scene(i)[0].points, "s") for i in range(3)]
+    feats, point_pillar, pillar_rows, n = det._point_tensors(clouds)
+    ref_feats, ref_inv, ref_rows = _numpy_point_features(clouds, TINY_CFG)
+    assert n == len(ref_feats) and feats.shape[0] % TINY_CFG.point_bucket == 0
+    assert np.array_equal(feats[:n].numpy(), ref_feats)  # bit for bit: training is unchanged
+    assert np.array_equal(point_pillar[:n].numpy(), ref_inv) and np.array_equal(pillar_rows.numpy(), ref_rows)
+    assert (point_pillar[n:] == len(pillar_rows)).all() and (feats[n:] == 0).all()

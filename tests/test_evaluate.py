@@ -1,4 +1,4 @@
-"""Tests of ss3dctl.evaluate: KITTI-protocol AP (R40 / R11, 3D / BEV), readers and printing.
+"""Tests of ss3dctl.eval: KITTI-protocol AP (R40 / R11, 3D / BEV), readers and printing.
 
 Expected APs are computed by hand from the devkit's rules; remember its threshold sampling: with N
 valid GTs and n TP scores, ``get_thresholds`` keeps TP score i (descending, 0-based) when
@@ -11,23 +11,16 @@ from __future__ import annotations
 
 import json
 import re
-import time
 
 import numpy as np
 import pyarrow as pa
 import pytest
 import shapely
 
-from ss3dctl import evaluate as ev
-from ss3dctl.evaluate import (
-    EvalConfig,
-    FrameBoxes,
-    evaluate,
-    format_table,
-    frames_from_tables,
-    kitti_difficulty,
-    read_kitti_label_dir,
-)
+from ss3dctl.eval import ap as ev
+from ss3dctl.eval.ap import EvalConfig, FrameBoxes, evaluate, format_table
+from ss3dctl.eval.entry import frames_from_tables, read_kitti_label_dir
+from ss3dctl.eval.kitti_format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty
 from ss3dctl.geometry import iou as iou_mod
 
 LEVELS = ("easy", "moderate", "hard")
@@ -649,7 +642,7 @@ def test_camera_to_lidar_like_preserves_devkit_iou():
         a = np.array([1.5, 1.6, 4.0, *xyz, rng.uniform(-np.pi, np.pi)])
         b = a + rng.normal(0, 1, 7) * [0.1, 0.1, 0.3, 0.8, 0.2, 0.8, 0.4]
         cams = np.stack([a, b])
-        lid = ev._camera_to_lidar_like(cams[:, 0:3], cams[:, 3:6], cams[:, 6])
+        lid = camera_to_lidar_boxes(np.c_[cams[:, 3:6], cams[:, 0:3], cams[:, 6]], UNCALIBRATED)  # x y z h w l ry
         bev_ref, d3_ref = _camera_devkit_iou(a, b)
         assert iou_mod.bev_iou(lid[:1], lid[1:])[0, 0] == pytest.approx(bev_ref, abs=1e-9)
         assert iou_mod.iou3d(lid[:1], lid[1:])[0, 0] == pytest.approx(d3_ref, abs=1e-9)
@@ -674,7 +667,8 @@ def test_format_table():
     assert len(lines) == 3 + 6
 
 
-def test_speed_200_scenes():
+def test_200_random_scenes():
+    """Many frames of every class at once (the timing lives in bench/bench_eval.py)."""
     rng = np.random.default_rng(11)
     gt, pr = [], []
     for s in range(200):
@@ -686,9 +680,5 @@ def test_speed_200_scenes():
         dl = rng.choice(["Car", "Pedestrian", "Cyclist"], nd)
         gt.append(FrameBoxes(f"s{s}", gl, gb, difficulty=rng.integers(-1, 3, ng)))
         pr.append(FrameBoxes(f"s{s}", dl, db, scores=rng.random(nd)))
-    evaluate(gt[:3], pr[:3])  # numba compile / cache load
-    t0 = time.perf_counter()
     res = evaluate(gt, pr)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 2.0, f"evaluate took {elapsed:.2f} s"
     assert any(v for v in all_aps(res, "Car"))

@@ -9,8 +9,8 @@ from ss3dctl.dataset import iter_scenes, read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import scene_augment
 from ss3dctl.geometry.iou import iou3d
-from ss3dctl.interop import DEFAULT_CALIB, export_kitti, import_kitti_predictions, kitti_lines
-from ss3dctl.predictions import load_predictions
+from ss3dctl.interop import DEFAULT_CALIB, EMPTY_SCENE_LINE, ExportConfig, export_kitti, import_kitti_predictions, kitti_lines
+from ss3dctl.tables.predictions import load_predictions
 
 
 def class_rows(b):
@@ -20,9 +20,10 @@ def class_rows(b):
 def test_export_then_ingest_round_trip(tmp_path, toy_data_dir):
     from ss3dctl.datasets.kitti import ingest_kitti
 
-    summary = export_kitti(toy_data_dir, tmp_path / "kitti")
+    summary = export_kitti(toy_data_dir, tmp_path / "kitti", ExportConfig(fov="all", val_fraction=0.0))
     root = tmp_path / "kitti"
     assert (root / "ImageSets" / "train.txt").read_text().split() == [f"{i:06d}" for i in range(6)]
+    assert (root / "ImageSets" / "val.txt").read_text() == "" and (root / "ImageSets" / "test.txt").read_text() == ""
     assert len(list((root / "training" / "velodyne").glob("*.bin"))) == 6
     assert sum(summary["boxes"].values()) == len(class_rows(read_boxes(toy_data_dir)))
     ingest_kitti(root, tmp_path / "back")
@@ -43,7 +44,22 @@ def test_export_then_ingest_round_trip(tmp_path, toy_data_dir):
 
 def test_export_refuses_hidden_truth(tmp_path, toy_data_dir):
     with pytest.raises(InputError, match="evaluation only"):
-        export_kitti(toy_data_dir, tmp_path / "k", table="gt_boxes")
+        export_kitti(toy_data_dir, tmp_path / "k", ExportConfig(table="gt_boxes"))
+
+
+def test_camera_view_leaves_out_boxes_beside_and_behind(tmp_path, toy_data_dir):
+    """Toy boxes lie up to 15 m to the side at 5 m ahead: outside the camera, left out and counted."""
+    from ss3dctl.kitti_fields import image_extent
+
+    b = read_boxes(toy_data_dir)
+    bbox, trunc = image_extent(b.boxes, DEFAULT_CALIB)
+    outside = ~((bbox[:, 2] > bbox[:, 0]) & (bbox[:, 3] > bbox[:, 1]))
+    assert 0 < outside.sum() < len(b) and (trunc[outside] == 1.0).all()
+    summary = export_kitti(toy_data_dir, tmp_path / "kitti")
+    assert summary["outside_camera"] == outside.sum() and sum(summary["boxes"].values()) == len(b) - outside.sum()
+    lines = [line for p in (tmp_path / "kitti" / "training" / "label_2").glob("*.txt") for line in p.read_text().splitlines()]
+    assert len([line for line in lines if line != EMPTY_SCENE_LINE]) == len(b) - outside.sum()
+    assert summary["empty_scenes"] == sum(line == EMPTY_SCENE_LINE for line in lines)
 
 
 def write_results(folder, b, scene_to_name, augment_seed=None):
@@ -75,7 +91,10 @@ def test_import_predictions_round_trip(tmp_path, toy_data_dir):
 def test_import_augmented_pass(tmp_path, toy_data_dir):
     b = read_boxes(toy_data_dir)
     b = b.take(class_rows(b))
-    export_kitti(toy_data_dir, tmp_path / "kitti-aug", augment_seed=7)
+    summary = export_kitti(toy_data_dir, tmp_path / "kitti-aug", ExportConfig(augment_seed=7))
+    assert summary["empty_scenes"] == 6 and summary["labels"] == "omitted (augmented pass)"
+    label = tmp_path / "kitti-aug" / "training" / "label_2" / "000000.txt"
+    assert label.read_text() == EMPTY_SCENE_LINE + "\n"
     names = dict(line.split()[::-1] for line in (tmp_path / "kitti-aug" / "scene_ids.txt").read_text().splitlines())
     # the exported points are A(P)
     scene = next(iter_scenes(toy_data_dir))
@@ -101,3 +120,40 @@ def test_import_bad_result_line(tmp_path, toy_data_dir):
     assert not (tmp_path / "pred").exists()
     with pytest.raises(InputError, match="no scene"):
         import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred")
+
+
+def test_import_refuses_scores_that_are_not_probabilities(tmp_path, toy_data_dir):
+    """An external detector's logits would be refused by every later reader: refuse them at the door."""
+    (tmp_path / "results").mkdir()
+    line = "Car 0 0 0 0 0 10 10 1.5 1.6 3.9 1 1 10 0.1 {}\n"
+    (tmp_path / "map.txt").write_text("000000 toy-0000\n")
+    for score in ("2.5", "-0.1"):  # (a NaN score is refused by the result-file parser itself)
+        (tmp_path / "results" / "000000.txt").write_text(line.format("0.9") + line.format(score))
+        with pytest.raises(InputError, match=r"000000.txt: object 2 has score .* not a probability"):
+            import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", id_map=tmp_path / "map.txt")
+        assert not (tmp_path / "pred").exists()
+    (tmp_path / "results" / "000000.txt").write_text(line.format("0.9") + line.format("1.0"))
+    import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", id_map=tmp_path / "map.txt")
+
+
+def test_kitti_fields_of_boxes_without_a_camera():
+    """2D box, truncation and occlusion level computed the KITTI way for LiDAR-only scenes."""
+    from ss3dctl.kitti_fields import computed_fields, covered_share, image_extent, occlusion_level
+
+    car = lambda x, y: [x, y, -0.93, 3.9, 1.6, 1.6, 0.0]  # noqa: E731  (bottom on the ground 1.73 m down)
+    bbox, trunc = image_extent([car(20, 0), car(-10, 0), car(10, 15), car(6, 5.5), car(0.5, 0)], DEFAULT_CALIB)
+    assert trunc[0] == 0.0 and 0 < bbox[0, 0] < bbox[0, 2] < 1241 and 0 < bbox[0, 1] < bbox[0, 3] < 374
+    assert trunc[1] == 1.0 and not bbox[1].any()  # behind the camera
+    assert trunc[2] == 1.0 and not bbox[2].any()  # 56 degrees to the left: beside the image
+    assert 0.15 < trunc[3] < 1.0 and bbox[3, 0] == 0.0  # across the left image edge
+    assert 0.4 < trunc[4] < 1.0 and bbox[4, 3] == 374.0  # half behind the camera: cut at the near plane
+    # Covered share: exact union areas of nearer boxes.
+    boxes2d = np.array([[0, 0, 10, 10], [5, 0, 15, 10], [0, 5, 10, 20], [100, 100, 110, 110]], float)
+    share = covered_share(boxes2d, [3.0, 1.0, 2.0, 0.5])
+    np.testing.assert_allclose(share, [0.75, 0.0, 25 / 150, 0.0])  # box 0: 50 + 50 - 25 overlap
+    assert occlusion_level([0.0, 0.24, 0.25, 0.59, 0.6, 0.89, 0.9, np.nan]).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    # A pedestrian right behind a car is hidden; the car in front is not.
+    ped = [20, 0, -0.98, 0.6, 0.6, 1.5, 0.0]  # shorter than the car, so wholly behind it
+    f = computed_fields(["Car", "Pedestrian", "Van"], [car(12, 0), ped, car(30, 20)], DEFAULT_CALIB)
+    assert f.occlusion.tolist()[:2] == [0, 3] and f.difficulty.tolist()[:2] == [0, -1]
+    assert f.difficulty[2] == -1  # not one of the classes

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 from ss3dctl.dataset import read_boxes, read_scenes, scene_ids
-from ss3dctl.datasets.kitti import (
+from ss3dctl.datasets.kitti import ingest_kitti
+from ss3dctl.eval.kitti_format import (
     Calib,
     camera_to_lidar_boxes,
-    ingest_kitti,
     lidar_to_camera_boxes,
     project_to_image,
     read_calib,
-    read_label,
+    read_kitti_objects,
     write_calib,
 )
 from ss3dctl.errors import InputError
@@ -160,7 +160,7 @@ def test_samples_boxes(samples_out):
     assert (boxes.source == "ground_truth").all() and (boxes.score == 1.0).all()
     assert boxes.track_id is None or all(t is None for t in boxes.track_id)
     first = boxes.take(np.nonzero(boxes.scene_id == "000001")[0])
-    labels = read_label(SAMPLES / "training/label_2/000001.txt")
+    labels = read_kitti_objects(SAMPLES / "training/label_2/000001.txt")
     assert list(first.label) == labels.names and list(first.box_index) == list(range(len(labels)))
     assert np.allclose(first.truncation, labels.truncation) and np.array_equal(first.occlusion, labels.occlusion)
     assert np.allclose(first.bbox_2d, labels.bbox_2d, atol=1e-3)
@@ -240,12 +240,11 @@ def test_split_file(tmp_path):
     with pytest.raises(InputError, match=r"bad\.txt:2: .*123456"):
         ingest_kitti(SAMPLES, tmp_path / "out2", split=bad)
     assert not (tmp_path / "out2").exists()
-    # a different frame list into the same folder is refused (the earlier output is kept)
-    before = _tree_digest(out)
+    # a different frame list into the same folder is another result: the shard is recomputed
     split.write_text("000007\n")
-    with pytest.raises(InputError, match="other settings"):
-        ingest_kitti(SAMPLES, out, split=split)
-    assert _tree_digest(out) == before
+    again = ingest_kitti(SAMPLES, out, split=split)
+    assert again["shards_written"] == 1 and again["shards_reused"] == 0
+    assert scene_ids(out) == ["000007"] and again["scenes"] == 1
 
 
 # ---------------------------------------------------------------- conversions and calib

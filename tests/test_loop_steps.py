@@ -15,7 +15,7 @@ from ss3dctl.geometry.augment import GlobalAugment
 from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
 from ss3dctl.geometry.iou import bev_iou
 from ss3dctl.shards import read_table
-from ss3dctl.steps.background import BackgroundConfig, break_background
+from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.mine import MineConfig, init_density, mine
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
@@ -132,7 +132,7 @@ def test_compose_variants_are_complete_and_non_overlapping(tmp_path, sparse_dir)
         sampled = boxes.source[rows] == "sampled"
         pasted_any += sampled.sum()
         assert (counts[sampled] >= 5).all()
-        assert all(t and not t.startswith(scene.scene_id.split("#")[0] + "/") for t in boxes.track_id[rows][sampled])
+        assert all(t and not t.startswith(scene.scene_id.split("#")[0] + "/") for t in boxes.instance_id[rows][sampled])
     assert pasted_any > 0
     # variants differ
     a = boxes.boxes[boxes.scene_id == scenes[0].scene_id]
@@ -160,9 +160,14 @@ def test_mine_selects_confident_consistent_dense(tmp_path, sparse_dir):
     bank_before = read_table(sparse_dir, "bank")
     bank = read_table(tmp_path / "mined", "bank")
     assert bank.num_rows == bank_before.num_rows + summary["selected_total"] > bank_before.num_rows
-    # the sparse annotations are kept as they were
-    assert bank.slice(0, bank_before.num_rows).column("instance_id").to_pylist() == bank_before.column("instance_id").to_pylist()
-    new = bank.slice(bank_before.num_rows).to_pylist()
+    # the sparse annotations are kept as they were (bank shards follow the scenes shards: each holds
+    # the previous bank's instances of its scenes, then the new ones)
+    rows = bank.to_pylist()
+    kept = [r for r in rows if r["round_added"] == 0]
+    assert [r["instance_id"] for r in kept] == bank_before.column("instance_id").to_pylist()
+    assert [r["points"] for r in kept] == bank_before.column("points").to_pylist()
+    new = [r for r in rows if r["round_added"] != 0]
+    assert len({r["instance_id"] for r in rows}) == len(rows)
     assert all(r["source"] == "pseudo" and r["round_added"] == 2 for r in new)
     assert all(r["consistency"] > 0.99 for r in new)  # A(r) pairs exactly with r~
     # mined instances match hidden truth boxes (the predictions were the truth)
@@ -193,7 +198,7 @@ def test_mine_inconsistent_predictions_are_suppressed(tmp_path, sparse_dir):
     summary = mine(sparse_dir, sparse_dir, plain, aug, tmp_path / "d0.json", tmp_path / "mined",
                    MineConfig(round=2, total_rounds=10, use_dlf=False, use_dcf=False))
     consistent = {(gt.scene_id[r], tuple(np.round(gt.boxes[r, :2], 3))) for r in rows[0::2]}
-    new = read_table(tmp_path / "mined", "bank").to_pylist()[read_table(sparse_dir, "bank").num_rows:]
+    new = [r for r in read_table(tmp_path / "mined", "bank").to_pylist() if r["round_added"] == 2]
     assert new, summary
     for r in new:
         assert (r["scene_id"], tuple(np.round([r["x"], r["y"]], 3))) in consistent
@@ -284,7 +289,8 @@ def test_unlabeled_scenes_go_through_the_loop(tmp_path, toy_data_dir):
 
 
 def test_report_sorts_mined_instances_by_kind():
-    from ss3dctl.records import bank_to_table, make_boxes
+    from ss3dctl.tables.bank import bank_to_table
+    from ss3dctl.tables.boxes import make_boxes
     from ss3dctl.report import mined_errors
 
     car = [10.0, 0.0, -0.8, 4.0, 1.8, 1.5, 0.0]

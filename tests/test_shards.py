@@ -9,20 +9,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from ss3dctl import schema
+from ss3dctl.tables import common as schema
+from ss3dctl.tables.boxes import BOXES
+from ss3dctl.tables.registry import TABLES
 from ss3dctl.dataset import read_boxes, read_scenes, scene_shards
 from ss3dctl.errors import InputError, SchemaError
-from ss3dctl.records import boxes_to_table, make_boxes
-from ss3dctl.shards import (
-    StepOutput,
-    list_shards,
-    points_from_arrow,
-    points_to_arrow,
-    read_shard,
-    read_table,
-    table_dir,
-    write_parquet,
-)
+from ss3dctl.tables.boxes import boxes_to_table, make_boxes
+from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table, table_dir, write_parquet
+from ss3dctl.tables.common import points_from_arrow, points_to_arrow
 
 
 def small_boxes_table():
@@ -33,7 +27,7 @@ def test_every_file_carries_metadata(tmp_path):
     path = write_parquet(tmp_path / "boxes" / "part-00000.parquet", small_boxes_table(), "boxes", "unit", 3)
     meta = pq.ParquetFile(path).schema_arrow.metadata
     assert meta[b"ss3dctl.table"] == b"boxes"
-    assert int(meta[b"ss3dctl.schema_version"]) == schema.SCHEMA_VERSION
+    assert int(meta[b"ss3dctl.schema_version"]) == schema.table_version("boxes")
     assert meta[b"ss3dctl.step"] == b"unit"
     assert meta[b"ss3dctl.round"] == b"3"
     assert meta[b"ss3dctl.version"].decode()
@@ -55,7 +49,7 @@ def test_newer_schema_version_refused(tmp_path):
     table = small_boxes_table()
     table = schema.conform(table, "boxes")
     meta = schema.with_metadata(table.schema, "boxes", "unit").metadata
-    meta[b"ss3dctl.schema_version"] = str(schema.SCHEMA_VERSION + 1).encode()
+    meta[b"ss3dctl.schema_version"] = str(schema.table_version("boxes") + 1).encode()
     pq.write_table(table.replace_schema_metadata(meta), path)
     with pytest.raises(SchemaError, match="newer"):
         read_shard(path, "boxes")
@@ -63,7 +57,7 @@ def test_newer_schema_version_refused(tmp_path):
 
 def test_missing_column_and_foreign_file_refused(tmp_path):
     table = schema.conform(small_boxes_table(), "boxes").drop(["heading"])
-    meta = schema.with_metadata(schema.BOXES, "boxes", "unit").metadata
+    meta = schema.with_metadata(BOXES, "boxes", "unit").metadata
     path = tmp_path / "part-00000.parquet"
     pq.write_table(table.replace_schema_metadata(meta), path)
     with pytest.raises(SchemaError, match="lacks column.*heading"):
@@ -154,6 +148,6 @@ def test_schemas_folder_matches_code():
     from pathlib import Path
 
     folder = Path(__file__).resolve().parents[1] / "schemas"
-    for name in schema.TABLES:
+    for name in TABLES:
         on_disk = json.loads((folder / f"{name}.schema.json").read_text())
         assert on_disk == json.loads(schema.schema_as_json(name)), f"schemas/{name}.schema.json is stale: run `ss3dctl schemas`"

@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -19,11 +21,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.mark.slow
 def test_make_smoke_runs_the_loop(tmp_path):
-    if shutil.which("make") is None or shutil.which("ss3dctl") is None:
-        pytest.skip("needs make and the installed ss3dctl console script")
+    if shutil.which("make") is None:
+        pytest.skip("needs make")
     run = tmp_path / "smoke"
     env = dict(os.environ, SS3DCTL_QUIET="1")
-    proc = subprocess.run(["make", "--no-print-directory", "-C", str(REPO), "smoke", f"SMOKE_RUN={run}"],
+    # The loop runs `$(PYTHON) -m ss3dctl`: this interpreter, so no console script on PATH is needed.
+    make = ["make", "--no-print-directory", "-C", str(REPO), f"PYTHON={sys.executable}", "smoke", f"SMOKE_RUN={run}"]
+    proc = subprocess.run(make,
                           capture_output=True, text=True, env=env, timeout=1800)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "is sound" in proc.stdout
@@ -41,7 +45,11 @@ def test_make_smoke_runs_the_loop(tmp_path):
     log = [json.loads(line) for line in (run / "round-00" / "model" / "train_log.jsonl").read_text().splitlines()]
     assert log[-1]["loss"] < log[0]["loss"]
     # a rerun does nothing new: every step is complete
-    again = subprocess.run(["make", "--no-print-directory", "-C", str(REPO), "smoke", f"SMOKE_RUN={run}"],
+    again = subprocess.run(make,
                            capture_output=True, text=True, env=env, timeout=600)
     assert again.returncode == 0, again.stderr[-2000:]
-    assert "pretrain" not in again.stdout and "break-background" not in again.stdout
+    # make echoes each command it runs ("... -m ss3dctl --quiet pretrain ..."); the report's table of
+    # seconds per step also names the steps, so look for commands, not for the words.
+    step_commands = re.compile(r"ss3dctl (?:--quiet )?(pretrain|train|predict|mine|break-background|compose)\b")
+    assert {"pretrain", "break-background"} <= set(step_commands.findall(proc.stdout))  # the pattern sees the first run's
+    assert step_commands.findall(again.stdout) == []

@@ -10,7 +10,6 @@ import pytest
 from ss3dctl.dataset import read_boxes, read_scenes, scene_shards
 from ss3dctl.datasets import raycast as rc
 from ss3dctl.datasets.synth import (
-    EVAL_X,
     LABEL_PAD,
     SIZE_MEAN,
     SIZE_MIN,
@@ -25,11 +24,12 @@ from ss3dctl.datasets.synth import (
     synthesize,
     truncation_of,
 )
+from ss3dctl.datasets.world import WorldConfig
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.boxes import points_to_box_frame
 from ss3dctl.geometry.inside import count_points_in_boxes
 from ss3dctl.progress import set_quiet
-from ss3dctl.schema import CLASSES
+from ss3dctl.tables.common import CLASSES
 
 H = 1.73
 QUIET = SynthConfig(scenes=1)
@@ -175,19 +175,18 @@ def test_far_objects_get_fewer_points():
     counts = [scan(["Car"], [car_box(x, 3.0)], cfg).num_points[0] for x in (10.0, 25.0, 45.0, 65.0)]
     assert all(a > b for a, b in zip(counts, counts[1:])), counts
     diffs = [scan(["Car"], [car_box(x, 3.0)], cfg).difficulty[0] for x in (10.0, 40.0, 60.0)]
-    assert diffs == [0, 1, 2]
+    assert diffs == [0, 1, -1]  # KITTI's rule: > 40 px easy, > 25 px moderate; a 60 m car is ~20 px
 
 
 def test_difficulty_rule_and_truncation():
-    d = difficulty_from(
-        distance=[10, 10, 40, 60, 10, 10, 10],
-        occlusion=[0.0, 0.3, 0.0, 0.0, 0.95, 0.0, 0.0],
-        truncation=[0.0, 0.0, 0.0, 0.0, 0.0, 0.2, 0.0],
-        num_points=[60, 60, 60, 60, 60, 60, 4],
-    )
-    assert d.tolist() == [0, 1, 1, 2, -1, 1, -1]
-    t = truncation_of([car_box(20.0, 0.0), car_box(0.0, 0.0), car_box(-10.0, 0.0), car_box(EVAL_X[1], 0.0)])
-    np.testing.assert_allclose(t, [0.0, 0.5, 1.0, 0.5], atol=1e-6)
+    # KITTI's rule on label fields: height > 40 / 25 / 25 px, occlusion level <= 0 / 1 / 2,
+    # truncation <= 0.15 / 0.30 / 0.50.
+    image_boxes = [[0, 100, 50, 150]] * 6 + [[0, 100, 50, 130], [0, 100, 50, 125]]
+    d = difficulty_from(image_boxes, occlusion_level=[0, 1, 2, 3, 0, 0, 0, 0], truncation=[0, 0, 0, 0, 0.2, 0.4, 0, 0])
+    assert d.tolist() == [0, 1, 2, -1, 1, 2, 1, -1]
+    # Ahead, at the sensor (half behind the camera), behind, beside (50 degrees left of the camera).
+    t = truncation_of([car_box(20.0, 0.0), car_box(0.0, 0.0), car_box(-10.0, 0.0), car_box(20.0, 25.0)])
+    assert t[0] == 0.0 and 0.5 <= t[1] < 1.0 and t[2] == 1.0 and t[3] == 1.0
 
 
 # ---------------------------------------------------------------- scene sampler
@@ -276,7 +275,7 @@ def test_config_is_validated_and_immutable():
     with pytest.raises(ConfigError):
         SynthConfig(dropout=1.0)
     with pytest.raises(ConfigError):
-        SynthConfig(cars=(5, 2))
+        SynthConfig(world=WorldConfig(cars=(5, 2)))
     with pytest.raises(ConfigError):
         SynthConfig(azimuth_fov_deg=0.0)
     with pytest.raises(Exception):
@@ -310,7 +309,7 @@ def test_synthesize_writes_an_aligned_readable_dataset(tmp_path):
     for path in shards:
         scenes = read_scenes(path)
         all_ids += [s.scene_id for s in scenes]
-        from ss3dctl.records import boxes_from_arrow
+        from ss3dctl.tables.boxes import boxes_from_arrow
         from ss3dctl.shards import read_shard
 
         shard_boxes = boxes_from_arrow(read_shard(out / "boxes" / path.name, "boxes"))
@@ -340,9 +339,11 @@ def test_rerun_skips_complete_shards(tmp_path):
     assert resumed["shards_reused"] == 2 and not resumed["skipped"]
     assert resumed["boxes_per_difficulty"] == first["boxes_per_difficulty"]
     assert (out / "scenes" / "part-00000.parquet").stat().st_mtime_ns == mtimes[out / "scenes" / "part-00000.parquet"]
-    # Another config in the same folder is refused.
-    with pytest.raises(InputError):
-        synthesize(out, SynthConfig(scenes=12, seed=8, scenes_per_shard=5))
+    # Another config in the same folder recomputes every shard (results are keyed by content and
+    # settings), and the shards the new config does not make are dropped.
+    other = synthesize(out, SynthConfig(scenes=12, seed=8, scenes_per_shard=6))
+    assert other["shards_written"] == 2 and other["shards_reused"] == 0
+    assert sorted(p.name for p in out.glob("scenes/part-*.parquet")) == ["part-00000.parquet", "part-00001.parquet"]
 
 
 def test_workers_do_not_change_results(tmp_path):

@@ -16,6 +16,13 @@ by construction the sampled size minus the label pad):
   cylinders, a neck and a sphere head.
 - Cyclist: two thin wheel discs, frame box, handlebar, rider (legs, ellipsoid torso, arms, head).
 
+Worlds (``SynthConfig.world``, :mod:`ss3dctl.datasets.world`): the content above is the ``kind``
+world (the default; its output for a seed is unchanged byte for byte, and the README's benchmarks
+were measured on it). ``street`` (:mod:`ss3dctl.datasets.street`) adds ignored road users (Van,
+Truck, Bus: labels with difficulty -1), parked rows, unlabeled bicycles and pedestrian-sized clutter,
+far objects and crowded sequences; the summary's ``world`` section counts the unlabeled confusers in
+the evaluated field of view per kind.
+
 Sequences: scenes come in sequences of ``frames_per_sequence`` frames. A sequence is one street; the
 ego drives forward (about ``ego_speed`` m/frame along the road, small yaw jitter), ``ego_pose`` is
 the 4x4 world<-LiDAR transform (the road frame is rotated and shifted into a random world frame).
@@ -31,24 +38,19 @@ difficulty -1); objects are placed mostly ahead, a few behind (those are truncat
 ``num_points`` = points inside the box (:func:`~ss3dctl.geometry.inside.count_points_in_boxes`, so
 it includes the few ground points inside the footprint).
 
-Difficulty (the KITTI idea, measured from the simulation instead of image boxes):
+Difficulty: KITTI's own rule on KITTI's label fields, seen by the synthetic camera
+(:data:`ss3dctl.kitti_fields.DEFAULT_CALIB`, KITTI's P2 at the LiDAR origin looking along +x), so a
+KITTI export's labels give back the same difficulty (:mod:`ss3dctl.kitti_fields`):
 
 - ``occlusion`` fraction = ``1 - visible / expected``, where ``expected`` is the number of rays that
   would hit the object if it were alone in the scene and ``visible`` the number whose closest hit is
-  the object (both before dropout); 1 when ``expected`` is 0. Stored in the ``occlusion`` column as the
-  KITTI level 0 (< 0.25), 1 (< 0.6), 2 (otherwise), 3 (no ray reaches it).
-- ``truncation`` = fraction of the box's BEV footprint outside the evaluation field of view
-  ``x in [0, 70.4], y in [-40, 40]`` (stored as is in the ``truncation`` column).
-- ``distance`` = BEV distance of the box centre from the sensor.
-
-  ==========  ==========  ===========  ============  ==========
-  difficulty  distance    occlusion    truncation    num_points
-  ==========  ==========  ===========  ============  ==========
-  0 easy      < 30 m      < 0.25       < 0.15        >= 50
-  1 moderate  < 50 m      < 0.6        < 0.3         >= 15
-  2 hard      any         < 0.9        < 0.5         >= 5
-  -1          otherwise (behind the sensor, too occluded, too few points)
-  ==========  ==========  ===========  ============  ==========
+  the object (both before dropout). Stored in the ``occlusion`` column as the KITTI level 0 (< 0.25),
+  1 (< 0.6), 2 (< 0.9), 3 (otherwise, or no ray reaches it).
+- ``truncation`` = share of the box outside the camera image, ``bbox_2d`` = the projected box clipped
+  to the 1242x375 image (both rounded to 0.01 as label files write them).
+- ``difficulty`` = :func:`ss3dctl.eval.kitti_format.kitti_difficulty` of ``y2 - y1``, level and truncation:
+  easy > 40 px, level 0, truncation <= 0.15; moderate > 25 px, level <= 1, <= 0.30; hard > 25 px,
+  level <= 2, <= 0.50; -1 otherwise (behind or beside the camera, too occluded, too small).
 
 Determinism: the street of sequence ``j`` is drawn from ``default_rng([seed, j])`` and the sensor
 noise of frame ``f`` from ``default_rng([seed, j, f, 1])``, so a scene depends only on
@@ -69,22 +71,21 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.dataset import DatasetStats, read_back_shard, scene_shard_done, write_scene_shard
 from ss3dctl.datasets import raycast as rc
 from ss3dctl.errors import ConfigError
-from ss3dctl.executor import run_tasks
+from ss3dctl.datasets.stats import shard_counts, stats_of
+from ss3dctl.datasets.world import WORLDS, WorldConfig, world_summary
+from ss3dctl.executor import ExecutorConfig
 from ss3dctl.geometry.boxes import wrap_angle
 from ss3dctl.geometry.inside import count_points_in_boxes
-from ss3dctl.geometry.iou import bev_iou, bev_overlap_any
-from ss3dctl.records import (
-    DEFAULT_SCENES_PER_SHARD,
-    Boxes,
-    Scene,
-    concat_boxes,
-    make_boxes,
-)
-from ss3dctl.schema import CLASSES, SOURCE_GROUND_TRUTH
-from ss3dctl.shards import StepOutput
+from ss3dctl.geometry.iou import bev_overlap_any
+from ss3dctl.tables.boxes import Boxes, concat_boxes, make_boxes
+from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene
+from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH
+from ss3dctl.pipeline import PipelineStep, Task, run_step
+from ss3dctl.tables.boxes import boxes_to_table
+from ss3dctl.tables.scenes import scenes_to_table
+from ss3dctl.shards import shard_name, write_parquet
 
 __all__ = [
     "STEP",
@@ -115,13 +116,6 @@ SIZE_STD = {"Car": (0.4, 0.1, 0.1), "Pedestrian": (0.2, 0.1, 0.1), "Cyclist": (0
 # Smallest box sizes a class shape can be built in (below mean - 2.5 std, which sampling never passes).
 SIZE_MIN = {"Car": (2.5, 1.2, 1.2), "Pedestrian": (0.25, 0.3, 1.2), "Cyclist": (1.0, 0.3, 1.2)}
 
-# Easy / moderate / hard thresholds: (max distance, max occlusion, max truncation, min points).
-DIFFICULTY_RULES = (
-    (30.0, 0.25, 0.15, 50),
-    (50.0, 0.60, 0.30, 15),
-    (np.inf, 0.90, 0.50, 5),
-)
-
 # Ground-truth boxes are the tight box of an object's primitives grown by this much on the sides and
 # the top (like a careful annotator's box; 2.5 sigma of the default range noise).
 LABEL_PAD = 0.05
@@ -149,11 +143,8 @@ class SynthConfig:
     sensor_height: float = 1.73
     range_noise: float = 0.02  # metres, gaussian sigma along the ray
     dropout: float = 0.05  # fraction of returns dropped at random
-    # Scene content: inclusive (min, max) counts per sequence street.
-    cars: tuple[int, int] = (4, 12)
-    pedestrians: tuple[int, int] = (0, 6)
-    cyclists: tuple[int, int] = (0, 3)
-    clutter: int = 30  # small clutter items (poles, trees, bushes, bins, signs, trailers)
+    # Scene content (counts per sequence street): the kind world or the harder street world.
+    world: WorldConfig = WORLDS["kind"]
     ego_speed: float = 1.0  # metres per frame
 
     def __post_init__(self) -> None:
@@ -185,22 +176,14 @@ class SynthConfig:
             bad(f"range_noise must be >= 0, got {self.range_noise}")
         if not 0.0 <= self.dropout < 1.0:
             bad(f"dropout must be in [0, 1), got {self.dropout}")
-        for name in ("cars", "pedestrians", "cyclists"):
-            a, b = getattr(self, name)
-            if not 0 <= int(a) <= int(b):
-                bad(f"{name} must be a (min, max) pair with 0 <= min <= max, got {(a, b)}")
-        if int(self.clutter) < 0:
-            bad(f"clutter must be >= 0, got {self.clutter}")
+        if not isinstance(self.world, WorldConfig):
+            bad(f"world must be a WorldConfig, got {type(self.world).__name__}")
         if not self.ego_speed >= 0.0:
             bad(f"ego_speed must be >= 0, got {self.ego_speed}")
 
     @property
     def n_columns(self) -> int:
         return max(1, int(round(self.azimuth_fov_deg / self.azimuth_resolution_deg)))
-
-    @property
-    def n_sequences(self) -> int:
-        return (int(self.scenes) + int(self.frames_per_sequence) - 1) // int(self.frames_per_sequence)
 
     @property
     def n_shards(self) -> int:
@@ -210,7 +193,9 @@ class SynthConfig:
         return np.deg2rad(np.linspace(self.elevation_deg[0], self.elevation_deg[1], int(self.beams)))
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        out = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        out["world"] = self.world.to_dict()
+        return out
 
 
 # ---------------------------------------------------------------- shapes
@@ -380,6 +365,10 @@ class _Street:
     road_to_world: np.ndarray  # 4x4
     stripes: np.ndarray  # (K, 4) painted lane markings (see raycast.cast)
     timestamp0_ns: int
+    # Unlabeled things that are scanned like clutter but are placed (and may move) like objects;
+    # their ``label`` names the confuser kind (the street world's; none in the kind world).
+    unlabeled: list[_Object] = dataclasses.field(default_factory=list)
+    crowded: bool = False
 
 
 class _Layout:
@@ -553,7 +542,7 @@ def _structure(layout: _Layout, rng: np.random.Generator, placer: _Placer, rows:
 
 
 def _clutter(config: SynthConfig, layout: _Layout, rng: np.random.Generator, placer: _Placer, rows: list) -> None:
-    n = int(config.clutter)
+    n = int(config.world.clutter)
     kinds = rng.choice(len(_CLUTTER_KINDS), size=n, p=_CLUTTER_P)
     for k in kinds:
         kind = _CLUTTER_KINDS[int(k)]
@@ -650,7 +639,21 @@ def _sample_object(label: str, layout: _Layout, config: SynthConfig, rng: np.ran
 
 
 def _street(config: SynthConfig, j: int) -> _Street:
+    """The street of sequence ``j``, drawn from ``default_rng([seed, j])`` by the world's layout."""
     rng = np.random.default_rng([int(config.seed), int(j)])
+    if config.world.layout == "street":
+        from ss3dctl.datasets.street import street_objects
+
+        layout, placer, ego, rows = _street_start(config, rng)
+        objects, unlabeled, crowded = street_objects(config, layout, rng, placer)
+        return _street_end(config, j, rng, layout, ego, rows, objects, unlabeled, crowded)
+    layout, placer, ego, rows = _street_start(config, rng)
+    objects = _kind_objects(config, layout, rng, placer)
+    return _street_end(config, j, rng, layout, ego, rows, objects)
+
+
+def _street_start(config: SynthConfig, rng: np.random.Generator):
+    """The layout, the ego trajectory, buildings and large clutter: (layout, placer, ego, rows)."""
     F = int(config.frames_per_sequence)
     layout = _Layout(rng)
     placer = _Placer()
@@ -663,11 +666,15 @@ def _street(config: SynthConfig, j: int) -> _Street:
     rows: list = []
     _structure(layout, rng, placer, rows)
     _clutter(config, layout, rng, placer, rows)
+    return layout, placer, ego, rows
+
+
+def _kind_objects(config: SynthConfig, layout: _Layout, rng: np.random.Generator, placer: _Placer) -> list[_Object]:
     objects: list[_Object] = []
     counts = {
-        "Car": int(rng.integers(config.cars[0], config.cars[1] + 1)),
-        "Pedestrian": int(rng.integers(config.pedestrians[0], config.pedestrians[1] + 1)),
-        "Cyclist": int(rng.integers(config.cyclists[0], config.cyclists[1] + 1)),
+        "Car": int(rng.integers(config.world.cars[0], config.world.cars[1] + 1)),
+        "Pedestrian": int(rng.integers(config.world.pedestrians[0], config.world.pedestrians[1] + 1)),
+        "Cyclist": int(rng.integers(config.world.cyclists[0], config.world.cyclists[1] + 1)),
     }
     for label in CLASSES:
         for _ in range(counts[label]):
@@ -679,6 +686,10 @@ def _street(config: SynthConfig, j: int) -> _Street:
                     placer.add(fps)
                     objects.append(_Object(label, dims, class_shape(label, dims, rng), track))
                     break
+    return objects
+
+
+def _street_end(config, j, rng, layout, ego, rows, objects, unlabeled=None, crowded=False) -> _Street:
     clutter = Shape.build(rows) if rows else Shape(np.zeros(0, np.int64), np.zeros((0, 7)), np.zeros(0))
     psi = float(rng.uniform(-np.pi, np.pi))
     road_to_world = np.eye(4)
@@ -692,6 +703,8 @@ def _street(config: SynthConfig, j: int) -> _Street:
         road_to_world=road_to_world,
         stripes=layout.stripes(),
         timestamp0_ns=1_600_000_000_000_000_000 + int(j) * 60_000_000_000,
+        unlabeled=list(unlabeled or []),
+        crowded=bool(crowded),
     )
 
 
@@ -710,6 +723,7 @@ class ScanResult:
     truncation: np.ndarray  # (M,)
     occlusion: np.ndarray  # (M,) fraction
     difficulty: np.ndarray  # (M,) int8
+    bbox_2d: np.ndarray  # (M, 4) image box of the synthetic camera
 
 
 def _sensor_draws(config: SynthConfig, rng: np.random.Generator):
@@ -720,33 +734,23 @@ def _sensor_draws(config: SynthConfig, rng: np.random.Generator):
 
 
 def truncation_of(boxes: np.ndarray) -> np.ndarray:
-    """Fraction of each box's BEV footprint outside the evaluation field of view."""
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
-    if len(boxes) == 0:
-        return np.zeros(0)
-    fov = np.array([[0.5 * (EVAL_X[0] + EVAL_X[1]), 0.5 * (EVAL_Y[0] + EVAL_Y[1]), 0.0,
-                     EVAL_X[1] - EVAL_X[0], EVAL_Y[1] - EVAL_Y[0], 10.0, 0.0]])
-    iou = bev_iou(boxes, fov)[:, 0]
-    area = boxes[:, 3] * boxes[:, 4]
-    inter = iou * (area + fov[0, 3] * fov[0, 4]) / (1.0 + iou)
-    return np.clip(1.0 - inter / area, 0.0, 1.0)
+    """Share of each box outside the synthetic camera's image (KITTI truncation, rounded to 0.01)."""
+    from ss3dctl.kitti_fields import image_extent
+
+    return image_extent(boxes)[1]
 
 
-def difficulty_from(distance, occlusion, truncation, num_points) -> np.ndarray:
-    """The difficulty rule of the module docstring, vectorised: (M,) int8 in {0, 1, 2, -1}."""
-    distance, occlusion, truncation, num_points = (np.asarray(v, np.float64) for v in (distance, occlusion, truncation, num_points))
-    out = np.full(distance.shape, -1, np.int8)
-    for level in range(len(DIFFICULTY_RULES) - 1, -1, -1):
-        dmax, omax, tmax, nmin = DIFFICULTY_RULES[level]
-        ok = (distance < dmax) & (occlusion < omax) & (truncation < tmax) & (num_points >= nmin)
-        out[ok] = level
-    return out
+def difficulty_from(bbox_2d, occlusion_level, truncation) -> np.ndarray:
+    """KITTI difficulty of image boxes ``(M, 4)``, occlusion levels and truncations: (M,) int8."""
+    from ss3dctl.kitti_fields import difficulty_of
+
+    return difficulty_of(["Car"] * len(np.asarray(truncation).reshape(-1)), bbox_2d, occlusion_level, truncation)
 
 
 def _occlusion_level(occ: np.ndarray, expected: np.ndarray) -> np.ndarray:
-    lvl = np.where(occ < 0.25, 0, np.where(occ < 0.6, 1, 2)).astype(np.int8)
-    lvl[expected == 0] = 3
-    return lvl
+    from ss3dctl.kitti_fields import occlusion_level
+
+    return occlusion_level(np.where(expected > 0, occ, np.nan))
 
 
 def scan(
@@ -826,11 +830,12 @@ def _scan_shapes(
     on_prim = hit >= 0
     obj_hit[on_prim] = owner_of_prim[hit[on_prim]]  # object index, or -1 for clutter
     num_points = count_points_in_boxes(pts, boxes) if len(boxes) else np.zeros(0, np.int32)
-    trunc = truncation_of(boxes)
+    from ss3dctl.kitti_fields import image_extent
+
+    bbox, trunc = image_extent(boxes)
     occ = np.where(expected > 0, 1.0 - visible / np.maximum(expected, 1), 1.0)
-    dist = np.hypot(boxes[:, 0], boxes[:, 1])
-    diff = difficulty_from(dist, occ, trunc, num_points)
-    return ScanResult(pts, obj_hit, visible, expected, num_points, trunc, occ, diff)
+    diff = difficulty_from(bbox, _occlusion_level(occ, expected), trunc)
+    return ScanResult(pts, obj_hit, visible, expected, num_points, trunc, occ, diff, bbox)
 
 
 def _to_lidar(xy: np.ndarray, ego: np.ndarray) -> np.ndarray:
@@ -848,7 +853,21 @@ def _ego_pose(street: _Street, f: int, sensor_height: float) -> np.ndarray:
     return street.road_to_world @ m
 
 
-def _render(config: SynthConfig, street: _Street, j: int, f: int, scene_index: int) -> tuple[Scene, Boxes]:
+def _unlabeled_in_view(street: _Street, f: int, sensor_height: float) -> tuple[list[Shape], dict[str, int]]:
+    """The street's unlabeled things at frame ``f`` in the LiDAR frame, and how
+    many of each kind lie in the evaluated field of view (the per-scene confuser counts)."""
+    ego = street.ego[f]
+    shapes, counts = [], {}
+    for obj in street.unlabeled:
+        x, y, heading = obj.track[f]
+        lx, ly = _to_lidar(np.array([x, y]), ego)
+        shapes.append(obj.shape.placed(lx, ly, obj.dims[2] / 2 - sensor_height, float(wrap_angle(heading - ego[2]))))
+        if EVAL_X[0] <= lx <= EVAL_X[1] and EVAL_Y[0] <= ly <= EVAL_Y[1]:
+            counts[obj.label] = counts.get(obj.label, 0) + 1
+    return shapes, counts
+
+
+def _render(config: SynthConfig, street: _Street, j: int, f: int, scene_index: int) -> tuple[Scene, Boxes, dict]:
     rng = np.random.default_rng([int(config.seed), int(j), int(f), 1])
     ego = street.ego[f]
     h_s = float(config.sensor_height)
@@ -875,6 +894,11 @@ def _render(config: SynthConfig, street: _Street, j: int, f: int, scene_index: i
         clutter = Shape(cl.kinds, p, cl.intensity)
     else:
         clutter = None
+    movers, confusers = _unlabeled_in_view(street, f, h_s)
+    if movers:  # scanned as clutter (owner -1): they are no object's points
+        parts = ([clutter] if clutter is not None else []) + movers
+        clutter = Shape(np.concatenate([s.kinds for s in parts]), np.concatenate([s.params for s in parts]),
+                        np.concatenate([s.intensity for s in parts]))
     res = _scan_shapes(placed, boxes_a, clutter, config, rng, street.stripes, ego)
     scene_id = f"synth-{int(config.seed)}-{int(scene_index):06d}"
     scene = Scene(
@@ -888,25 +912,36 @@ def _render(config: SynthConfig, street: _Street, j: int, f: int, scene_index: i
         source=f"synth:seed={int(config.seed)}:scene={int(scene_index)}",
         calib=None,
     )
+    # Road users outside the classes (the street world's Van, Truck, Bus) are ignored labels, as in KITTI.
+    is_class = np.array([lbl in CLASSES for lbl in labels], dtype=bool)
     gt = make_boxes(
         scene_id,
         np.asarray(labels, dtype=object),
         boxes_a,
-        difficulty=res.difficulty,
+        difficulty=np.where(is_class, res.difficulty, np.int8(-1)) if len(labels) else res.difficulty,
         num_points=res.num_points,
         source=SOURCE_GROUND_TRUTH,
         track_id=np.asarray(tracks, dtype=object),
         truncation=res.truncation.astype(np.float32),
         occlusion=_occlusion_level(res.occlusion, res.expected),
+        bbox_2d=res.bbox_2d.astype(np.float32),
     )
-    return scene, gt
+    in_view = (boxes_a[:, 0] >= EVAL_X[0]) & (boxes_a[:, 0] <= EVAL_X[1]) & (np.abs(boxes_a[:, 1]) <= EVAL_Y[1])
+    stats = {"confusers": confusers, "crowded_scenes": int(street.crowded), "objects": int((is_class & in_view).sum())}
+    return scene, gt, stats
 
 
 def generate_scenes(config: SynthConfig, indices) -> tuple[list[Scene], Boxes]:
     """Scenes ``indices`` (global scene indices) and their ground truth; depends only on (config, index)."""
+    scenes, boxes, _ = _generate(config, indices)
+    return scenes, boxes
+
+
+def _generate(config: SynthConfig, indices) -> tuple[list[Scene], Boxes, list[dict]]:
+    """:func:`generate_scenes` plus each scene's world stats (confusers in view, crowded, objects)."""
     F = int(config.frames_per_sequence)
     streets: dict[int, _Street] = {}
-    scenes, parts = [], []
+    scenes, parts, stats = [], [], []
     for i in indices:
         i = int(i)
         if not 0 <= i < int(config.scenes):
@@ -914,10 +949,11 @@ def generate_scenes(config: SynthConfig, indices) -> tuple[list[Scene], Boxes]:
         j, f = divmod(i, F)
         if j not in streets:
             streets = {j: _street(config, j)}  # keep one street: indices come sequence by sequence
-        scene, boxes = _render(config, streets[j], j, f, i)
+        scene, boxes, scene_stats = _render(config, streets[j], j, f, i)
         scenes.append(scene)
         parts.append(boxes)
-    return scenes, concat_boxes(parts) if parts else Boxes.empty()
+        stats.append(scene_stats)
+    return scenes, concat_boxes(parts) if parts else Boxes.empty(), stats
 
 
 def generate_scene(config: SynthConfig, index: int) -> tuple[Scene, Boxes]:
@@ -939,67 +975,50 @@ def generate_shard(task: tuple[int, SynthConfig]) -> tuple[list[Scene], Boxes]:
 # ---------------------------------------------------------------- the step
 
 
-def _write_shard(task: tuple[int, SynthConfig, str]) -> tuple[list[str], list[int], Boxes]:
-    """Generate shard ``index`` and write it into the step folder ``out`` (so compression runs in the
-    workers too); returns (written paths, points per scene, boxes). On failure it removes what it
-    wrote, so a shard is either complete or absent."""
-    index, config, out = task
-    scenes, boxes = generate_shard((index, config))
-    shard_out = StepOutput(Path(out), STEP, config=config.to_dict())  # the folder exists: no rollback of it
-    try:
-        write_scene_shard(shard_out, index, scenes, boxes)
-    except BaseException:
-        shard_out.rollback()
-        raise
-    return [str(p) for p in shard_out.written], [len(s.points) for s in scenes], boxes
+class SynthStep(PipelineStep):
+    """``synth`` on the step engine: shard ``i`` is scenes ``[i * per_shard, (i + 1) * per_shard)``."""
+
+    name = STEP
+
+    def __init__(self, out: Path, config: SynthConfig):
+        super().__init__([out])
+        self.config = config
+
+    def settings(self) -> dict:
+        return self.config.to_dict()
+
+    def tasks(self) -> list[Task]:
+        return [Task(i, ((0, f"scenes/{shard_name(i)}"), (0, f"boxes/{shard_name(i)}")), params=i) for i in range(self.config.n_shards)]
+
+    def run_shard(self, task: Task) -> dict:
+        scenes, boxes, stats = _generate(self.config, shard_indices(self.config, task.index))
+        write_parquet(self.outs[0] / task.outputs[0][1], scenes_to_table(scenes), "scenes", STEP)
+        write_parquet(self.outs[0] / task.outputs[1][1], boxes_to_table(boxes), "boxes", STEP)
+        return {**shard_counts([len(s.points) for s in scenes], boxes), "world_stats": stats}
+
+    def finalize(self, counts: list[dict]) -> dict:
+        head = {"step": STEP, "out": str(self.outs[0]), "seed": int(self.config.seed), "sensor": SENSOR}
+        summary = stats_of(counts).summary(**head)
+        world = world_summary([st for c in counts for st in c.get("world_stats", [])])
+        return {**summary, "world": {"layout": self.config.world.layout, **world}}
+
+    def manifest_extra(self) -> dict:
+        return {"synth": self.config.to_dict()}
 
 
-def synthesize(out: Path, config: SynthConfig, workers: int = 1) -> dict:
+def synthesize(out: Path, config: SynthConfig, workers: int = 1, executor: ExecutorConfig | None = None, force: bool = False) -> dict:
     """Generate ``config.scenes`` scenes into ``out`` (aligned ``scenes``/``boxes`` shards of
     ``config.scenes_per_shard`` scenes, full ground truth in ``boxes``); returns the summary (also
-    written to ``out/summary.json``).
-
-    A rerun with the same config skips complete shards (and only reads back the summary after a
-    complete run); another config in the same folder is refused by :class:`~ss3dctl.shards.StepOutput`.
-    Each shard is generated and written by one worker (``workers`` processes).
-    """
+    written to ``out/summary.json``). A rerun keeps every shard made with the same config and
+    redoes the rest (:mod:`ss3dctl.pipeline`); each shard is generated and written by one worker."""
     if not isinstance(config, SynthConfig):
         raise ConfigError(f"synth: config must be a SynthConfig, got {type(config).__name__}")
-    if int(workers) < 1:
-        raise ConfigError(f"synth: workers must be >= 1, got {workers}")
-    out = Path(out)
-    n_shards = config.n_shards
-    head = {"step": STEP, "out": str(out), "seed": int(config.seed), "sensor": SENSOR}
-    step_out = StepOutput(out, STEP, config=config.to_dict())
-    stats = DatasetStats()
-    if step_out.finished and all(scene_shard_done(step_out, i) for i in range(n_shards)):
-        for index in range(n_shards):
-            stats.add(*read_back_shard(step_out, index))
-        return stats.summary(**head, shards=n_shards, shards_reused=n_shards, skipped=True, scenes_per_s=None)
-    with step_out:
-        todo = []
-        for index in range(n_shards):
-            if scene_shard_done(step_out, index):
-                stats.add(*read_back_shard(step_out, index))
-            else:
-                todo.append(index)
-        t0 = time.perf_counter()
-        made = 0
-        tasks = [(index, config, str(out)) for index in todo]
-        for paths, scene_points, boxes in run_tasks(_write_shard, tasks, workers=int(workers), desc="synth"):
-            step_out.written.extend(Path(p) for p in paths)  # rolled back if a later shard fails
-            stats.add(scene_points, boxes)
-            made += len(scene_points)
+    executor = executor or ExecutorConfig(workers=int(workers))
+    t0 = time.perf_counter()
+    summary = run_step(SynthStep(Path(out), config), executor, force=force)
+    if summary.get("finalized"):
+        made = config.scenes_per_shard * summary["shards_written"]
         elapsed = time.perf_counter() - t0
-        summary = stats.summary(
-            **head,
-            shards=n_shards,
-            shards_reused=n_shards - len(todo),
-            skipped=False,
-            scenes_per_s=round(made / elapsed, 2) if made and elapsed > 0 else None,
-            seconds=round(elapsed, 2),
-            workers=int(workers),
-        )
-        step_out.write_summary(summary)
-        step_out.finish(extra={"synth": config.to_dict()})
+        summary.update(skipped=summary["shards_written"] == 0, workers=executor.workers,
+                       scenes_per_s=round(min(made, config.scenes) / elapsed, 2) if made and elapsed > 0 else None)
     return summary

@@ -1,7 +1,7 @@
 """Detectors: the protocol and registry (base), the pillar detector, training and inference.
 
 Public entry points: :func:`ss3dctl.detector.fit.pretrain`, :func:`ss3dctl.detector.fit.train`,
-:func:`ss3dctl.detector.infer.predict`; :func:`get_detector` / :func:`register_detector` for the
+:func:`ss3dctl.steps.predict.predict`; :func:`get_detector` / :func:`register_detector` for the
 registry. Importing this package does not import the training or inference modules.
 """
 

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.predictions import model_id_of
-from ss3dctl.schema import SCHEMA_VERSION
+from ss3dctl.tables.predictions import model_id_of
+from ss3dctl.tables.common import SCHEMA_VERSION
 
 CHECKPOINT_FORMAT = "ss3dctl-detector"
 CHECKPOINT_FORMAT_VERSION = 1
@@ -63,7 +63,7 @@ __all__ = [
 class Sample:
     """One training example after augmentation: points ``(N, 4)`` float32 and its target boxes.
 
-    ``labels`` are class indices into :data:`ss3dctl.schema.CLASSES`; ``-1`` marks a "don't care"
+    ``labels`` are class indices into :data:`ss3dctl.tables.common.CLASSES`; ``-1`` marks a "don't care"
     box (not a target, and not a negative either: the detector ignores its footprint).
     """
 
@@ -96,6 +96,21 @@ class Detections:
             np.zeros((0, n_classes), np.float32),
             np.zeros(0, np.float32),
         )
+
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(name: str) -> str:
+    """``auto`` -> ``cuda`` when torch sees a GPU, else ``cpu``; ``cuda`` without one is a ConfigError
+    (one line). The one place pretrain, train and predict turn ``--device`` into a torch device."""
+    if name not in DEVICES:
+        raise ConfigError(f"--device must be one of {', '.join(DEVICES)}, got '{name}'")
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: torch sees no CUDA device on this machine (use --device cpu or auto)")
+    return name
 
 
 # ---------------------------------------------------------------- config <-> dict
@@ -169,10 +184,6 @@ class Detector(Protocol):
         error messages. An empty cloud raises InputError."""
 
     def save(self, path: Path, extra: Mapping | None = None) -> None: ...
-
-    def fit(self, datasets, run_dir, train_config, init=None) -> dict: ...
-
-    def predict(self, dataset, out, predict_config, model_path=None) -> dict: ...
 
 
 # ---------------------------------------------------------------- registry
@@ -334,7 +345,7 @@ def load_detector(path: Path, detector: str | None = None, **runtime) -> "BaseDe
 
 
 class BaseDetector:
-    """Shared parts: config checks, checkpoints, and the ``fit``/``predict`` entry points.
+    """Shared parts: config checks and checkpoints (training and prediction loops live in fit.py / infer.py).
 
     Subclasses set ``config_class`` and build ``self.module`` in ``__init__``; they implement
     ``make_batch``, ``loss`` and ``detect``.
@@ -352,6 +363,17 @@ class BaseDetector:
         self.module: torch.nn.Module = torch.nn.Module()
         self.extra: dict = {}
         self.model_id: str = ""
+
+    # -- where the weights live
+    @property
+    def device(self) -> str:
+        """``cpu`` or ``cuda``; setting it moves ``module`` there (batches follow in the hooks)."""
+        return getattr(self, "_device", "cpu")
+
+    @device.setter
+    def device(self, device: str) -> None:
+        self.module.to(device)
+        self._device = torch.device(device).type
 
     # -- checkpoints
     def identity(self) -> dict:
@@ -388,17 +410,6 @@ class BaseDetector:
         except RuntimeError as exc:
             first = (str(exc).strip().splitlines() or ["mismatch"])[0]
             raise InputError(f"{path}: weights do not fit detector '{self.name}' ({first[:200]})") from None
-
-    # -- entry points (generic loops live in fit.py / infer.py)
-    def fit(self, datasets, run_dir, train_config, init=None) -> dict:
-        from ss3dctl.detector.fit import fit_detector
-
-        return fit_detector(self, datasets, run_dir, train_config, init=init)
-
-    def predict(self, dataset, out, predict_config, model_path=None) -> dict:
-        from ss3dctl.detector.infer import predict_with
-
-        return predict_with(self, dataset, out, predict_config, model_path=model_path)
 
     # -- hooks
     def make_batch(self, samples: Sequence[Sample]) -> Any:  # pragma: no cover - abstract

@@ -48,7 +48,7 @@ from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment, sample_augment
 from ss3dctl.gt_sampling import DEFAULT_TARGETS, InstancePool, SamplingConfig, sample_into_scene
 from ss3dctl.progress import is_quiet
-from ss3dctl.schema import CLASS_INDEX, CLASSES
+from ss3dctl.tables.common import CLASS_INDEX, CLASSES
 from ss3dctl.shards import atomic_write_json, has_table, read_shard, read_table
 
 __all__ = [
@@ -97,7 +97,9 @@ class TrainConfig:
     gt_sampling: tuple = DEFAULT_GT_SAMPLING  # (class, max objects of that class after pasting)
     gt_min_points: int = 5
     ema_alpha: float = 0.999
-    num_workers: int = 0
+    num_workers: int = 0  # DataLoader worker processes (0: batches are made in this process)
+    prefetch: int = 2  # batches a background thread prepares ahead of the model (0: none); with num_workers 0
+    device: str = "auto"  # auto | cpu | cuda (auto: CUDA when torch sees one)
     grad_clip: float = 10.0
 
     def __post_init__(self):
@@ -112,6 +114,8 @@ class TrainConfig:
             raise ConfigError(f"train: schedule must be onecycle or cosine, not '{self.schedule}'")
         if not (self.lr > 0 and self.weight_decay >= 0):
             raise ConfigError("train: need lr > 0 and weight_decay >= 0")
+        if self.num_workers < 0 or self.prefetch < 0:
+            raise ConfigError("train: num_workers and prefetch must be >= 0")
         if not 0.0 <= self.ema_alpha <= 1.0:
             raise ConfigError(f"train: ema_alpha must be in [0, 1], got {self.ema_alpha}")
         for name, count in self.gt_sampling:
@@ -144,11 +148,24 @@ def training_labels(labels: Sequence[str], difficulty: np.ndarray | None = None,
     return out
 
 
+class _WorldPointsCache(InstancePool):
+    """An InstancePool that turns each instance's points into the world frame once, not at every
+    paste of every epoch (the same arrays come back, so results are unchanged)."""
+
+    def world_points(self, i: int) -> np.ndarray:
+        cache = self.__dict__.setdefault("_world", {})
+        if i not in cache:
+            cache[i] = super().world_points(i)
+            cache[i].setflags(write=False)
+        return cache[i]
+
+
 def read_bank(dataset: Path) -> InstancePool | None:
     """The ``bank`` table of a dataset as a GT-sampling pool (None when the dataset has none)."""
     if not has_table(dataset, "bank"):
         return None
-    return InstancePool.from_bank(read_table(dataset, "bank"))
+    pool = InstancePool.from_bank(read_table(dataset, "bank"))
+    return _WorldPointsCache(**{f.name: getattr(pool, f.name) for f in dataclasses.fields(pool)})
 
 
 def gt_sample(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, pool: InstancePool, counts: Sequence[tuple[str, int]],
@@ -283,11 +300,62 @@ class _Samples(torch.utils.data.Dataset):
 
 @torch.no_grad()
 def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, alpha: float) -> None:
-    """``teacher <- alpha * teacher + (1 - alpha) * student`` over parameters; buffers are copied."""
-    for t, s in zip(teacher.parameters(), student.parameters()):
-        t.mul_(alpha).add_(s.detach(), alpha=1.0 - alpha)
+    """``teacher <- alpha * teacher + (1 - alpha) * student`` over parameters; buffers are copied.
+    (One fused multi-tensor op per term instead of two small ops per tensor; same arithmetic.)"""
+    t_params, s_params = list(teacher.parameters()), [p.detach() for p in student.parameters()]
+    torch._foreach_mul_(t_params, alpha)
+    torch._foreach_add_(t_params, s_params, alpha=1.0 - alpha)
     for t, s in zip(teacher.buffers(), student.buffers()):
         t.copy_(s)
+
+
+# ---------------------------------------------------------------- batches ahead of the model
+
+
+class _Prefetch:
+    """Iterate ``make(k)`` for k in range(n) with a background thread ``depth`` batches ahead, so the
+    numpy/numba data preparation (which releases the GIL) overlaps the model's step. The batches
+    come in order, so training is exactly what it is without it; an exception raised while making
+    a batch is raised again here, and ``close`` stops the thread."""
+
+    def __init__(self, make, n: int, depth: int):
+        import queue
+        import threading
+
+        self._queue: "queue.Queue" = queue.Queue(maxsize=max(1, depth))
+        self._stop = threading.Event()
+        self._n = n
+        self._thread = threading.Thread(target=self._run, args=(make,), name="ss3dctl-batches", daemon=True)
+        self._thread.start()
+
+    def _run(self, make) -> None:
+        import queue
+
+        for k in range(self._n):
+            try:
+                item = (True, make(k))
+            except BaseException as exc:  # handed to the consumer, which raises it
+                item = (False, exc)
+            while not self._stop.is_set():
+                try:
+                    self._queue.put(item, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if self._stop.is_set() or not item[0]:
+                return
+
+    def __iter__(self):
+        for _ in range(self._n):
+            ok, value = self._queue.get()
+            if not ok:
+                self.close()
+                raise value
+            yield value
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 # ---------------------------------------------------------------- the loop
@@ -310,9 +378,13 @@ def _make_scheduler(optimizer, config: TrainConfig, total_steps: int):
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
+_RUNTIME_KEYS = ("num_workers", "prefetch", "device")
+
+
 def _identity(kind: str, detector: BaseDetector, datasets, init, config: TrainConfig) -> dict:
     cfg = config.to_dict()
-    cfg.pop("num_workers", None)  # does not change the result
+    for key in _RUNTIME_KEYS:  # how the run is executed, not what it computes
+        cfg.pop(key, None)
     return {
         "kind": kind,
         "datasets": [str(Path(d).resolve()) for d in datasets],
@@ -350,6 +422,9 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
             return summary
     elif run_dir.exists() and any(p.name in ("student.pt", "teacher.pt", "checkpoint-last.pt") for p in run_dir.iterdir()):
         raise InputError(f"{run_dir}: holds checkpoints but no train_config.json; choose another run folder")
+    from ss3dctl.detector.base import resolve_device
+
+    device = resolve_device(config.device)  # a bad --device is refused before anything is written
     source = SceneSource(datasets)  # checks the inputs before anything is written
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg_path, ident)
@@ -365,10 +440,12 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
         student.load(s_path)
         teacher = type(detector)(detector.config)
         teacher.load(t_path)
+        teacher.device = device
         teacher.module.train()
         for p in teacher.module.parameters():
             p.requires_grad_(False)
 
+    student.device = device  # before the optimiser is built, so its state lives there too
     steps_per_epoch = -(-len(source) // config.batch_size)
     total_steps = steps_per_epoch * config.epochs
     params = [p for p in student.module.parameters() if p.requires_grad]
@@ -408,6 +485,8 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
         if config.num_workers > 0:
             loader = torch.utils.data.DataLoader(data, batch_size=None, shuffle=False, num_workers=config.num_workers,
                                                  persistent_workers=False, prefetch_factor=2)
+        elif config.prefetch > 0:
+            loader = _Prefetch(data.__getitem__, len(data), config.prefetch)
         else:
             loader = (data[k] for k in range(len(data)))
         student.module.train()
@@ -415,27 +494,31 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
         parts_sum: dict[str, float] = {}
         bar = tqdm(loader, total=len(data), desc=f"{kind} {epoch + 1}/{config.epochs}", unit="batch",
                    disable=is_quiet(), file=sys.stderr, leave=False, dynamic_ncols=True)
-        for batch in bar:
-            loss, parts = student.loss(batch)
-            if not torch.isfinite(loss):
-                skipped += 1
+        try:
+            for batch in bar:
+                loss, parts = student.loss(batch)
+                if not torch.isfinite(loss):
+                    skipped += 1
+                    optimizer.zero_grad(set_to_none=True)
+                    scheduler.step()
+                    continue
                 optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if config.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+                optimizer.step()
                 scheduler.step()
-                continue
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if config.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            if teacher is not None:
-                ema_update(teacher.module, student.module, config.ema_alpha)
-            value = float(loss.detach())
-            total += value
-            count += 1
-            for k, v in parts.items():
-                parts_sum[k] = parts_sum.get(k, 0.0) + v
-            bar.set_postfix(loss=f"{total / count:.3f}")
+                if teacher is not None:
+                    ema_update(teacher.module, student.module, config.ema_alpha)
+                value = float(loss.detach())
+                total += value
+                count += 1
+                for k, v in parts.items():
+                    parts_sum[k] = parts_sum.get(k, 0.0) + v
+                bar.set_postfix(loss=f"{total / count:.3f}")
+        finally:
+            if isinstance(loader, _Prefetch):
+                loader.close()
         bar.close()
         seconds = time.time() - t0
         entry = {

@@ -3,7 +3,7 @@
 Pipeline for a batch of point clouds:
 
 1. ``make_batch`` (numpy, data-loader side): crop to the range, cap the point count, compute each
-   point's pillar (BEV cell) and the pillar means with ``np.bincount``; per-point features are
+   point's pillar (BEV cell) and the pillar means (one numba pass, ``pillar_ops``); per-point features are
    ``[x, y, z, intensity, offsets to the pillar mean (3), offsets to the pillar centre (2)]``
    (scaled to O(1)); the per-point tensors are padded to a multiple of ``point_bucket`` so their
    shapes repeat (oneDNN caches kernels per shape). Targets are drawn here too: one Gaussian
@@ -11,14 +11,16 @@ Pipeline for a batch of point clouds:
    ``[dx, dy offset in the cell, z, log l, log w, log h, sin 2h, cos 2h]`` plus a 2-bin heading
    direction class (SECOND's, bins split at pi/4 and 5pi/4): the doubled angle is free of the
    front/back ambiguity an L1 on (sin h, cos h) averages away.
-2. The model: a per-point MLP, max-pooled per pillar straight into the fixed-size BEV canvas with
-   a scatter-max (custom backward), a 2D CNN (strided blocks, upsample + concat to the head stride),
+2. The model: a per-point MLP, max-pooled per pillar into the fixed-size BEV canvas
+   (``pillar_ops.pillar_max``: numba kernels on CPU), a 2D CNN (strided blocks, upsample + concat to the head stride),
    a heatmap head (focal loss on Gaussian targets) and a regression head (L1 at the centres).
 3. ``detect``: sigmoid heatmap, 3x3 max-pool peak extraction, top-K, score threshold, per-class
    rotated NMS. With ``nms=False`` neither the peak suppression nor NMS is applied (every cell above
    the threshold is a detection: the near-duplicates background mining wants).
 
-bf16 autocast + channels_last are used where the CPU has bf16 support (``precision="auto"``).
+bf16 autocast + channels_last are used where the CPU has bf16 support (``precision="auto"``), fp32
+elsewhere. Setting ``detector.device = "cuda"`` moves the weights; the batches follow in ``forward``
+and ``detect``, and ``auto`` then means bf16 autocast where the GPU has it.
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ss3dctl.detector.base import BaseDetector, Detections, Sample, register_detector
+from ss3dctl.detector.pillar_ops import pillar_features, pillar_max
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.schema import CLASSES
+from ss3dctl.tables.common import CLASSES
 
 __all__ = ["PillarConfig", "PillarDetector", "SIZES", "bf16_supported", "resolve_precision"]
 
@@ -73,10 +76,14 @@ def bf16_supported() -> bool:
     return False
 
 
-def resolve_precision(precision: str) -> str:
-    if precision == "auto":
-        return "bf16" if bf16_supported() else "fp32"
-    return precision
+def resolve_precision(precision: str, device: str = "cpu") -> str:
+    """``auto`` -> bf16 where the device does it natively (a CPU with AVX512-BF16/AMX, a CUDA GPU
+    with bf16), else fp32."""
+    if precision != "auto":
+        return precision
+    if device == "cuda":
+        return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if bf16_supported() else "fp32"
 
 
 @dataclass(frozen=True)
@@ -133,34 +140,6 @@ class PillarConfig:
         return -(-ny // s), -(-nx // s)
 
 
-# ---------------------------------------------------------------- scatter-max with a cheap backward
-
-
-class _ScatterMax(torch.autograd.Function):
-    """``out[index[i]] = max(out[index[i]], src[i])`` into zeros (src >= 0, after ReLU).
-
-    The built-in scatter_reduce backward is slow on CPU; here the gradient goes to every source
-    row equal to its pillar's maximum (ties, rare for real features, all receive it).
-    """
-
-    @staticmethod
-    def forward(ctx, src, index, rows):
-        out = src.new_zeros(rows, src.shape[1])
-        out.scatter_reduce_(0, index[:, None].expand(-1, src.shape[1]), src, "amax", include_self=True)
-        ctx.save_for_backward(src, index, out)
-        return out
-
-    @staticmethod
-    def backward(ctx, grad):
-        src, index, out = ctx.saved_tensors
-        mask = src == out.index_select(0, index)
-        return grad.index_select(0, index) * mask, None, None
-
-
-def scatter_max(src: torch.Tensor, index: torch.Tensor, rows: int) -> torch.Tensor:
-    return _ScatterMax.apply(src, index, rows)
-
-
 # ---------------------------------------------------------------- network
 
 
@@ -211,18 +190,22 @@ class PillarNet(nn.Module):
         nn.init.zeros_(self.reg[-1].bias)
         nn.init.normal_(self.reg[-1].weight, std=0.001)
 
-    def forward(self, feats: torch.Tensor, index: torch.Tensor, batch_size: int):
+    def forward(self, feats: torch.Tensor, point_pillar: torch.Tensor, pillar_rows: torch.Tensor, batch_size: int):
         ny, nx = self.cfg.grid
         h = self.pfn(feats)
-        rows = batch_size * ny * nx
-        canvas = scatter_max(h, index, rows + 1)[:rows]
+        canvas = pillar_max(h, point_pillar, pillar_rows, batch_size * ny * nx)
         x = canvas.view(batch_size, ny, nx, -1).permute(0, 3, 1, 2)  # channels_last NCHW
         oy, ox = self.cfg.out_grid
         outs = []
         for block, up in zip(self.blocks, self.ups):
             x = block(x)
             u = up(x)
-            outs.append(u[:, :, :oy, :ox])
+            if u.shape[2:] != (oy, ox):
+                # A transposed conv overshoots odd grids by a row/column. Crop with a negative pad: a
+                # slice's backward writes its gradient into a fresh NCHW tensor (a slow, layout-
+                # changing copy even when nothing is cut, as for most branches), a pad keeps NHWC.
+                u = F.pad(u, (0, ox - u.shape[3], 0, oy - u.shape[2]))
+            outs.append(u)
         y = self.shared(torch.cat(outs, dim=1))
         return self.hm(y), self.reg(y)
 
@@ -286,7 +269,8 @@ def _cells_in_box(box: np.ndarray, x0: float, y0: float, cell: float, shape: tup
 @dataclass
 class PillarBatch:
     feats: torch.Tensor  # (Npad, 9) float32
-    index: torch.Tensor  # (Npad,) int64 canvas row (dummy = B*ny*nx)
+    point_pillar: torch.Tensor  # (Npad,) int64 occupied pillar of each point (padding = len(pillar_rows))
+    pillar_rows: torch.Tensor  # (P,) int64 canvas row (b * ny * nx + iy * nx + ix) of each occupied pillar
     batch_size: int
     n_points: int
     heatmap: torch.Tensor | None = None  # (B, C, h, w)
@@ -313,6 +297,32 @@ class PillarDetector(BaseDetector):
         self.channels_last = torch.backends.mkldnn.is_available()
         if self.channels_last:
             self.module = self.module.to(memory_format=torch.channels_last)
+        self._device = "cpu"
+        self._set_relu_inplace()
+
+    def _set_relu_inplace(self) -> None:
+        # On CPU an in-place ReLU on a bf16 tensor is ~3x slower than one that writes a new tensor
+        # (3.6 vs 1.2 ms on a 4x64x125x110 map here; ~10% of a training step); in fp32 in place wins.
+        inplace = not (self.device == "cpu" and self.precision == "bf16")
+        for m in self.module.modules():
+            if isinstance(m, nn.ReLU):
+                m.inplace = inplace
+
+    @property
+    def device(self) -> str:
+        return self._device
+
+    @device.setter
+    def device(self, device: str) -> None:
+        """Move the weights to ``device`` (cpu or cuda); ``precision="auto"`` is resolved again for it."""
+        kind = torch.device(device).type
+        self.module.to(device)
+        if kind == "cuda" and not self.channels_last:
+            self.module.to(memory_format=torch.channels_last)  # NHWC suits cuDNN's bf16 kernels too
+            self.channels_last = True
+        self._device = kind
+        self.precision = resolve_precision(self.config.precision, kind)
+        self._set_relu_inplace()
 
     # ------------------------------------------------------------ basics
     @property
@@ -322,8 +332,16 @@ class PillarDetector(BaseDetector):
 
     def autocast(self):
         if self.precision == "bf16":
-            return torch.autocast("cpu", dtype=torch.bfloat16)
+            return torch.autocast(self.device, dtype=torch.bfloat16)
         return contextlib.nullcontext()
+
+    def _net(self, feats, point_pillar, pillar_rows, batch_size: int):
+        """The network on the detector's device: ``(heatmap logits, regression)`` in fp32."""
+        dev = self.device
+        with self.autocast():
+            hm, reg = self.module(feats.to(dev, non_blocking=True), point_pillar.to(dev, non_blocking=True),
+                                  pillar_rows.to(dev, non_blocking=True), batch_size)
+        return hm.float(), reg.float()
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.module.parameters())
@@ -351,49 +369,20 @@ class PillarDetector(BaseDetector):
 
     def _point_tensors(self, clouds: Sequence[np.ndarray]):
         c = self.config
-        ny, nx = c.grid
-        ps = c.pillar_size
-        per = ny * nx
-        all_pts, all_idx = [], []
-        for b, pts in enumerate(clouds):
-            ix = np.clip(((pts[:, 0] - c.x_range[0]) / ps).astype(np.int64), 0, nx - 1)
-            iy = np.clip(((pts[:, 1] - c.y_range[0]) / ps).astype(np.int64), 0, ny - 1)
-            all_idx.append(b * per + iy * nx + ix)
-            all_pts.append(pts[:, :4])
-        pts = np.concatenate(all_pts) if all_pts else np.zeros((0, 4), np.float32)
-        idx = np.concatenate(all_idx) if all_idx else np.zeros(0, np.int64)
-        n = len(pts)
-        rows = len(clouds) * per
-        # Pillar means (only over occupied pillars, via bincount over the point -> pillar map).
-        uniq, inv, counts = np.unique(idx, return_inverse=True, return_counts=True)
-        means = np.stack([np.bincount(inv, weights=pts[:, k], minlength=len(uniq)) for k in range(3)], 1)
-        means /= np.maximum(counts, 1)[:, None]
-        mean_pt = means[inv]
-        cx = c.x_range[0] + ((idx % per) % nx + 0.5) * ps
-        cy = c.y_range[0] + ((idx % per) // nx + 0.5) * ps
-        hx = 0.5 * (c.x_range[1] - c.x_range[0])
-        hy = 0.5 * (c.y_range[1] - c.y_range[0])
-        hz = 0.5 * (c.z_range[1] - c.z_range[0])
-        feats = np.empty((n, 9), np.float32)
-        feats[:, 0] = (pts[:, 0] - (c.x_range[0] + hx)) / hx
-        feats[:, 1] = (pts[:, 1] - (c.y_range[0] + hy)) / hy
-        feats[:, 2] = (pts[:, 2] - (c.z_range[0] + hz)) / hz
-        feats[:, 3] = pts[:, 3]
-        feats[:, 4:7] = (pts[:, :3] - mean_pt) / ps
-        feats[:, 7] = (pts[:, 0] - cx) / ps
-        feats[:, 8] = (pts[:, 1] - cy) / ps
+        feats, point_pillar, pillar_rows = pillar_features(clouds, self.point_range[:3], self.point_range[3:], c.pillar_size, c.grid)
+        n = len(feats)
         bucket = c.point_bucket
         npad = max(bucket, -(-n // bucket) * bucket)
         f = np.zeros((npad, 9), np.float32)
         f[:n] = feats
-        ind = np.full(npad, rows, np.int64)
-        ind[:n] = idx
-        return torch.from_numpy(f), torch.from_numpy(ind), n
+        padded = np.full(npad, len(pillar_rows), np.int64)  # padding points belong to no pillar
+        padded[:n] = point_pillar
+        return torch.from_numpy(f), torch.from_numpy(padded), torch.from_numpy(pillar_rows), n
 
     def make_batch(self, samples: Sequence[Sample]) -> PillarBatch:
         c = self.config
         clouds = [self._crop(s.points, s.scene_id or "sample") for s in samples]
-        feats, index, n = self._point_tensors(clouds)
+        feats, point_pillar, pillar_rows, n = self._point_tensors(clouds)
         oy, ox = c.out_grid
         cell = c.pillar_size * c.head_stride
         n_cls = len(c.classes)
@@ -433,7 +422,8 @@ class PillarDetector(BaseDetector):
             # A centre cell is exactly 1 (drawn peaks are 1 at their centre).
         return PillarBatch(
             feats=feats,
-            index=index,
+            point_pillar=point_pillar,
+            pillar_rows=pillar_rows,
             batch_size=b_size,
             n_points=n,
             heatmap=torch.from_numpy(heat),
@@ -446,67 +436,72 @@ class PillarDetector(BaseDetector):
 
     # ------------------------------------------------------------ training
     def forward(self, batch: PillarBatch):
-        with self.autocast():
-            hm, reg = self.module(batch.feats, batch.index, batch.batch_size)
-        return hm.float(), reg.float()
+        return self._net(batch.feats, batch.point_pillar, batch.pillar_rows, batch.batch_size)
 
     def loss(self, batch: PillarBatch):
         hm, reg = self.forward(batch)
+        dev = self.device
+        gt, neg_weight, ind, mask, reg_target, dirs = (
+            t.to(dev, non_blocking=True) for t in (batch.heatmap, batch.neg_weight, batch.ind, batch.mask, batch.reg, batch.dir))
         pred = torch.sigmoid(hm).clamp(1e-4, 1 - 1e-4)
-        gt = batch.heatmap
         pos = gt.eq(1).float()
-        neg = (1 - pos) * batch.neg_weight
+        neg = (1 - pos) * neg_weight
         pos_loss = (torch.log(pred) * (1 - pred).pow(2) * pos).sum()
         neg_loss = (torch.log(1 - pred) * pred.pow(2) * (1 - gt).pow(4) * neg).sum()
         num_pos = pos.sum().clamp(min=1.0)
         hm_loss = -(pos_loss + neg_loss) / num_pos
         b, ch, h, w = reg.shape
         flat = reg.permute(0, 2, 3, 1).reshape(b, h * w, ch)
-        gathered = flat.gather(1, batch.ind[:, :, None].expand(-1, -1, ch))
-        m = batch.mask[:, :, None]
-        n_obj = batch.mask.sum().clamp(min=1.0)
+        gathered = flat.gather(1, ind[:, :, None].expand(-1, -1, ch))
+        m = mask[:, :, None]
+        n_obj = mask.sum().clamp(min=1.0)
         box_pred = gathered[:, :, :N_REG]
-        reg_loss = F.l1_loss(box_pred * m, batch.reg * m, reduction="none").sum(dim=(0, 1)) / n_obj
+        reg_loss = F.l1_loss(box_pred * m, reg_target * m, reduction="none").sum(dim=(0, 1)) / n_obj
         reg_total = reg_loss.sum()
         dir_logits = gathered[:, :, N_REG:].reshape(-1, N_DIR)
-        dir_ce = F.cross_entropy(dir_logits, batch.dir.reshape(-1), reduction="none")
-        dir_loss = (dir_ce * batch.mask.reshape(-1)).sum() / n_obj
+        dir_ce = F.cross_entropy(dir_logits, dirs.reshape(-1), reduction="none")
+        dir_loss = (dir_ce * mask.reshape(-1)).sum() / n_obj
         loss = hm_loss + self.config.reg_weight * reg_total + self.config.dir_weight * dir_loss
-        parts = {
-            "hm": float(hm_loss.detach()),
-            "reg": float(reg_total.detach()),
-            "loc": float(reg_loss[:3].sum().detach()),
-            "dim": float(reg_loss[3:6].sum().detach()),
-            "rot": float(reg_loss[6:8].sum().detach()),
-            "dir": float(dir_loss.detach()),
-        }
+        # One device->host copy for all the logged parts (each float() would be a sync on CUDA).
+        values = torch.stack([hm_loss, reg_total, reg_loss[:3].sum(), reg_loss[3:6].sum(), reg_loss[6:8].sum(), dir_loss]).detach()
+        parts = dict(zip(("hm", "reg", "loc", "dim", "rot", "dir"), values.tolist()))
         return loss, parts
 
     # ------------------------------------------------------------ inference
     @torch.no_grad()
     def detect(self, points, score_thresh: float = 0.1, nms: bool = True, nms_iou=0.1, max_dets: int = 100,
                scene_ids: Sequence[str] | None = None) -> list[Detections]:
-        from ss3dctl.geometry import rotated_nms
+        return self.detect_passes(points, [(score_thresh, nms, max_dets)], nms_iou, scene_ids)[0]
 
+    def detect_passes(self, points, passes: Sequence[tuple[float, bool, int]], nms_iou=0.1,
+                      scene_ids: Sequence[str] | None = None) -> list[list[Detections]]:
+        """One forward pass, decoded once per ``(score_thresh, nms, max_dets)`` in ``passes``
+        (predict's plain and no-NMS outputs differ only after the network)."""
         c = self.config
-        n_cls = len(c.classes)
         if len(points) == 0:
-            return []
+            return [[] for _ in passes]
         samples = [
             Sample(points=p, boxes=np.zeros((0, 7)), labels=np.zeros(0, np.int64), scene_id=(scene_ids[i] if scene_ids else f"scene {i}"))
             for i, p in enumerate(points)
         ]
         clouds = [self._crop(s.points, s.scene_id) for s in samples]
-        feats, index, _ = self._point_tensors(clouds)
+        feats, point_pillar, pillar_rows, _ = self._point_tensors(clouds)
         was_training = self.module.training
         self.module.eval()
         try:
-            with self.autocast():
-                hm, reg = self.module(feats, index, len(clouds))
+            with torch.no_grad():
+                hm, reg = self._net(feats, point_pillar, pillar_rows, len(clouds))
         finally:
             self.module.train(was_training)
-        heat = torch.sigmoid(hm.float())
-        reg = reg.float()
+        heat = torch.sigmoid(hm.float()).cpu()
+        reg = reg.float().cpu()
+        return [self._decode(heat, reg, thresh, use_nms, cap, nms_iou) for thresh, use_nms, cap in passes]
+
+    def _decode(self, heat, reg, score_thresh: float, nms: bool, max_dets: int, nms_iou) -> list[Detections]:
+        from ss3dctl.geometry import rotated_nms
+
+        c = self.config
+        n_cls = len(c.classes)
         if nms:
             peak = F.max_pool2d(heat, 3, stride=1, padding=1)
             cand = heat * (peak == heat)

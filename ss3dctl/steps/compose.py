@@ -6,8 +6,8 @@ broken scene yields ``variants`` composed scenes, each with its own seeded draw 
 removed). The composed scene's box list is complete by construction: its bank instances plus the
 pasted ones, over a background with the likely foreground removed.
 
-Composed scene ids are ``<scene_id>#<k>``; each composed box's ``track_id`` is the bank
-``instance_id`` it came from, ``source`` says whether it was in the scene (``sparse_annotation``/
+Composed scene ids are ``<scene_id>#<k>``; each composed box's ``instance_id`` is the bank
+instance it came from (``track_id`` stays the broken box's, null for pasted ones), ``source`` says whether it was in the scene (``sparse_annotation``/
 ``pseudo``) or pasted (``sampled``).
 """
 
@@ -20,10 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.errors import InputError
+from ss3dctl.executor import ExecutorConfig
 from ss3dctl.gt_sampling import SamplingConfig, sample_into_scene
-from ss3dctl.records import Scene, boxes_from_arrow, concat_boxes, make_boxes, scenes_from_arrow
-from ss3dctl.schema import SOURCE_SAMPLED
-from ss3dctl.shards import StepOutput, list_shards, read_manifest, read_shard, read_table
+from ss3dctl.pipeline import PipelineStep, Task, cached, run_step
+from ss3dctl.kitti_fields import computed_fields
+from ss3dctl.tables.boxes import boxes_from_arrow, boxes_to_table, concat_boxes, make_boxes
+from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
+from ss3dctl.tables.common import SOURCE_SAMPLED
+from ss3dctl.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 
 @dataclass(frozen=True)
@@ -34,69 +38,96 @@ class ComposeConfig:
     round: int = 1
 
 
-def check_complete(folder: Path, step: str) -> dict:
-    """The manifest of a finished ``step`` output; every file it lists must still be there."""
-    manifest = read_manifest(folder)
-    if manifest is None or manifest.get("step") != step:
-        raise InputError(f"{folder}: not a finished '{step}' output (no manifest.json); run {step} first")
-    for entry in manifest["files"]:
-        if not (Path(folder) / entry["path"]).exists():
-            raise InputError(f"{folder}: {entry['path']} listed in manifest.json is missing")
-    return manifest
+class ComposeStep(PipelineStep):
+    """``compose`` on the step engine: composed scenes/boxes shard ``i`` from broken shard ``i``."""
+
+    name = "compose"
+
+    def __init__(self, broken: Path, bank: Path, out_dir: Path, config: ComposeConfig):
+        super().__init__([out_dir])
+        self.broken, self.bank, self.config = Path(broken), Path(bank), config
+        self.round = config.round
+
+    def prepare(self) -> None:
+        from ss3dctl.steps.break_background import index_bank, scene_ids_by_shard
+
+        if self.config.variants < 1:
+            raise InputError(f"--variants must be >= 1, got {self.config.variants}")
+        broken = verify_folder(self.broken, "break-background")
+        if broken.round != self.config.round:
+            raise InputError(f"{self.broken}: broken scenes of round {broken.round}, expected round {self.config.round}")
+        self.inputs = [broken, verify_folder(self.bank)]
+        self.scene_files = list_shards(self.broken, "scenes")
+        self.box_files = list_shards(self.broken, "boxes")
+        if [p.name for p in self.scene_files] != [p.name for p in self.box_files]:
+            raise InputError(f"{self.broken}: scenes and boxes shards are not aligned")
+        # Checked without its points (they are validated where a worker loads the pool, once).
+        self.bank_instances = index_bank(self.bank, self.scene_files, scene_ids_by_shard(self.scene_files)).instances
+        self.bank_digest = self.inputs[1].table_digest("bank")
+
+    def settings(self) -> dict:
+        c = self.config
+        return {"variants": c.variants, "seed": c.seed, "targets": [list(t) for t in c.sampling.targets],
+                "min_points": c.sampling.min_points, "bank": self.bank_digest}
+
+    def tasks(self) -> list[Task]:
+        return [Task(i, ((0, f"scenes/{shard_name(i)}"), (0, f"boxes/{shard_name(i)}")), inputs=(str(s), str(b)))
+                for i, (s, b) in enumerate(zip(self.scene_files, self.box_files))]
+
+    def run_shard(self, task: Task) -> dict:
+        from ss3dctl.steps.break_background import load_bank
+
+        config = self.config
+        pool = cached(("bank", self.bank_digest), lambda: load_bank(self.bank))
+        scenes = scenes_from_arrow(read_shard(Path(task.inputs[0]), "scenes"))
+        boxes = boxes_from_arrow(read_shard(Path(task.inputs[1]), "boxes"))
+        totals = {"scenes_in": 0, "scenes_out": 0, "boxes_in_scene": 0, "pasted": {}}
+        composed, parts = [], []
+        for scene in scenes:
+            mine = boxes.take(np.nonzero(boxes.scene_id == scene.scene_id)[0])
+            totals["scenes_in"] += 1
+            for k in range(config.variants):
+                rng = np.random.default_rng([config.seed, zlib.crc32(scene.scene_id.encode()), k])
+                pasted = sample_into_scene(scene.points, mine.boxes, mine.label, pool, rng, config.sampling, exclude_scene=scene.scene_id)
+                sid = f"{scene.scene_id}#{k}"
+                composed.append(Scene(sid, pasted.points, scene.sequence_id, scene.frame_index, scene.timestamp_ns,
+                                      scene.ego_pose, scene.sensor, f"compose:{scene.scene_id}", scene.calib))
+                # KITTI's label fields of the composed scene (pasted objects occlude each other), so an
+                # export's difficulty is the table's.
+                fields = computed_fields(np.concatenate([np.asarray(mine.label, object), np.asarray(pasted.labels, object)]),
+                                         np.concatenate([mine.boxes.reshape(-1, 7), np.asarray(pasted.boxes).reshape(-1, 7)]),
+                                         scene.calib)
+                own = make_boxes(sid, mine.label, mine.boxes, num_points=mine.num_points,
+                                 source=mine.source, box_index=np.arange(len(mine)), track_id=mine.track_id,
+                                 instance_id=mine.instance_id, **fields.rows(slice(0, len(mine))))
+                counts = pool.num_points[pasted.pool_index].astype(np.int32)
+                added = make_boxes(sid, pasted.labels, pasted.boxes, num_points=counts, source=SOURCE_SAMPLED,
+                                   box_index=len(mine) + np.arange(len(pasted.labels)),
+                                   instance_id=pool.instance_id[pasted.pool_index], **fields.rows(slice(len(mine), None)))
+                parts.append(concat_boxes([own, added]))
+                totals["scenes_out"] += 1
+                totals["boxes_in_scene"] += len(mine)
+                for lbl in pasted.labels:
+                    totals["pasted"][str(lbl)] = totals["pasted"].get(str(lbl), 0) + 1
+        out = self.outs[0]
+        write_parquet(out / task.outputs[0][1], scenes_to_table(composed), "scenes", self.name, self.round)
+        write_parquet(out / task.outputs[1][1], boxes_to_table(concat_boxes(parts)), "boxes", self.name, self.round)
+        return totals
+
+    def finalize(self, counts: list[dict]) -> dict:
+        pasted: dict[str, int] = {}
+        for c in counts:
+            for lbl, n in c["pasted"].items():
+                pasted[lbl] = pasted.get(lbl, 0) + n
+        totals = {key: sum(c[key] for c in counts) for key in ("scenes_in", "scenes_out", "boxes_in_scene")}
+        return {"step": self.name, "round": self.round, "output": str(self.outs[0]), "bank_instances": self.bank_instances,
+                **totals, "pasted": pasted}
 
 
-def compose(broken: Path, bank: Path, out_dir: Path, config: ComposeConfig = ComposeConfig()) -> dict:
+def compose(broken: Path, bank: Path, out_dir: Path, config: ComposeConfig = ComposeConfig(), executor: ExecutorConfig = ExecutorConfig(),
+            force: bool = False) -> dict:
     """Compose ``variants`` fully-annotated scenes per broken scene; returns the summary."""
-    from ss3dctl.dataset import write_scene_shard
-    from ss3dctl.progress import progress
-    from ss3dctl.steps.background import load_bank
-
-    broken, bank, out_dir = Path(broken), Path(bank), Path(out_dir)
-    if config.variants < 1:
-        raise InputError(f"--variants must be >= 1, got {config.variants}")
-    manifest = check_complete(broken, "break-background")
-    if manifest.get("round") != config.round:
-        raise InputError(f"{broken}: broken scenes of round {manifest.get('round')}, expected round {config.round}")
-    scene_files = list_shards(broken, "scenes")
-    box_files = list_shards(broken, "boxes")
-    if [p.name for p in scene_files] != [p.name for p in box_files]:
-        raise InputError(f"{broken}: scenes and boxes shards are not aligned")
-    ids = set(read_table(broken, "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
-    pool = load_bank(bank, ids)
-
-    settings = {"broken": str(broken.resolve()), "bank": str(bank.resolve()), "variants": config.variants,
-                "seed": config.seed, "targets": [list(t) for t in config.sampling.targets],
-                "min_points": config.sampling.min_points}
-    totals = {"scenes_in": 0, "scenes_out": 0, "boxes_in_scene": 0, "pasted": {}, "shards_skipped": 0}
-    with StepOutput(out_dir, "compose", round_=config.round, config=settings) as out:
-        for index, (spath, bpath) in progress(list(enumerate(zip(scene_files, box_files))), desc="compose", unit="shard"):
-            if out.complete("scenes", index) and out.complete("boxes", index):
-                totals["shards_skipped"] += 1
-                continue
-            scenes = scenes_from_arrow(read_shard(spath, "scenes"))
-            boxes = boxes_from_arrow(read_shard(bpath, "boxes"))
-            composed, parts = [], []
-            for scene in scenes:
-                mine = boxes.take(np.nonzero(boxes.scene_id == scene.scene_id)[0])
-                totals["scenes_in"] += 1
-                for k in range(config.variants):
-                    rng = np.random.default_rng([config.seed, zlib.crc32(scene.scene_id.encode()), k])
-                    pasted = sample_into_scene(scene.points, mine.boxes, mine.label, pool, rng, config.sampling, exclude_scene=scene.scene_id)
-                    sid = f"{scene.scene_id}#{k}"
-                    composed.append(Scene(sid, pasted.points, scene.sequence_id, scene.frame_index, scene.timestamp_ns,
-                                          scene.ego_pose, scene.sensor, f"compose:{scene.scene_id}", scene.calib))
-                    own = make_boxes(sid, mine.label, mine.boxes, difficulty=0, num_points=mine.num_points,
-                                     source=mine.source, box_index=np.arange(len(mine)), track_id=mine.track_id)
-                    counts = np.array([len(pool.points[i]) for i in pasted.pool_index], dtype=np.int32)
-                    added = make_boxes(sid, pasted.labels, pasted.boxes, difficulty=0, num_points=counts, source=SOURCE_SAMPLED,
-                                       box_index=len(mine) + np.arange(len(pasted.labels)), track_id=pool.instance_id[pasted.pool_index])
-                    parts.append(concat_boxes([own, added]))
-                    totals["scenes_out"] += 1
-                    totals["boxes_in_scene"] += len(mine)
-                    for lbl in pasted.labels:
-                        totals["pasted"][lbl] = totals["pasted"].get(lbl, 0) + 1
-            write_scene_shard(out, index, composed, concat_boxes(parts))
-        summary = {"step": "compose", "round": config.round, "output": str(out_dir), "bank_instances": len(pool), **totals}
-        out.write_summary(summary)
-        out.finish()
+    summary = run_step(ComposeStep(broken, bank, out_dir, config), executor, force=force)
+    if summary.get("finalized"):
+        summary["shards_skipped"] = summary["shards_reused"]
     return summary

@@ -31,9 +31,13 @@ import numpy as np
 import pyarrow as pa
 
 from ss3dctl.errors import InputError, StepOrderError
-from ss3dctl.schema import CLASSES, SOURCE_PSEUDO
-from ss3dctl.records import bank_to_table
-from ss3dctl.shards import StepOutput, boxes_from_table, read_table
+from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO
+from ss3dctl.tables.bank import bank_to_table
+from ss3dctl.steps.init_density import init_density  # noqa: F401  (its command's home; kept importable here)
+from ss3dctl.executor import ExecutorConfig
+from ss3dctl.pipeline import PipelineStep, Task, aligned_shards, json_digest
+from ss3dctl.shards import shard_name
+from ss3dctl.tables.common import boxes_from_table
 
 DEFAULT_D_MIN: tuple[tuple[str, float], ...] = (("Car", 10.0), ("Pedestrian", 5.0), ("Cyclist", 5.0))
 
@@ -93,57 +97,45 @@ def paired_consistency(boxes: np.ndarray, labels: np.ndarray, augment: dict | No
     return iou.max(axis=1)
 
 
-def collect_candidates(dataset: Path, bank_table: pa.Table, plain: dict, aug: dict, config: MineConfig) -> tuple[Candidates, dict]:
-    """Every new candidate with its three criterion values (nothing selected yet)."""
+def shard_candidates(scenes, known: dict[str, list[np.ndarray]], plain: dict, aug: dict, config: MineConfig) -> tuple[Candidates, dict]:
+    """Every new candidate of these scenes with its three criterion values (nothing selected yet)."""
     from ss3dctl.geometry.boxes import points_to_box_frame
     from ss3dctl.geometry.inside import points_in_boxes
     from ss3dctl.geometry.iou import bev_iou
-    from ss3dctl.progress import progress
-    from ss3dctl.records import scenes_from_arrow
-    from ss3dctl.shards import list_shards, read_shard
 
-    known_tables = [read_table(dataset, "boxes")]
-    known: dict[str, list[np.ndarray]] = {}
-    for table in known_tables + [bank_table]:
-        if table.num_rows == 0:
-            continue
-        b = boxes_from_table(table)
-        for sid, box in zip(table.column("scene_id").to_pylist(), b):
-            known.setdefault(sid, []).append(box)
     cand = Candidates()
     dropped = {"below_min_score": 0, "overlaps_known": 0, "not_a_class": 0}
-    for path in progress(list_shards(dataset, "scenes"), desc="mine", unit="shard"):
-        for scene in scenes_from_arrow(read_shard(path, "scenes")):
-            p = plain.get(scene.scene_id)
-            if p is None or len(p) == 0:
-                continue
-            keep = p.scores >= config.min_score
-            dropped["below_min_score"] += int((~keep).sum())
-            is_class = np.array([lbl in CLASSES for lbl in p.labels], dtype=bool)
-            dropped["not_a_class"] += int((keep & ~is_class).sum())
-            keep &= is_class
-            rows = np.nonzero(keep)[0]
-            if scene.scene_id in known and len(rows):
-                iou = bev_iou(p.boxes[rows], np.stack(known[scene.scene_id]))
-                new = iou.max(axis=1) <= config.overlap_iou
-                dropped["overlaps_known"] += int((~new).sum())
-                rows = rows[new]
-            if len(rows) == 0:
-                continue
-            boxes = p.boxes[rows]
-            a = aug.get(scene.scene_id)
-            consistency = paired_consistency(boxes, p.labels[rows], a.augment if a is not None else None, a)
-            owner = points_in_boxes(scene.points[:, :3], boxes)
-            for j, r in enumerate(rows):
-                local = points_to_box_frame(scene.points[owner == j], boxes[j]).astype(np.float32)
-                cand.scene_id.append(scene.scene_id)
-                cand.label.append(p.labels[r])
-                cand.boxes.append(boxes[j])
-                cand.score.append(float(p.scores[r]))
-                cand.cls_loss.append(float(p.cls_loss[r]))
-                cand.consistency.append(float(consistency[j]))
-                cand.num_points.append(len(local))
-                cand.points.append(local)
+    for scene in scenes:
+        p = plain.get(scene.scene_id)
+        if p is None or len(p) == 0:
+            continue
+        keep = p.scores >= config.min_score
+        dropped["below_min_score"] += int((~keep).sum())
+        is_class = np.array([lbl in CLASSES for lbl in p.labels], dtype=bool)
+        dropped["not_a_class"] += int((keep & ~is_class).sum())
+        keep &= is_class
+        rows = np.nonzero(keep)[0]
+        if scene.scene_id in known and len(rows):
+            iou = bev_iou(p.boxes[rows], np.stack(known[scene.scene_id]))
+            new = iou.max(axis=1) <= config.overlap_iou
+            dropped["overlaps_known"] += int((~new).sum())
+            rows = rows[new]
+        if len(rows) == 0:
+            continue
+        boxes = p.boxes[rows]
+        a = aug.get(scene.scene_id)
+        consistency = paired_consistency(boxes, p.labels[rows], a.augment if a is not None else None, a)
+        owner = points_in_boxes(scene.points[:, :3], boxes)
+        for j, r in enumerate(rows):
+            local = points_to_box_frame(scene.points[owner == j], boxes[j]).astype(np.float32)
+            cand.scene_id.append(scene.scene_id)
+            cand.label.append(p.labels[r])
+            cand.boxes.append(boxes[j])
+            cand.score.append(float(p.scores[r]))
+            cand.cls_loss.append(float(p.cls_loss[r]))
+            cand.consistency.append(float(consistency[j]))
+            cand.num_points.append(len(local))
+            cand.points.append(local)
     return cand, dropped
 
 
@@ -209,86 +201,6 @@ def suppress_overlaps(cand: Candidates, selected: np.ndarray, overlap_iou: float
     return out
 
 
-def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: Path, out_dir: Path, config: MineConfig) -> dict:
-    """Algorithm 2: grow the bank of round t-1 into the bank of round t; returns the summary."""
-    from ss3dctl.predictions import load_predictions
-
-    if config.round < 2:
-        raise StepOrderError(f"mine runs from round 2 on (the paper mines nothing in round 1), got --round {config.round}")
-    dataset, bank, out_dir = Path(dataset), Path(bank), Path(out_dir)
-    bank_table = read_table(bank, "bank")
-    scene_ids = set(read_table(dataset, "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
-    foreign = set(bank_table.column("scene_id").to_pylist()) - scene_ids
-    if foreign:
-        raise InputError(f"{bank}: bank holds instances of scene '{sorted(foreign)[0]}' which is not in {dataset}")
-    rounds = bank_table.column("round_added").to_numpy()
-    if len(rounds) and rounds.max() >= config.round:
-        raise StepOrderError(f"{bank}: bank already holds instances of round {int(rounds.max())}; mine round {config.round} needs the bank of round {config.round - 1}")
-    d0 = read_d0(d0_path)
-    plain = load_predictions(Path(plain_pred), frame="original", round_=config.round, model_id=config.teacher_id)
-    aug = load_predictions(Path(aug_pred), frame="augmented", round_=config.round, model_id=config.teacher_id)
-    plain_model = next((p.model_id for p in plain.values()), None)
-    aug_model = next((p.model_id for p in aug.values()), None)
-    if plain_model and aug_model and plain_model != aug_model:
-        raise InputError(f"{aug_pred}: predictions of model '{aug_model}', but {plain_pred} holds model '{plain_model}': "
-                         "both passes must come from the same teacher")
-    for name, preds in (("plain", plain), ("augmented", aug)):
-        unknown = set(preds) - scene_ids
-        if unknown:
-            raise InputError(f"{plain_pred if name == 'plain' else aug_pred}: predictions for scene '{sorted(unknown)[0]}' which is not in {dataset}")
-
-    cand, dropped = collect_candidates(dataset, bank_table, plain, aug, config)
-    selected, report = select(cand, d0, config)
-    before = int(selected.sum())
-    selected = suppress_overlaps(cand, selected, config.overlap_iou)
-    dropped["overlaps_selected"] = before - int(selected.sum())
-    rows = np.nonzero(selected)[0]
-    new_table = bank_to_table(
-        [f"{cand.scene_id[i]}/p{k}/r{config.round}" for k, i in enumerate(rows)],
-        [cand.scene_id[i] for i in rows],
-        [cand.label[i] for i in rows],
-        np.array([cand.boxes[i] for i in rows]).reshape(-1, 7),
-        SOURCE_PSEUDO,
-        round_added=config.round,
-        score=[cand.score[i] for i in rows],
-        num_points=[cand.num_points[i] for i in rows],
-        difficulty=-1,
-        points=[cand.points[i] for i in rows],
-        cls_loss=[cand.cls_loss[i] for i in rows],
-        consistency=[cand.consistency[i] for i in rows],
-    )
-    settings = {"dataset": str(dataset.resolve()), "bank": str(bank.resolve()), "plain": str(Path(plain_pred).resolve()),
-                "aug": str(Path(aug_pred).resolve()), "d0": str(Path(d0_path).resolve()),
-                "criteria": {"dlf": config.use_dlf, "dcs": config.use_dcs, "dcf": config.use_dcf},
-                "total_rounds": config.total_rounds, "min_score": config.min_score, "overlap_iou": config.overlap_iou,
-                "max_cls_loss": config.max_cls_loss, "max_reg_loss": config.max_reg_loss, "teacher_id": config.teacher_id}
-    with StepOutput(out_dir, "mine", round_=config.round, config=settings) as out:
-        from ss3dctl.schema import conform
-
-        # The previous bank is copied as it is (instances are never replaced), then the new ones.
-        out.write("bank", 0, pa.concat_tables([conform(bank_table, "bank"), conform(new_table, "bank")]))
-        out.write_json("thresholds.json", {"round": config.round, "classes": report})
-        png = out.out / "histograms.png"
-        plot_histograms(report, png)
-        out.written.append(png)
-        summary = {
-            "step": "mine",
-            "round": config.round,
-            "output": str(out_dir),
-            "candidates": len(cand.label),
-            "selected": {c: report[c]["selected"] for c in CLASSES},
-            "selected_total": int(len(rows)),
-            "dropped": dropped,
-            "bank_before": bank_table.num_rows,
-            "bank_after": bank_table.num_rows + len(rows),
-            "thresholds": {c: {"lambda_u": report[c]["dlf"]["lambda_u"], "lambda_v": report[c]["dcs"]["lambda_v"],
-                               "lambda_k": report[c]["dcf"]["lambda_k"]} for c in CLASSES},
-        }
-        out.write_summary(summary)
-        out.finish()
-    return summary
-
-
 def plot_histograms(report: dict, path: Path) -> None:
     """The histograms behind lambda_u and lambda_v per class, with the chosen breakpoint marked."""
     from ss3dctl.viz import _pyplot, save_png
@@ -314,41 +226,259 @@ def plot_histograms(report: dict, path: Path) -> None:
     save_png(fig, path)
 
 
-def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: float = 0.3, round_: int | None = None) -> dict:
-    """d0 per class (Eq. con:init): mean points inside the pretrained detector's boxes.
+# ---------------------------------------------------------------- the step: map -> reduce -> map
 
-    A class the detector never predicted above ``min_score`` falls back to the mean point count of
-    its annotated bank instances (the sparse annotations), so the curriculum still has a start.
-    """
-    from ss3dctl.curriculum import initial_density
-    from ss3dctl.geometry.inside import count_points_in_boxes
-    from ss3dctl.predictions import load_predictions
-    from ss3dctl.records import scenes_from_arrow
-    from ss3dctl.shards import atomic_write_json, list_shards, read_shard
+CANDIDATES = "_candidates"  # phase-1 shards (with their sidecars); removed once the bank is written
 
-    dataset = Path(dataset)
-    preds = load_predictions(Path(predictions), frame="original", round_=round_, min_score=min_score)
-    labels, counts = [], []
-    for path in list_shards(dataset, "scenes"):
-        for scene in scenes_from_arrow(read_shard(path, "scenes")):
-            p = preds.get(scene.scene_id)
-            if p is None or len(p) == 0:
-                continue
-            labels.extend(p.labels)
-            counts.extend(count_points_in_boxes(scene.points[:, :3], p.boxes))
-    d0 = initial_density(np.asarray(labels, dtype=object), np.asarray(counts), CLASSES, fallback=np.nan)
-    fallback_used = []
-    bank = read_table(dataset, "bank", required=False)
+
+def apply_thresholds(cand: Candidates, report: dict, config: MineConfig) -> np.ndarray:
+    """The candidates passing every enabled criterion at the step-wide thresholds of ``report``."""
+    labels = np.asarray(cand.label, dtype=object)
+    loss = np.asarray(cand.cls_loss, np.float64)
+    reg = 1.0 - np.asarray(cand.consistency, np.float64)
+    density = np.asarray(cand.num_points, np.float64)
+    selected = np.zeros(len(labels), dtype=bool)
     for c in CLASSES:
-        if not np.isfinite(d0[c]):
-            if bank.num_rows:
-                lbl = np.asarray(bank.column("label").to_pylist(), dtype=object)
-                n = bank.column("num_points").to_numpy()[lbl == c]
-                d0[c] = float(n.mean()) if len(n) else 0.0
-            else:
-                d0[c] = 0.0
-            fallback_used.append(c)
-    result = {"d0": d0, "boxes": {c: int(sum(1 for l in labels if l == c)) for c in CLASSES}, "min_score": min_score,
-              "fallback_to_bank": fallback_used, "predictions": str(predictions)}
-    atomic_write_json(Path(out_path), result)
-    return result
+        mask = labels == c
+        entry = report[c]
+        if config.use_dlf:
+            mask &= loss < entry["dlf"]["lambda_u"]
+        if config.use_dcs:
+            mask &= reg < entry["dcs"]["lambda_v"]
+        if config.use_dcf:
+            mask &= density >= entry["dcf"]["lambda_k"]
+        selected |= mask
+    return selected
+
+
+def _candidates_table(cand: Candidates, round_: int):
+    return bank_to_table([f"{sid}/c{j}" for j, sid in enumerate(cand.scene_id)], cand.scene_id, cand.label,
+                         np.array(cand.boxes).reshape(-1, 7), SOURCE_PSEUDO, round_added=round_, score=cand.score,
+                         num_points=cand.num_points, difficulty=-1, points=cand.points, cls_loss=cand.cls_loss,
+                         consistency=cand.consistency)
+
+
+def _candidates_of(table, with_points: bool = True) -> Candidates:
+    from ss3dctl.tables.common import points_from_arrow
+
+    cand = Candidates()
+    cand.scene_id = table.column("scene_id").to_pylist()
+    cand.label = table.column("label").to_pylist()
+    cand.cls_loss = table.column("cls_loss").to_numpy(zero_copy_only=False).astype(np.float64).tolist()
+    cand.consistency = table.column("consistency").to_numpy(zero_copy_only=False).astype(np.float64).tolist()
+    cand.num_points = table.column("num_points").to_numpy().astype(np.int64).tolist()
+    if with_points:
+        cand.score = table.column("score").to_numpy(zero_copy_only=False).astype(np.float64).tolist()
+        cand.boxes = list(boxes_from_table(table))
+        cand.points = points_from_arrow(table.column("points"))
+    return cand
+
+
+class MineStep(PipelineStep):
+    """``mine`` on the step engine. Map: candidates of scenes shard ``i`` (``_candidates``); reduce:
+    per-class histograms and thresholds over all candidates (``thresholds.json``); map: select,
+    suppress overlaps and write bank shard ``i`` = the previous bank's instances of those scenes plus
+    the new ones. Every shard is keyed by all inputs (thresholds are step-wide)."""
+
+    name = "mine"
+
+    def __init__(self, dataset: Path, bank: Path, plain: Path, aug: Path, d0_path: Path, out_dir: Path, config: MineConfig):
+        super().__init__([out_dir])
+        self.dataset, self.bank, self.plain, self.aug, self.d0_path = map(Path, (dataset, bank, plain, aug, d0_path))
+        self.config = config
+        self.round = config.round
+        self.report: dict | None = None
+
+    def prepare(self) -> None:
+        from ss3dctl.pipeline import file_sha256
+        from ss3dctl.tables.predictions import scan_predictions
+        from ss3dctl.shards import list_shards, verify_folder
+        from ss3dctl.steps.break_background import index_bank, scene_ids_by_shard
+
+        config = self.config
+        if config.round < 2:
+            raise StepOrderError(f"mine runs from round 2 on (the paper mines nothing in round 1), got --round {config.round}")
+        self.inputs = [verify_folder(p) for p in (self.dataset, self.bank, self.plain, self.aug)]
+        self.scene_files = list_shards(self.dataset, "scenes")
+        shard_ids = scene_ids_by_shard(self.scene_files)
+        scene_ids = set().union(*map(set, shard_ids))
+        bank = index_bank(self.bank, self.scene_files, shard_ids)  # the whole bank checked, its points never held
+        if bank.max_round >= config.round:
+            raise StepOrderError(f"{self.bank}: bank already holds instances of round {bank.max_round}; "
+                                 f"mine round {config.round} needs the bank of round {config.round - 1}")
+        self.bank_before, self.bank_files = bank.instances, bank.shards
+        self.d0 = read_d0(self.d0_path)
+        self.input_files = dict([file_sha256(self.d0_path, "initial density d0")])
+        # Folder-wide prediction checks from the key columns; each shard reads (and validates) its own rows.
+        plain_ids, plain_model = scan_predictions(self.plain, frame="original", round_=config.round, model_id=config.teacher_id)
+        aug_ids, aug_model = scan_predictions(self.aug, frame="augmented", round_=config.round, model_id=config.teacher_id)
+        if plain_model and aug_model and plain_model != aug_model:
+            raise InputError(f"{self.aug}: predictions of model '{aug_model}', but {self.plain} holds model '{plain_model}': "
+                             "both passes must come from the same teacher")
+        for where, ids in ((self.plain, plain_ids), (self.aug, aug_ids)):
+            unknown = ids - scene_ids
+            if unknown:
+                raise InputError(f"{where}: predictions for scene '{sorted(unknown)[0]}' which is not in {self.dataset}")
+        self.box_files = aligned_shards(self.dataset, "boxes", self.scene_files)
+        self.plain_files = aligned_shards(self.plain, "predictions", self.scene_files)
+        self.aug_files = aligned_shards(self.aug, "predictions", self.scene_files)
+        self.bank_digest = self.inputs[1].table_digest("bank")
+        self.global_digest = json_digest([self.bank_digest, self.inputs[2].table_digest("predictions"),
+                                          self.inputs[3].table_digest("predictions"), self.inputs[0].table_digest("boxes"),
+                                          self.inputs[0].table_digest("scenes"), sorted(self.input_files.values())])
+
+    def settings(self) -> dict:
+        return {**{k: v for k, v in vars(self.config).items()}, "inputs": self.global_digest}
+
+    def tasks(self) -> list[Task]:
+        return [Task(i, ((0, f"bank/{shard_name(i)}"),), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
+
+    def candidate_tasks(self) -> list[Task]:
+        return [Task(i, ((0, f"{CANDIDATES}/{shard_name(i)}"),), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
+
+    # phase 1 (the candidate phase runs this through _CandidatePhase)
+    def run_candidates(self, task: Task) -> dict:
+        from ss3dctl.tables.predictions import load_predictions
+        from ss3dctl.tables.scenes import scenes_from_arrow
+        from ss3dctl.shards import read_shard, write_parquet
+
+        i, config = task.index, self.config
+        ids = read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+        wanted = set(ids)
+        known: dict[str, list[np.ndarray]] = {}
+        for table in [read_shard(p, "boxes") for p in self.box_files[i]] + [self._previous_bank(i, wanted)]:
+            for sid, box in zip(table.column("scene_id").to_pylist(), boxes_from_table(table)):
+                if sid in wanted:
+                    known.setdefault(sid, []).append(box)
+        plain = load_predictions(self.plain, frame="original", round_=config.round, model_id=config.teacher_id, shards=self.plain_files[i])
+        aug = load_predictions(self.aug, frame="augmented", round_=config.round, model_id=config.teacher_id, shards=self.aug_files[i])
+        scenes = [s for s in scenes_from_arrow(read_shard(Path(task.inputs[0]), "scenes")) if plain.get(s.scene_id) is not None]
+        cand, dropped = shard_candidates(scenes, known, plain, aug, config)
+        write_parquet(self.outs[0] / task.outputs[0][1], _candidates_table(cand, config.round), "bank", self.name, self.round)
+        return {"candidates": len(cand.label), "dropped": dropped}
+
+    def _previous_bank(self, index: int, scene_ids: set[str]):
+        """The previous bank's instances of these scenes, from the bank shards of scenes shard ``index`` only."""
+        from ss3dctl.steps.break_background import read_bank_rows
+
+        return read_bank_rows(self.bank_files[index], scene_ids)
+
+    # reduce
+    def thresholds(self) -> dict:
+        from ss3dctl.shards import atomic_write_json, read_shard
+
+        files = sorted((self.outs[0] / CANDIDATES).glob("part-*.parquet"))
+        tables = [read_shard(p, "bank", columns=["scene_id", "label", "cls_loss", "consistency", "num_points"]) for p in files]
+        cand = _candidates_of(pa.concat_tables(tables), with_points=False) if tables else Candidates()
+        _, report = select(cand, self.d0, self.config)
+        atomic_write_json(self.outs[0] / "thresholds.json", {"round": self.config.round, "classes": report})
+        plot_histograms(report, self.outs[0] / "histograms.png")
+        return report
+
+    # phase 2
+    def run_shard(self, task: Task) -> dict:
+        from ss3dctl.tables.common import conform
+        from ss3dctl.shards import read_shard, write_parquet
+
+        config = self.config
+        cand_path = self.outs[0] / CANDIDATES / shard_name(task.index)
+        phase1 = json.loads(cand_path.with_suffix(".json").read_text())["counts"]
+        cand = _candidates_of(read_shard(cand_path, "bank"))
+        passed = apply_thresholds(cand, self.report, config)
+        selected = suppress_overlaps(cand, passed, config.overlap_iou)
+        rows = np.nonzero(selected)[0]
+        per_scene: dict[str, int] = {}
+        ids = []
+        for i in rows:
+            k = per_scene.get(cand.scene_id[i], 0)
+            per_scene[cand.scene_id[i]] = k + 1
+            ids.append(f"{cand.scene_id[i]}/p{k}/r{config.round}")
+        new_table = bank_to_table(
+            ids, [cand.scene_id[i] for i in rows], [cand.label[i] for i in rows],
+            np.array([cand.boxes[i] for i in rows]).reshape(-1, 7), SOURCE_PSEUDO, round_added=config.round,
+            score=[cand.score[i] for i in rows], num_points=[cand.num_points[i] for i in rows], difficulty=-1,
+            points=[cand.points[i] for i in rows], cls_loss=[cand.cls_loss[i] for i in rows],
+            consistency=[cand.consistency[i] for i in rows])
+        scene_ids = set(read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
+        previous = self._previous_bank(task.index, scene_ids)
+        # The previous bank's instances are kept as they are (never replaced), then the new ones.
+        write_parquet(self.outs[0] / task.outputs[0][1], pa.concat_tables([conform(previous, "bank"), conform(new_table, "bank")]),
+                      "bank", self.name, self.round)
+        labels = [cand.label[i] for i in rows]
+        return {**phase1, "selected": {c: labels.count(c) for c in CLASSES}, "overlaps_selected": int(passed.sum() - selected.sum()),
+                "bank_before": previous.num_rows, "bank_after": previous.num_rows + len(rows)}
+
+    def finalize(self, counts: list[dict]) -> dict:
+        phase1 = counts  # each shard's counts carry its candidate phase's
+        dropped = {key: sum(c["dropped"][key] for c in phase1) for key in ("below_min_score", "overlaps_known", "not_a_class")}
+        dropped["overlaps_selected"] = sum(c["overlaps_selected"] for c in counts)
+        report = self.report
+        return {
+            "step": "mine",
+            "round": self.config.round,
+            "output": str(self.outs[0]),
+            "candidates": sum(c["candidates"] for c in phase1),
+            "selected": {c: report[c]["selected"] for c in CLASSES},
+            "selected_total": sum(sum(c["selected"].values()) for c in counts),
+            "dropped": dropped,
+            "bank_before": self.bank_before,
+            "bank_after": sum(c["bank_after"] for c in counts),
+            "thresholds": {c: {"lambda_u": report[c]["dlf"]["lambda_u"], "lambda_v": report[c]["dcs"]["lambda_v"],
+                               "lambda_k": report[c]["dcf"]["lambda_k"]} for c in CLASSES},
+        }
+
+
+class _CandidatePhase(PipelineStep):
+    """Mine's first map as a step of its own (sidecars in ``_candidates``), sharing the main step's inputs."""
+
+    name = "mine"
+    sidecar_dir = CANDIDATES
+
+    def __init__(self, main: MineStep):
+        super().__init__(main.outs)
+        self.main, self.round, self.inputs, self.input_files = main, main.round, main.inputs, main.input_files
+
+    def settings(self) -> dict:
+        return {"phase": "candidates", **self.main.settings()}
+
+    def run_shard(self, task: Task) -> dict:
+        return self.main.run_candidates(task)
+
+
+def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: Path, out_dir: Path, config: MineConfig,
+         executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
+    """Algorithm 2: grow the bank of round t-1 into the bank of round t; returns the summary."""
+    import shutil
+    import time
+
+    from ss3dctl.pipeline import finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
+
+    t0 = time.perf_counter()
+    if executor.kind == "ray":
+        from ss3dctl.executor import require_ray
+
+        require_ray()
+    step = MineStep(dataset, bank, plain_pred, aug_pred, d0_path, out_dir, config)
+    step.prepare()
+    phase = _CandidatePhase(step)
+    created = prepare_outputs(step, force)
+    written: list[Path] = []
+    try:
+        cand_tasks, tasks = step.candidate_tasks(), step.tasks()
+        thresholds = step.outs[0] / "thresholds.json"
+        if thresholds.exists() and all(shard_record(step, t) is not None for t in tasks):
+            step.report = json.loads(thresholds.read_text())["classes"]  # a complete earlier run: nothing to redo
+        else:
+            run1, _ = map_shards(phase, cand_tasks, executor, written, desc="mine candidates")
+            if run1.missing:
+                return pending_summary(step, run1, len(cand_tasks), executor)
+            step.report = step.thresholds()
+        run2, records2 = map_shards(step, tasks, executor, written, desc="mine select")
+        if run2.missing:
+            return pending_summary(step, run2, len(tasks), executor)
+        summary = finish(step, tasks, records2, run2, t0, written)
+        shutil.rmtree(step.outs[0] / CANDIDATES, ignore_errors=True)
+        return summary
+    except Exception:
+        rollback(created, written)
+        raise

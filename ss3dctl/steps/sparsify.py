@@ -23,6 +23,7 @@ only on the seed, never on sharding or worker count.
 
 from __future__ import annotations
 
+import os
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,9 +32,13 @@ import numpy as np
 import pyarrow as pa
 
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.records import Boxes, bank_to_table, boxes_from_arrow, boxes_to_table, check_box_values, scenes_from_arrow
-from ss3dctl.schema import CLASSES, SOURCE_SPARSE
-from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
+from ss3dctl.tables.bank import bank_to_table
+from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, check_box_values
+from ss3dctl.tables.scenes import scenes_from_arrow
+from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE, check_unique_across
+from ss3dctl.executor import ExecutorConfig
+from ss3dctl.pipeline import PipelineStep, Task, run_step
+from ss3dctl.shards import REF_FILE, atomic_write_json, list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 STRATEGIES = ("random", "easy", "hard")
 NOISE_IOU_RANGE = (0.45, 0.55)
@@ -119,19 +124,6 @@ def perturb_box(box: np.ndarray, rng: np.random.Generator, iou_range=NOISE_IOU_R
     raise InputError(f"could not perturb box {box.tolist()} into IoU range {iou_range}")
 
 
-@dataclass(frozen=True)
-class ShardResult:
-    index: int
-    scenes: int
-    labeled_scenes: int
-    total_boxes: int
-    class_boxes: int
-    kept: dict
-    perturbed: int
-    no_candidate_scenes: int
-    skipped: bool = False
-
-
 def _bank_table(kept: Boxes, points_by_scene: dict[str, np.ndarray]) -> pa.Table:
     from ss3dctl.geometry.boxes import points_to_box_frame
     from ss3dctl.geometry.inside import points_in_boxes
@@ -149,8 +141,8 @@ def _bank_table(kept: Boxes, points_by_scene: dict[str, np.ndarray]) -> pa.Table
                          num_points=counts, difficulty=kept.difficulty, points=clouds)
 
 
-def sparsify_shard(out: StepOutput, index: int, scenes_path: Path, boxes_path: Path, labeled: set[str], config: SparsifyConfig) -> ShardResult:
-    """One aligned shard: scenes in, sparse boxes + gt_boxes + bank out."""
+def sparsify_shard(scenes_path: Path, boxes_path: Path, labeled: set[str], config: SparsifyConfig) -> tuple[Boxes, Boxes, pa.Table, dict]:
+    """One aligned shard: scenes in; the kept boxes, the full ground truth, the bank and counts out."""
     scenes_table = read_shard(scenes_path, "scenes", columns=["scene_id"])
     ids = scenes_table.column("scene_id").to_pylist()
     gt = boxes_from_arrow(read_shard(boxes_path, "boxes"))
@@ -159,11 +151,6 @@ def sparsify_shard(out: StepOutput, index: int, scenes_path: Path, boxes_path: P
     if unknown:
         raise InputError(f"{boxes_path}: boxes of scene '{sorted(unknown)[0]}' which is not in {scenes_path}")
     class_mask = np.array([lbl in CLASSES for lbl in gt.label], dtype=bool)
-    if all(out.complete(t, index) for t in ("boxes", "gt_boxes", "bank")):
-        kept_table = read_shard(out.path("boxes", index), "boxes", columns=["label"])
-        kept = {c: int(sum(1 for v in kept_table.column("label").to_pylist() if v == c)) for c in CLASSES}
-        return ShardResult(index, len(ids), sum(s in labeled for s in ids), len(gt), int(class_mask.sum()), kept, 0, 0, skipped=True)
-
     by_scene: dict[str, list[int]] = {}
     for i, sid in enumerate(gt.scene_id):
         by_scene.setdefault(sid, []).append(i)
@@ -199,62 +186,86 @@ def sparsify_shard(out: StepOutput, index: int, scenes_path: Path, boxes_path: P
         for sid in needed:
             rows = np.nonzero(kept.scene_id == sid)[0]
             kept.num_points[rows] = count_points_in_boxes(points_by_scene[sid][:, :3], kept.boxes[rows])
-    out.write("boxes", index, boxes_to_table(kept))
-    out.write("gt_boxes", index, boxes_to_table(gt))
-    out.write("bank", index, _bank_table(kept, points_by_scene))
-    kept_counts = {c: int(sum(1 for v in kept.label if v == c)) for c in CLASSES}
-    return ShardResult(index, len(ids), sum(s in labeled for s in ids), len(gt), int(class_mask.sum()), kept_counts, perturbed, no_candidates)
+    counts = {"scenes": len(ids), "labeled_scenes": sum(s in labeled for s in ids), "total_boxes": len(gt),
+              "class_boxes": int(class_mask.sum()), "kept": {c: int(sum(1 for v in kept.label if v == c)) for c in CLASSES},
+              "perturbed": perturbed, "no_candidate_scenes": no_candidates}
+    return kept, gt, _bank_table(kept, points_by_scene), counts
 
 
-def sparsify(in_dir: Path, out_dir: Path, config: SparsifyConfig = SparsifyConfig()) -> dict:
-    """Make the sparse split of ``in_dir`` in ``out_dir``; returns the summary (also summary.json)."""
-    config.validate()
-    in_dir, out_dir = Path(in_dir), Path(out_dir)
-    scene_files = list_shards(in_dir, "scenes")
-    box_files = list_shards(in_dir, "boxes")
-    if [p.name for p in scene_files] != [p.name for p in box_files]:
-        raise InputError(f"{in_dir}: scenes and boxes shards are not aligned ({len(scene_files)} vs {len(box_files)} files)")
-    all_ids = read_table(in_dir, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
-    if len(set(all_ids)) != len(all_ids):
-        raise InputError(f"{in_dir}: duplicate scene ids in scenes table")
-    labeled = choose_labeled_scenes(all_ids, config.labeled_fraction, config.seed)
+class SparsifyStep(PipelineStep):
+    """``sparsify`` on the step engine: shard ``i`` of boxes, gt_boxes and bank from scenes/boxes shard ``i``."""
 
-    from ss3dctl.progress import progress
+    name = "sparsify"
+    round = 0
 
-    settings = dict(vars(config), input=str(in_dir.resolve()))
-    with StepOutput(out_dir, "sparsify", round_=0, config=settings) as out:
-        results = [
-            sparsify_shard(out, i, s, b, labeled, config)
-            for i, (s, b) in progress(list(enumerate(zip(scene_files, box_files))), desc="sparsify", unit="shard")
-        ]
-        out.reference("scenes", in_dir)
-        out.write_json("split.json", {"labeled": sorted(labeled), "unlabeled": sorted(set(all_ids) - labeled)})
-        kept_total = sum(sum(r.kept.values()) for r in results)
-        class_total = sum(r.class_boxes for r in results)
-        summary = {
+    def __init__(self, in_dir: Path, out_dir: Path, config: SparsifyConfig):
+        super().__init__([out_dir])
+        self.in_dir, self.config = Path(in_dir), config
+
+    def prepare(self) -> None:
+        self.inputs = [verify_folder(self.in_dir)]
+        self.scene_files = list_shards(self.in_dir, "scenes")
+        self.box_files = list_shards(self.in_dir, "boxes")
+        if [p.name for p in self.scene_files] != [p.name for p in self.box_files]:
+            raise InputError(f"{self.in_dir}: scenes and boxes shards are not aligned ({len(self.scene_files)} vs {len(self.box_files)} files)")
+        id_tables = [read_shard(p, "scenes", columns=["scene_id"]) for p in self.scene_files]
+        check_unique_across(zip(map(str, self.scene_files), id_tables), "scenes")  # names the file and row
+        self.ids_by_shard = [t.column("scene_id").to_pylist() for t in id_tables]
+        self.all_ids = [sid for ids in self.ids_by_shard for sid in ids]
+        self.labeled = choose_labeled_scenes(self.all_ids, self.config.labeled_fraction, self.config.seed)
+
+    def settings(self) -> dict:
+        return dict(vars(self.config))
+
+    def tasks(self) -> list[Task]:
+        out = []
+        for i, (s, b) in enumerate(zip(self.scene_files, self.box_files)):
+            labeled = sorted(set(self.ids_by_shard[i]) & self.labeled)
+            out.append(Task(i, tuple((0, f"{t}/{shard_name(i)}") for t in ("boxes", "gt_boxes", "bank")),
+                            inputs=(str(s), str(b)), params={"labeled": labeled}, payload=labeled))
+        return out
+
+    def run_shard(self, task: Task) -> dict:
+        kept, gt, bank, counts = sparsify_shard(Path(task.inputs[0]), Path(task.inputs[1]), set(task.payload), self.config)
+        out = self.outs[0]
+        write_parquet(out / task.outputs[0][1], boxes_to_table(kept), "boxes", self.name, self.round)
+        write_parquet(out / task.outputs[1][1], boxes_to_table(gt), "gt_boxes", self.name, self.round)
+        write_parquet(out / task.outputs[2][1], bank, "bank", self.name, self.round)
+        return counts
+
+    def finalize(self, counts: list[dict]) -> dict:
+        out, config = self.outs[0], self.config
+        target = Path(os.path.relpath(self.in_dir.resolve(), out.resolve()))
+        atomic_write_json(out / "scenes" / REF_FILE, {"dataset": str(target)})
+        atomic_write_json(out / "split.json", {"labeled": sorted(self.labeled), "unlabeled": sorted(set(self.all_ids) - self.labeled)})
+        kept_total = sum(sum(c["kept"].values()) for c in counts)
+        class_total = sum(c["class_boxes"] for c in counts)
+        return {
             "step": "sparsify",
-            "input": str(in_dir),
-            "output": str(out_dir),
-            "config": {
-                "per_scene": config.per_scene,
-                "strategy": config.strategy,
-                "labeled_fraction": config.labeled_fraction,
-                "noise_ratio": config.noise_ratio,
-                "seed": config.seed,
-            },
-            "scenes": sum(r.scenes for r in results),
-            "labeled_scenes": sum(r.labeled_scenes for r in results),
-            "unlabeled_scenes": sum(r.scenes - r.labeled_scenes for r in results),
-            "labeled_scenes_without_annotatable_box": sum(r.no_candidate_scenes for r in results),
-            "boxes_total": sum(r.total_boxes for r in results),
+            "input": str(self.in_dir),
+            "output": str(out),
+            "config": dict(vars(config)),
+            "scenes": sum(c["scenes"] for c in counts),
+            "labeled_scenes": sum(c["labeled_scenes"] for c in counts),
+            "unlabeled_scenes": sum(c["scenes"] - c["labeled_scenes"] for c in counts),
+            "labeled_scenes_without_annotatable_box": sum(c["no_candidate_scenes"] for c in counts),
+            "boxes_total": sum(c["total_boxes"] for c in counts),
             "class_boxes_total": class_total,
-            "kept": {c: sum(r.kept[c] for r in results) for c in CLASSES},
+            "kept": {cls: sum(c["kept"][cls] for c in counts) for cls in CLASSES},
             "kept_total": kept_total,
             "dropped": class_total - kept_total,
-            "perturbed": sum(r.perturbed for r in results),
+            "perturbed": sum(c["perturbed"] for c in counts),
             "annotation_cost": (kept_total / class_total) if class_total else 0.0,
-            "shards_skipped": sum(r.skipped for r in results),
         }
-        out.write_summary(summary)
-        out.finish()
+
+
+def sparsify(in_dir: Path, out_dir: Path, config: SparsifyConfig = SparsifyConfig(), executor: ExecutorConfig = ExecutorConfig(),
+             force: bool = False) -> dict:
+    """Make the sparse split of ``in_dir`` in ``out_dir``; returns the summary (also summary.json).
+
+    ``shards_reused`` counts shards kept from an earlier run of the same input content and settings."""
+    config.validate()
+    summary = run_step(SparsifyStep(Path(in_dir), Path(out_dir), config), executor, force=force)
+    if summary.get("finalized"):
+        summary["shards_skipped"] = summary["shards_reused"]
     return summary

@@ -1,38 +1,62 @@
-"""In-memory records for scenes and boxes, and their conversion to and from Arrow tables.
-
-Shards of a dataset are *aligned*: ``boxes/part-00003.parquet`` holds the boxes of exactly the scenes
-in ``scenes/part-00003.parquet``, so per-shard steps read one pair and write one pair.
-"""
+"""The ``boxes`` table (and ``gt_boxes``, the hidden full truth, with the same columns): one row per
+3D box (key ``scene_id, box_index``); its schema (version 2 added ``instance_id``), value rules,
+:class:`Boxes` record, builder and reader."""
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field
 from typing import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pyarrow as pa
 
 from ss3dctl.errors import InputError
-from ss3dctl.schema import SOURCE_GROUND_TRUTH
-from ss3dctl.shards import box_columns, boxes_from_table, points_from_arrow, points_to_arrow
+from ss3dctl.tables.common import box_columns, boxes_from_table
+from ss3dctl.tables.common import (
+    BOX_RANGES,
+    BOX_SOURCES,
+    DIFFICULTY,
+    NON_NEGATIVE,
+    OCCLUSION,
+    SOURCE_GROUND_TRUTH,
+    UNIT,
+    TableRules,
+    _box_fields,
+    check_unique,
+)
 
-DEFAULT_SCENES_PER_SHARD = 32
+VERSION = 2
+ADDED_COLUMNS = {"instance_id": 2}  # column -> the version that added it (older files read it as null)
 
+BOXES = pa.schema(
+    [
+        pa.field("scene_id", pa.string(), nullable=False),
+        pa.field("box_index", pa.int32(), nullable=False),  # position of the box in its source scene
+        pa.field("label", pa.string(), nullable=False),
+        *_box_fields(),
+        pa.field("difficulty", pa.int8(), nullable=False),  # 0 easy, 1 moderate, 2 hard, -1 ignored
+        pa.field("num_points", pa.int32(), nullable=False),
+        pa.field("source", pa.string(), nullable=False),
+        pa.field("track_id", pa.string(), nullable=True),  # one physical object across a sequence's frames
+        pa.field("score", pa.float32(), nullable=False),  # 1.0 for annotations
+        pa.field("truncation", pa.float32(), nullable=True),
+        pa.field("occlusion", pa.int8(), nullable=True),
+        pa.field("bbox_2d", pa.list_(pa.float32(), 4), nullable=True),  # KITTI image box, if any
+        pa.field("instance_id", pa.string(), nullable=True),  # the bank instance a box is (break-background, compose)
+    ]
+)
 
-@dataclass
-class Scene:
-    """One LiDAR sweep. ``points`` is ``(N, 4)`` float32 ``[x, y, z, intensity]`` in the LiDAR frame."""
+RULES = TableRules(
+    ranges={**BOX_RANGES, "box_index": NON_NEGATIVE, "difficulty": DIFFICULTY, "num_points": NON_NEGATIVE,
+            "score": UNIT, "occlusion": OCCLUSION},
+    allowed={"source": BOX_SOURCES},
+    non_empty=("scene_id", "label"),
+    key=("scene_id", "box_index"),
+    row_label=("scene_id", "scene"),
+    dont_care_exempt=True,
+)
 
-    scene_id: str
-    points: np.ndarray
-    sequence_id: str = ""
-    frame_index: int = 0
-    timestamp_ns: int = 0
-    ego_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
-    sensor: str = ""
-    source: str = ""
-    calib: dict | None = None
+KEY = RULES.key
 
 
 @dataclass
@@ -51,6 +75,7 @@ class Boxes:
     truncation: np.ndarray | None = None
     occlusion: np.ndarray | None = None
     bbox_2d: np.ndarray | None = None  # (N, 4)
+    instance_id: np.ndarray | None = None  # (N,) str or None: the bank instance the box is
 
     def __len__(self) -> int:
         return len(self.scene_id)
@@ -64,7 +89,7 @@ class Boxes:
         kw = {}
         for name in ("scene_id", "label", "boxes", "difficulty", "num_points", "source", "score", "box_index"):
             kw[name] = getattr(self, name)[idx]
-        for name in ("track_id", "truncation", "occlusion", "bbox_2d"):
+        for name in ("track_id", "truncation", "occlusion", "bbox_2d", "instance_id"):
             value = getattr(self, name)
             kw[name] = None if value is None else value[idx]
         return Boxes(**kw)
@@ -83,6 +108,7 @@ def make_boxes(
     truncation=None,
     occlusion=None,
     bbox_2d=None,
+    instance_id=None,
 ) -> Boxes:
     """Build a :class:`Boxes` with defaults: difficulty 0, num_points 0, score 1, box_index 0..N-1."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
@@ -109,6 +135,7 @@ def make_boxes(
         truncation=None if truncation is None else np.asarray(truncation, np.float32),
         occlusion=None if occlusion is None else np.asarray(occlusion, np.int8),
         bbox_2d=None if bbox_2d is None else np.asarray(bbox_2d, np.float32).reshape(-1, 4),
+        instance_id=None if instance_id is None else np.asarray(instance_id, dtype=object),
     )
 
 
@@ -119,7 +146,7 @@ def concat_boxes(parts: Sequence[Boxes]) -> Boxes:
     kw = {}
     for name in ("scene_id", "label", "boxes", "difficulty", "num_points", "source", "score", "box_index"):
         kw[name] = np.concatenate([getattr(p, name) for p in parts])
-    for name, fill in (("track_id", None), ("truncation", np.nan), ("occlusion", -1), ("bbox_2d", np.nan)):
+    for name, fill in (("track_id", None), ("truncation", np.nan), ("occlusion", -1), ("bbox_2d", np.nan), ("instance_id", None)):
         if all(getattr(p, name) is None for p in parts):
             kw[name] = None
             continue
@@ -128,7 +155,7 @@ def concat_boxes(parts: Sequence[Boxes]) -> Boxes:
             value = getattr(p, name)
             if value is None:
                 shape = (len(p), 4) if name == "bbox_2d" else (len(p),)
-                value = np.full(shape, fill, dtype=object if name == "track_id" else np.float32)
+                value = np.full(shape, fill, dtype=object if name in ("track_id", "instance_id") else np.float32)
             cols.append(value)
         kw[name] = np.concatenate(cols)
     return Boxes(**kw)
@@ -154,10 +181,14 @@ def boxes_to_table(b: Boxes) -> pa.Table:
         cols["bbox_2d"] = pa.FixedSizeListArray.from_arrays(flat, 4)
     else:
         cols["bbox_2d"] = pa.nulls(len(b), pa.list_(pa.float32(), 4))
+    cols["instance_id"] = pa.array(list(b.instance_id), pa.string()) if b.instance_id is not None else pa.nulls(len(b), pa.string())
     return pa.table(cols)
 
 
-def boxes_from_arrow(table: pa.Table) -> Boxes:
+def boxes_from_arrow(table: pa.Table, where: str = "boxes table") -> Boxes:
+    """Boxes of a ``boxes``/``gt_boxes`` table; SchemaError if a (scene_id, box_index) repeats (the
+    shards were validated one by one on read; this is the whole table)."""
+    check_unique(table, "boxes", where)
     n = table.num_rows
 
     def opt(name, dtype):
@@ -185,59 +216,8 @@ def boxes_from_arrow(table: pa.Table) -> Boxes:
         truncation=opt("truncation", np.float32),
         occlusion=opt("occlusion", np.float32),
         bbox_2d=bbox,
+        instance_id=opt("instance_id", object),
     )
-
-
-def scenes_to_table(scenes: Sequence[Scene]) -> pa.Table:
-    poses = np.stack([np.asarray(s.ego_pose, np.float64).reshape(16) for s in scenes]) if scenes else np.zeros((0, 16))
-    return pa.table(
-        {
-            "scene_id": pa.array([s.scene_id for s in scenes], pa.string()),
-            "sequence_id": pa.array([s.sequence_id for s in scenes], pa.string()),
-            "frame_index": pa.array([int(s.frame_index) for s in scenes], pa.int32()),
-            "timestamp_ns": pa.array([int(s.timestamp_ns) for s in scenes], pa.int64()),
-            "ego_pose": pa.FixedSizeListArray.from_arrays(pa.array(poses.reshape(-1), pa.float64()), 16),
-            "num_points": pa.array([len(s.points) for s in scenes], pa.int32()),
-            "points": points_to_arrow([s.points for s in scenes]),
-            "sensor": pa.array([s.sensor for s in scenes], pa.string()),
-            "source": pa.array([s.source for s in scenes], pa.string()),
-            "calib": pa.array([json.dumps(s.calib) if s.calib is not None else None for s in scenes], pa.string()),
-        }
-    )
-
-
-def scenes_from_arrow(table: pa.Table) -> list[Scene]:
-    points = points_from_arrow(table.column("points"))
-    poses = table.column("ego_pose").combine_chunks().flatten().to_numpy().reshape(-1, 4, 4)
-    ids = table.column("scene_id").to_pylist()
-    seq = table.column("sequence_id").to_pylist()
-    frames = table.column("frame_index").to_pylist()
-    stamps = table.column("timestamp_ns").to_pylist()
-    sensors = table.column("sensor").to_pylist()
-    sources = table.column("source").to_pylist()
-    calibs = table.column("calib").to_pylist()
-    return [
-        Scene(
-            scene_id=ids[i],
-            points=points[i],
-            sequence_id=seq[i],
-            frame_index=frames[i],
-            timestamp_ns=stamps[i],
-            ego_pose=poses[i],
-            sensor=sensors[i],
-            source=sources[i],
-            calib=json.loads(calibs[i]) if calibs[i] else None,
-        )
-        for i in range(table.num_rows)
-    ]
-
-
-def check_scene_points(points: np.ndarray, where: str) -> None:
-    """One-line InputError for an empty cloud or non-finite coordinates."""
-    if len(points) == 0:
-        raise InputError(f"{where}: empty scene (no points)")
-    if not np.isfinite(points[:, :3]).all():
-        raise InputError(f"{where}: NaN or infinite point coordinates")
 
 
 def check_box_values(b: Boxes, where: str) -> None:
@@ -250,38 +230,3 @@ def check_box_values(b: Boxes, where: str) -> None:
         raise InputError(f"{where}: box with NaN or infinite values")
     if (boxes[:, 3:6] <= 0).any():
         raise InputError(f"{where}: box with non-positive size")
-
-
-def bank_to_table(instance_id, scene_id, label, boxes, source, round_added, score, num_points, difficulty, points,
-                  cls_loss=None, consistency=None) -> pa.Table:
-    """A ``bank`` table: one row per instance, ``boxes (N, 7)``, ``points[i] (n_i, 4)`` in the box frame.
-
-    Scalars broadcast to every row; ``cls_loss`` / ``consistency`` None means null (not measured).
-    """
-    boxes = np.asarray(boxes, dtype=np.float32).reshape(-1, 7)
-    n = len(boxes)
-
-    def col(value, dtype, arrow_type):
-        if value is None:
-            return pa.nulls(n, arrow_type)
-        arr = np.asarray(value, dtype=dtype)
-        return pa.array(np.full(n, arr.item(), dtype=dtype) if arr.ndim == 0 else arr, arrow_type)
-
-    def strings(value):
-        return pa.array([value] * n if isinstance(value, str) else list(value), pa.string())
-
-    cols = {"instance_id": strings(instance_id), "scene_id": strings(scene_id), "label": strings(label)}
-    cols.update({name: pa.array(values, pa.float32()) for name, values in box_columns(boxes).items()})
-    cols.update(
-        {
-            "source": strings(source),
-            "round_added": col(round_added, np.int32, pa.int32()),
-            "score": col(score, np.float32, pa.float32()),
-            "cls_loss": col(cls_loss, np.float32, pa.float32()),
-            "consistency": col(consistency, np.float32, pa.float32()),
-            "num_points": col(num_points, np.int32, pa.int32()),
-            "difficulty": col(difficulty, np.int8, pa.int8()),
-            "points": points_to_arrow(points),
-        }
-    )
-    return pa.table(cols)

@@ -11,7 +11,7 @@ Protocol
   *strictly greater* than the threshold (devkit ``overlap > min_overlap``). IoUs come from
   :mod:`ss3dctl.geometry.iou` (``iou3d`` / ``bev_iou``) in the LiDAR frame.
 - Difficulty levels easy / moderate / hard = 0 / 1 / 2. A GT row carries ``difficulty`` = the easiest
-  level it qualifies for (-1 = none; :func:`kitti_difficulty` computes it from a KITTI label). At level
+  level it qualifies for (-1 = none; :func:`ss3dctl.eval.kitti_format.kitti_difficulty` computes it from a KITTI label). At level
   ``L`` a GT of the evaluated class is *valid* iff ``0 <= difficulty <= L``; a GT of the class with
   ``difficulty > L`` or ``-1`` is *ignored*, and so is every GT of the neighbour class (``Van`` for
   ``Car``, ``Person_sitting`` for ``Pedestrian``; label comparison is case-insensitive). An ignored GT
@@ -56,12 +56,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numba
 import numpy as np
 
 from ss3dctl.errors import InputError
+from ss3dctl.eval.kitti_format import LEVELS, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 
 __all__ = [
     "EvalConfig",
@@ -73,15 +73,8 @@ __all__ = [
     "MAX_TRUNCATION",
     "evaluate",
     "format_table",
-    "frames_from_tables",
-    "kitti_difficulty",
-    "read_kitti_label_dir",
 ]
 
-LEVELS: tuple[str, ...] = ("easy", "moderate", "hard")
-MIN_HEIGHT: tuple[float, ...] = (40.0, 25.0, 25.0)
-MAX_OCCLUSION: tuple[int, ...] = (0, 1, 2)
-MAX_TRUNCATION: tuple[float, ...] = (0.15, 0.30, 0.50)
 METRICS: tuple[str, ...] = ("3d", "bev")
 N_SAMPLE_PTS = 41
 
@@ -95,7 +88,7 @@ _NO_DETECTION = -10000000.0  # the devkit's sentinel score
 
 
 class EvalInputError(InputError, ValueError):
-    """Bad evaluation input (frames, tables, KITTI text files). A ``ValueError`` for library callers
+    """Bad evaluation input (frames, tables). A ``ValueError`` for library callers
     and an ``SS3DError`` so the CLI reports it in one line."""
 
 
@@ -477,220 +470,6 @@ def evaluate(gt: Sequence[FrameBoxes], pred: Sequence[FrameBoxes], config: EvalC
             per_metric[m] = {"R40": r40, "R11": r11}
         results[cls] = per_metric
     return results
-
-
-# --------------------------------------------------------------------------------------------------
-# Arrow tables
-# --------------------------------------------------------------------------------------------------
-
-_BOX_COLUMNS = ("x", "y", "z", "dx", "dy", "dz", "heading")
-
-
-def _column(table, name: str, dtype, what: str) -> np.ndarray:
-    import pyarrow as pa
-
-    col = table.column(name)
-    if pa.types.is_dictionary(col.type):
-        col = col.cast(col.type.value_type)
-    if dtype is str:
-        if col.null_count:
-            raise EvalInputError(f"{what} table: column '{name}' has null values")
-        return np.asarray(col.to_pylist(), dtype=object).astype(str)
-    if col.null_count and dtype is not np.float64:
-        raise EvalInputError(f"{what} table: column '{name}' has null values")
-    arr = col.to_numpy()
-    return np.asarray(arr, dtype=dtype)
-
-
-def _frames_from_table(table, what: str, need: tuple[str, ...], scene_ids=None) -> list[FrameBoxes]:
-    required = ("scene_id", "label", *_BOX_COLUMNS, *need)
-    missing = [c for c in required if c not in table.column_names]
-    if missing:
-        raise EvalInputError(f"{what} table lacks column(s) {', '.join(missing)}")
-    sids = _column(table, "scene_id", str, what)
-    labels = _column(table, "label", str, what)
-    if len(sids):
-        boxes = np.stack([_column(table, c, np.float64, what) for c in _BOX_COLUMNS], axis=1)
-    else:
-        boxes = np.zeros((0, 7))
-    scores = _column(table, "score", np.float64, what) if "score" in table.column_names else None
-    difficulty = _column(table, "difficulty", np.int64, what) if "difficulty" in table.column_names else None
-    height = _column(table, "bbox_height", np.float64, what) if "bbox_height" in table.column_names else None
-
-    order_ids: list[str] = [str(s) for s in (scene_ids or [])]
-    groups: dict[str, np.ndarray] = {}
-    if len(sids):
-        uniq, first, inv = np.unique(sids, return_index=True, return_inverse=True)
-        rows = np.argsort(inv, kind="stable")
-        bounds = np.concatenate([[0], np.cumsum(np.bincount(inv, minlength=len(uniq)))])
-        for u in np.argsort(first, kind="stable"):
-            groups[str(uniq[u])] = rows[bounds[u] : bounds[u + 1]]
-    seen = set(order_ids)
-    if len(seen) != len(order_ids):
-        raise EvalInputError(f"{what}: scene_ids has duplicates")
-    order_ids += [s for s in groups if s not in seen]
-
-    frames = []
-    for sid in order_ids:
-        idx = groups.get(sid, np.zeros(0, np.int64))
-        frames.append(
-            FrameBoxes(
-                sid,
-                labels[idx] if len(idx) else np.zeros(0, dtype=str),
-                boxes[idx] if len(idx) else np.zeros((0, 7)),
-                scores=scores[idx] if scores is not None else None,
-                difficulty=difficulty[idx] if difficulty is not None else None,
-                bbox_height=height[idx] if height is not None else None,
-            )
-        )
-    return frames
-
-
-def frames_from_tables(gt_table, pred_table, scene_ids: Sequence[str] | None = None):
-    """Convert pyarrow Tables to ``(gt_frames, pred_frames)``.
-
-    Both tables need ``scene_id, label, x, y, z, dx, dy, dz, heading``; the GT table also
-    ``difficulty``, the prediction table ``score``; an optional ``bbox_height`` column (null = none)
-    is kept. Null / NaN box values pass here (DontCare rows of an ingested KITTI table carry NaN
-    boxes); :func:`evaluate` rejects them on the rows it uses. Rows keep their table order within a
-    scene. The GT frames are ``scene_ids`` (if given, in that order, so that scenes without GT boxes
-    count) followed by every other scene of ``gt_table`` in order of first appearance. ``pred_table``
-    may be None (no predictions at all).
-    """
-    gt_frames = _frames_from_table(gt_table, "ground truth", ("difficulty",), scene_ids)
-    pred_frames = [] if pred_table is None else _frames_from_table(pred_table, "predictions", ("score",))
-    return gt_frames, pred_frames
-
-
-# --------------------------------------------------------------------------------------------------
-# KITTI text files
-# --------------------------------------------------------------------------------------------------
-
-
-def kitti_difficulty(bbox_height, occlusion, truncation) -> np.ndarray:
-    """KITTI difficulty of GT boxes: the easiest level whose limits the box meets, -1 for none.
-
-    Exactly as the devkit's ``clean_data``: level L needs ``bbox_height > MIN_HEIGHT[L]`` (the
-    devkit ignores ``height <= MIN_HEIGHT``, so a 40 px box is not easy), ``occlusion <=
-    MAX_OCCLUSION[L]`` and ``truncation <= MAX_TRUNCATION[L]`` with MIN_HEIGHT 40/25/25 px,
-    MAX_OCCLUSION 0/1/2, MAX_TRUNCATION 0.15/0.30/0.50. The limits loosen with L, so the levels a
-    box qualifies for are exactly ``difficulty..2``. Compute heights as ``y2 - y1`` in float64 from
-    the label text. Inputs broadcast; NaN gives -1. Returns int8.
-    """
-    h = np.asarray(bbox_height, dtype=np.float64)
-    o = np.asarray(occlusion, dtype=np.float64)
-    t = np.asarray(truncation, dtype=np.float64)
-    h, o, t = np.broadcast_arrays(h, o, t)
-    out = np.full(h.shape, -1, dtype=np.int8)
-    for level in (2, 1, 0):
-        ok = (h > MIN_HEIGHT[level]) & (o <= MAX_OCCLUSION[level]) & (t <= MAX_TRUNCATION[level])
-        out[ok] = level
-    return out
-
-
-def _camera_to_lidar_like(hwl: np.ndarray, xyz: np.ndarray, ry: np.ndarray) -> np.ndarray:
-    """KITTI camera boxes -> ``(N, 7)`` in a LiDAR-like frame by the fixed rotation
-    ``(x, y, z)_cam -> (z, -x, -y)``; location is the bottom centre, so ``z += h / 2``."""
-    from ss3dctl.geometry.boxes import wrap_angle
-
-    h, w, l = hwl[:, 0], hwl[:, 1], hwl[:, 2]
-    out = np.empty((hwl.shape[0], 7))
-    out[:, 0] = xyz[:, 2]
-    out[:, 1] = -xyz[:, 0]
-    out[:, 2] = -xyz[:, 1] + 0.5 * h
-    out[:, 3] = l
-    out[:, 4] = w
-    out[:, 5] = h
-    out[:, 6] = wrap_angle(-(ry + np.pi / 2.0)) if len(ry) else ry
-    return out
-
-
-def _read_kitti_file(path: Path, scene_id: str, with_score: bool) -> FrameBoxes:
-    ncol = 16 if with_score else 15
-    labels, nums, scores = [], [], []
-    try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise EvalInputError(f"{path}: cannot read: {exc}") from None
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        parts = line.split()
-        if not parts:
-            continue
-        if len(parts) != ncol and not (not with_score and len(parts) == 16):
-            raise EvalInputError(
-                f"{path}:{lineno}: expected {ncol} columns "
-                f"(type trunc occ alpha x1 y1 x2 y2 h w l x y z ry{' score' if with_score else ''}), got {len(parts)}"
-            )
-        try:
-            values = [float(v) for v in parts[1:16]]
-        except ValueError:
-            raise EvalInputError(f"{path}:{lineno}: non-numeric value in {line.strip()!r}") from None
-        if not all(math.isfinite(v) for v in values):
-            raise EvalInputError(f"{path}:{lineno}: non-finite value in {line.strip()!r}")
-        if parts[0].lower() == DONTCARE:
-            continue
-        if not (values[7] > 0 and values[8] > 0 and values[9] > 0):
-            raise EvalInputError(f"{path}:{lineno}: non-positive box size h w l = {values[7:10]}")
-        if with_score:
-            try:
-                score = float(parts[15])
-            except ValueError:
-                raise EvalInputError(f"{path}:{lineno}: non-numeric score {parts[15]!r}") from None
-            if not math.isfinite(score):
-                raise EvalInputError(f"{path}:{lineno}: non-finite score {parts[15]!r}")
-            scores.append(score)
-        labels.append(parts[0])
-        nums.append(values[:14])
-    arr = np.asarray(nums, dtype=np.float64).reshape(-1, 14)
-    # Columns of arr: trunc occ alpha x1 y1 x2 y2 h w l x y z ry
-    boxes = _camera_to_lidar_like(arr[:, 7:10], arr[:, 10:13], arr[:, 13])
-    height = np.abs(arr[:, 6] - arr[:, 4])
-    lab = np.asarray(labels, dtype=str) if labels else np.zeros(0, dtype=str)
-    if with_score:
-        return FrameBoxes(scene_id, lab, boxes, scores=np.asarray(scores, np.float64), bbox_height=height)
-    difficulty = kitti_difficulty(arr[:, 6] - arr[:, 4], np.round(arr[:, 1]), arr[:, 0]).astype(np.int64)
-    return FrameBoxes(scene_id, lab, boxes, difficulty=difficulty, bbox_height=height)
-
-
-def _split_id(s) -> str:
-    if isinstance(s, (int, np.integer)):
-        return f"{int(s):06d}"
-    return str(s).strip()
-
-
-def read_kitti_label_dir(label_dir, split_ids: Sequence | None = None, with_score: bool = False) -> list[FrameBoxes]:
-    """Read KITTI object label files (``with_score=False``: 15 columns, a 16th is ignored) or result
-    files (``with_score=True``: 16 columns) ``type trunc occ alpha x1 y1 x2 y2 h w l x y z ry [score]``
-    from ``label_dir/<id>.txt``, one frame per id (``split_ids``, ints are zero-padded to 6 digits;
-    default: every ``*.txt`` in the folder, sorted); ``scene_id`` = the id.
-
-    Camera boxes are mapped into a LiDAR-like frame without calibration by the fixed rotation
-    ``x_l = z_c, y_l = -x_c, z_l = -y_c + h/2``, ``dx, dy, dz = l, w, h``, ``heading = -(ry + pi/2)``
-    wrapped. The true LiDAR frame differs from this one only by a rigid motion (the calibration),
-    and IoU is invariant under rigid motions: the (x_c, z_c) ground plane maps to (x_l, y_l) by a
-    rotation and camera height (y down) to z up, so BEV and 3D IoU equal those the devkit computes in
-    the camera frame. Only the IoUs are meaningful; do not mix these boxes with real LiDAR boxes.
-
-    GT files get ``difficulty`` from :func:`kitti_difficulty` (box height ``y2 - y1``, occlusion,
-    truncation); every file's rows get ``bbox_height = |y2 - y1|``, which turns on the detection
-    height filter for result files. ``DontCare`` rows are skipped. A missing result file means no
-    detections for that frame; a missing label file raises. A malformed line raises
-    ``EvalInputError`` (a ``ValueError``) ``"{path}:{lineno}: ..."``.
-    """
-    d = Path(label_dir)
-    if not d.is_dir():
-        raise EvalInputError(f"{d}: not a directory")
-    ids = sorted(p.stem for p in d.glob("*.txt")) if split_ids is None else [_split_id(s) for s in split_ids]
-    frames = []
-    for sid in ids:
-        path = d / f"{sid}.txt"
-        if not path.is_file():
-            if with_score:
-                frames.append(FrameBoxes.empty(sid, with_scores=True))
-                continue
-            raise EvalInputError(f"{path}: label file missing")
-        frames.append(_read_kitti_file(path, sid, with_score))
-    return frames
 
 
 # --------------------------------------------------------------------------------------------------

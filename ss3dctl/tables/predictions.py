@@ -1,4 +1,5 @@
-"""The ``predictions`` table: its one builder and the reader the curation steps use (any detector)."""
+"""The ``predictions`` table: detector output (no key: many boxes per scene, pass and frame); its
+schema, value rules, its one builder and the reader the curation steps use (any detector)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,37 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from ss3dctl.errors import InputError
-from ss3dctl.schema import CLASSES
-from ss3dctl.shards import box_columns, boxes_from_table, list_shards, read_shard, shard_meta
+from ss3dctl.shards import list_shards, read_shard, shard_meta
+from ss3dctl.tables.common import box_columns, boxes_from_table
+from ss3dctl.tables.common import BOX_RANGES, CLASSES, FRAMES, NON_NEGATIVE, UNIT, TableRules, _box_fields
+
+PREDICTIONS = pa.schema(
+    [
+        pa.field("scene_id", pa.string(), nullable=False),
+        pa.field("label", pa.string(), nullable=False),
+        *_box_fields(),
+        pa.field("score", pa.float32(), nullable=False),
+        pa.field("class_probs", pa.list_(pa.float32(), len(CLASSES)), nullable=True),
+        pa.field("cls_loss", pa.float32(), nullable=True),
+        pa.field("round", pa.int32(), nullable=False),
+        pa.field("pass_id", pa.string(), nullable=False),  # plain | aug | nonms | external
+        pa.field("frame", pa.string(), nullable=False),  # "original" or "augmented"
+        pa.field("augment", pa.string(), nullable=True),  # JSON of the GlobalAugment, if any
+        pa.field("model_id", pa.string(), nullable=False),
+    ]
+)
+
+RULES = TableRules(
+    ranges={**BOX_RANGES, "score": UNIT, "class_probs": UNIT, "cls_loss": NON_NEGATIVE},
+    allowed={"label": CLASSES, "frame": FRAMES},
+    non_empty=("scene_id", "pass_id", "model_id"),
+    key=(),  # many boxes per (scene_id, pass_id, frame); load_predictions checks that across shards
+    row_label=("scene_id", "scene"),
+)
+KEY = RULES.key
 
 
 def _per_row(value, n: int) -> list:
@@ -97,9 +125,59 @@ def teacher_model_id(checkpoint: Path | None) -> str | None:
     return model_id_of(Path(checkpoint))
 
 
+def _claim_groups(table: pa.Table, path: Path, shard_of: dict) -> None:
+    """A scene's predictions of one pass and frame live in one shard; the same group in a second
+    shard is a duplicate (a copied or re-appended shard) and would double every box."""
+    keys = ["scene_id", "pass_id", "frame"]
+    for group in table.select(keys).group_by(keys).aggregate([]).to_pylist():
+        key = (group["scene_id"], group["pass_id"], group["frame"])
+        if key in shard_of:
+            raise InputError(f"{path}: predictions of scene '{key[0]}' (pass '{key[1]}', frame '{key[2]}') "
+                             f"are also in {shard_of[key]}")
+        shard_of[key] = path
+
+
+def _check_models(table: pa.Table, path: Path, model_id: str | None, seen_model: str | None) -> str | None:
+    """The one model of a folder so far, after ``table`` (one shard of it); refuses a second model or
+    one that is not ``model_id``."""
+    for mid in sorted(pc.unique(table.column("model_id")).to_pylist()):
+        if model_id is not None and mid != model_id:
+            raise InputError(f"{path}: predictions of model '{mid}', expected the teacher '{model_id}'")
+        if seen_model is not None and mid != seen_model:
+            raise InputError(f"{path}: predictions of two models ('{seen_model}' and '{mid}') in one folder")
+        seen_model = mid
+    return seen_model
+
+
+SCAN_COLUMNS = ("scene_id", "pass_id", "frame", "model_id", "score")  # all that the folder-wide checks need
+
+
+def scan_predictions(pred_dir: Path, frame: str = "original", round_: int | None = None, min_score: float = 0.0,
+                     model_id: str | None = None) -> tuple[set[str], str | None]:
+    """The folder-wide checks of :func:`load_predictions` (round, one model, no group in two shards)
+    from the key columns only, one shard at a time, so a step can refuse a folder in ``prepare``
+    without holding it: returns the scenes with a row in ``frame`` at ``min_score`` or more, and the
+    model (None when there is no such row). The other columns are validated where a shard reads them."""
+    ids: set[str] = set()
+    seen_model: str | None = None
+    shard_of: dict[tuple, Path] = {}
+    for path in list_shards(Path(pred_dir), "predictions"):
+        meta = shard_meta(path, "predictions")
+        if round_ is not None and meta.round != round_:
+            raise InputError(f"{path}: predictions of round {meta.round}, expected round {round_}")
+        table = read_shard(path, "predictions", columns=list(SCAN_COLUMNS))
+        if table.num_rows == 0:
+            continue
+        _claim_groups(table, path, shard_of)
+        seen_model = _check_models(table, path, model_id, seen_model)
+        keep = pc.and_(pc.equal(table.column("frame"), frame), pc.greater_equal(table.column("score"), np.float32(min_score)))
+        ids.update(pc.unique(table.filter(keep).column("scene_id")).to_pylist())
+    return ids, (seen_model if ids else None)
+
+
 def load_predictions(pred_dir: Path, frame: str = "original", round_: int | None = None, min_score: float = 0.0,
-                     model_id: str | None = None) -> dict[str, ScenePredictions]:
-    """Predictions of ``pred_dir`` in ``frame``, grouped by scene.
+                     model_id: str | None = None, shards: list[Path] | None = None) -> dict[str, ScenePredictions]:
+    """Predictions of ``pred_dir`` in ``frame``, grouped by scene (``shards``: only these files of it).
 
     ``round_`` given: every file must say it serves that round, else InputError (predictions of
     another round must not leak into this one). Every row must come from one model, and from
@@ -107,19 +185,16 @@ def load_predictions(pred_dir: Path, frame: str = "original", round_: int | None
     """
     out: dict[str, ScenePredictions] = {}
     seen_model: str | None = None
-    for path in list_shards(Path(pred_dir), "predictions"):
+    shard_of: dict[tuple, Path] = {}  # (scene_id, pass_id, frame) -> the shard holding those rows
+    for path in (list_shards(Path(pred_dir), "predictions") if shards is None else shards):
         meta = shard_meta(path, "predictions")
         if round_ is not None and meta.round != round_:
             raise InputError(f"{path}: predictions of round {meta.round}, expected round {round_}")
-        table = read_shard(path, "predictions")
+        table = read_shard(path, "predictions")  # values validated on read (tables.registry.VALUE_RULES)
         if table.num_rows == 0:
             continue
-        for mid in sorted(set(table.column("model_id").to_pylist())):
-            if model_id is not None and mid != model_id:
-                raise InputError(f"{path}: predictions of model '{mid}', expected the teacher '{model_id}'")
-            if seen_model is not None and mid != seen_model:
-                raise InputError(f"{path}: predictions of two models ('{seen_model}' and '{mid}') in one folder")
-            seen_model = mid
+        _claim_groups(table, path, shard_of)
+        seen_model = _check_models(table, path, model_id, seen_model)
         frames = np.asarray(table.column("frame").to_pylist(), dtype=object)
         scores = table.column("score").to_numpy().astype(np.float32)
         keep = np.nonzero((frames == frame) & (scores >= min_score))[0]

@@ -1,0 +1,63 @@
+"""The reliability corpus as a table: each kind of corruption, how many cases were tried and held.
+
+Run: ``make bench-faults`` or ``python bench/bench_faults.py [--verbose]``. The cases are those of
+``tests/test_reliability.py`` (``fault_cases()``): one corrupted value (or a duplicated row or shard,
+or a corrupted KITTI point cloud) in a copy of a small valid workspace, and one CLI command that must
+refuse it. A case *holds* when the command exits 2 with one line on stderr naming the file, writes
+no output and leaves its inputs unchanged. Cases that are known not to hold yet are counted as tried
+and listed under the table with the reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))  # the corpus (and the toy dataset of conftest.py) live there
+
+from test_reliability import build_workspace, fault_cases, run_case  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--verbose", action="store_true", help="Print every case and its message.")
+    args = parser.parse_args()
+    from ss3dctl.progress import set_quiet
+
+    set_quiet(True)
+    tried, held = Counter(), Counter()
+    failures = []
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="bench-faults-") as tmp:
+        workspace = build_workspace(Path(tmp) / "workspace")
+        for case in fault_cases():
+            outcome = run_case(case, workspace, Path(tmp) / "scratch")
+            tried[case.kind] += 1
+            held[case.kind] += outcome.held
+            if not outcome.held:
+                failures.append((case, outcome))
+            if args.verbose:
+                print(f"{'held' if outcome.held else 'FAIL'}  {case.name}: {outcome.message.replace(tmp, '')}")
+    width = max(len(k) for k in tried)
+    print(f"\n{'kind':<{width}}  tried  held")
+    for kind in sorted(tried):
+        print(f"{kind:<{width}}  {tried[kind]:>5}  {held[kind]:>4}")
+    print(f"{'all':<{width}}  {sum(tried.values()):>5}  {sum(held.values()):>4}   ({time.perf_counter() - start:.0f} s)")
+    for case, outcome in failures:
+        reason = f" [known gap: {case.known_gap}]" if case.known_gap else ""
+        print(f"not held: {case.name}: {outcome.problem}{reason}")
+    unexpected = [c for c, _ in failures if not c.known_gap]
+    return 1 if unexpected else 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("SS3DCTL_QUIET", "1")
+    sys.exit(main())

@@ -1,0 +1,182 @@
+"""The folders of a loop run: the one place in the library that knows where each step's output lies.
+
+``pipelines/loop.mk`` writes this layout (``tests/test_layout.py`` proves the make rules agree), and
+``report`` and ``check-run`` read it only through :class:`RunLayout`::
+
+    RUN/run.json                         {"sparse": SPARSE_DIR, "val": VAL_DIR, "rounds": T, "size": SIZE}
+    RUN/sparse                           sparsify (the default SPARSE; the loop may be given another)
+    RUN/round-00/model/{student,teacher}.pt   pretrain (+ train_config.json, train_log.jsonl, ...)
+    RUN/round-00/d0.json                 init-density, from round 1's plain predictions
+    RUN/round-00/{val-pred, eval.json}   the pretrained student on VAL
+    RUN/round-TT/pred/{plain,aug,nonms}  predict (aug only where the round mines, t > 1)
+    RUN/round-TT/mined                   mine (t > 1): the bank of round t, thresholds.json
+    RUN/round-TT/broken                  break-background
+    RUN/round-TT/composed                compose
+    RUN/round-TT/model/{student,teacher}.pt   train
+    RUN/round-TT/{val-pred, eval.json}   the round's student on VAL
+    RUN/report                           report (report.json and PNGs)
+
+The bank of round t is the sparse annotations in round 1 (and in every round with ``MINE=0``),
+else ``RUN/round-TT/mined``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from ss3dctl.errors import InputError
+
+RUN_JSON = "run.json"
+REPORT = "report"
+PRED_PASSES = ("plain", "aug", "nonms")
+# The passes a round predicts: the augmented pass serves only mining, which starts in round 2.
+_ROUND_DIR = re.compile(r"round-(\d+)")
+
+
+def round_name(t: int) -> str:
+    return f"round-{t:02d}"
+
+
+@dataclass(frozen=True)
+class RoundLayout:
+    """The folders and files of round ``t`` (0 = pretraining) of a run."""
+
+    folder: Path
+    t: int
+
+    def pred(self, pass_id: str) -> Path:
+        if pass_id not in PRED_PASSES:
+            raise ValueError(f"unknown prediction pass '{pass_id}'")
+        return self.folder / "pred" / pass_id
+
+    @property
+    def passes(self) -> tuple[str, ...]:
+        """The prediction passes the loop makes in this round."""
+        if self.t == 0:
+            return ()
+        return PRED_PASSES if self.t >= 2 else ("plain", "nonms")
+
+    @property
+    def mined(self) -> Path:
+        return self.folder / "mined"
+
+    @property
+    def thresholds(self) -> Path:
+        return self.mined / "thresholds.json"
+
+    @property
+    def broken(self) -> Path:
+        return self.folder / "broken"
+
+    @property
+    def composed(self) -> Path:
+        return self.folder / "composed"
+
+    @property
+    def model(self) -> Path:
+        return self.folder / "model"
+
+    @property
+    def student(self) -> Path:
+        return self.model / "student.pt"
+
+    @property
+    def teacher(self) -> Path:
+        return self.model / "teacher.pt"
+
+    @property
+    def val_pred(self) -> Path:
+        return self.folder / "val-pred"
+
+    @property
+    def eval_json(self) -> Path:
+        return self.folder / "eval.json"
+
+    def step_folders(self) -> dict[str, Path]:
+        """The step output folders of this round (each holds a manifest.json when done), in the
+        order the loop makes them; a name maps to the step that writes it."""
+        if self.t == 0:
+            return {"val-pred": self.val_pred}
+        out = {f"pred/{p}": self.pred(p) for p in self.passes}
+        if self.t >= 2:
+            out["mined"] = self.mined
+        out.update({"broken": self.broken, "composed": self.composed, "val-pred": self.val_pred})
+        return out
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """A run folder of the SS3D++ loop (what ``pipelines/loop.mk`` writes)."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def run_json(self) -> Path:
+        return self.root / RUN_JSON
+
+    @property
+    def default_sparse(self) -> Path:
+        return self.root / "sparse"
+
+    @property
+    def report(self) -> Path:
+        return self.root / REPORT
+
+    @property
+    def d0(self) -> Path:
+        return self.round(0).folder / "d0.json"
+
+    def round(self, t: int) -> RoundLayout:
+        return RoundLayout(self.root / round_name(t), t)
+
+    def rounds(self) -> dict[int, RoundLayout]:
+        """The rounds present in the run folder, by number."""
+        out = {}
+        for p in sorted(self.root.glob("round-*")):
+            m = _ROUND_DIR.fullmatch(p.name)
+            if m and p.is_dir():
+                out[int(m.group(1))] = RoundLayout(p, int(m.group(1)))
+        return dict(sorted(out.items()))
+
+    def bank_dir(self, t: int, sparse: Path, mine: bool = True) -> Path:
+        """The folder holding the bank of round ``t`` >= 1 (``mine=False``: the "RBMM only" ablation)."""
+        if t <= 1 or not mine:
+            return Path(sparse)
+        return self.round(t).mined
+
+    def meta(self) -> dict:
+        """``run.json`` (``{}`` if absent); a garbled one is an InputError."""
+        if not self.run_json.exists():
+            return {}
+        data = read_json(self.run_json)
+        if not isinstance(data, dict):
+            raise InputError(f"{self.run_json}: is not a JSON object")
+        return data
+
+    def sparse(self, override: Path | None = None) -> Path | None:
+        """The run's sparse dataset: ``override``, else run.json's ``sparse``, else None."""
+        if override is not None:
+            return Path(override)
+        value = self.meta().get("sparse")
+        return Path(value) if isinstance(value, str) and value else None
+
+
+def read_json(path: Path):
+    """A JSON file's content; a missing, unreadable or garbled file is one InputError line."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: unreadable ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        return json.loads(text)
+    except ValueError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None

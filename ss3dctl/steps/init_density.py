@@ -1,0 +1,88 @@
+"""``init-density``: d0 per class (Eq. con:init), the start of mine's density curriculum.
+
+A map over the dataset's scenes shards (points inside the pretrained detector's boxes, summed per
+class in each shard, on any executor) and a reduce to the mean per class, written to one JSON file.
+A class the detector never predicted above ``min_score`` falls back to the mean point count of its
+annotated bank instances (the sparse annotations), so the curriculum still has a start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ss3dctl.executor import ExecutorConfig, execute
+from ss3dctl.tables.common import CLASSES
+
+STEP = "init-density"
+
+
+@dataclass(frozen=True)
+class DensityTask:
+    scenes: str  # one scenes shard
+    predictions: str  # the predictions folder
+    prediction_files: tuple[str, ...]  # the shards of it that can hold these scenes' rows
+    min_score: float
+    round: int | None
+
+
+def shard_density(task: DensityTask) -> dict:
+    """``{class: [points inside its boxes, boxes]}`` over one scenes shard (pure; writes nothing)."""
+    from ss3dctl.geometry.inside import count_points_in_boxes
+    from ss3dctl.tables.predictions import load_predictions
+    from ss3dctl.tables.scenes import scenes_from_arrow
+    from ss3dctl.shards import read_shard
+
+    preds = load_predictions(Path(task.predictions), frame="original", round_=task.round, min_score=task.min_score,
+                             shards=[Path(p) for p in task.prediction_files])
+    sums = {c: [0, 0] for c in CLASSES}
+    for scene in scenes_from_arrow(read_shard(Path(task.scenes), "scenes")):
+        p = preds.get(scene.scene_id)
+        if p is None or len(p) == 0:
+            continue
+        counts = count_points_in_boxes(scene.points[:, :3], p.boxes)
+        for label, n in zip(p.labels, counts):
+            if label in sums:
+                sums[label][0] += int(n)
+                sums[label][1] += 1
+    return sums
+
+
+def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: float = 0.3, round_: int | None = None,
+                 executor: ExecutorConfig = ExecutorConfig()) -> dict:
+    """d0 per class: the mean points inside the pretrained detector's boxes; writes ``out_path``."""
+    from ss3dctl.pipeline import aligned_shards
+    from ss3dctl.tables.predictions import scan_predictions
+    from ss3dctl.shards import atomic_write_json, list_shards, read_table, verify_folder
+
+    dataset, predictions = Path(dataset), Path(predictions)
+    verify_folder(dataset)
+    verify_folder(predictions)
+    scan_predictions(predictions, frame="original", round_=round_, min_score=min_score)  # round/model checks (key columns) before any work
+    scene_files = list_shards(dataset, "scenes")
+    pred_files = aligned_shards(predictions, "predictions", scene_files)
+    tasks = [DensityTask(str(s), str(predictions), tuple(map(str, p)), float(min_score), round_) for s, p in zip(scene_files, pred_files)]
+    totals = {c: [0, 0] for c in CLASSES}
+    for sums in execute(shard_density, tasks, ExecutorConfig(workers=executor.workers, kind=executor.kind,
+                                                              ray_address=executor.ray_address), desc=STEP):
+        for c in CLASSES:
+            totals[c][0] += sums[c][0]
+            totals[c][1] += sums[c][1]
+    d0 = {c: (totals[c][0] / totals[c][1]) if totals[c][1] else float("nan") for c in CLASSES}
+    fallback_used = []
+    bank = read_table(dataset, "bank", columns=["label", "num_points"], required=False)  # the counts, not the points
+    for c in CLASSES:
+        if not np.isfinite(d0[c]):
+            if bank.num_rows:
+                lbl = np.asarray(bank.column("label").to_pylist(), dtype=object)
+                n = bank.column("num_points").to_numpy()[lbl == c]
+                d0[c] = float(n.mean()) if len(n) else 0.0
+            else:
+                d0[c] = 0.0
+            fallback_used.append(c)
+    result = {"step": STEP, "d0": d0, "boxes": {c: totals[c][1] for c in CLASSES}, "min_score": min_score,
+              "fallback_to_bank": fallback_used, "predictions": str(predictions)}
+    atomic_write_json(Path(out_path), result)
+    return result

@@ -420,3 +420,26 @@ def cached(key, make):
         _CACHE.clear()  # one step's value at a time
         _CACHE[key] = make()
     return _CACHE[key]
+
+
+CANDIDATES = "_candidates"  # a two-phase step's first-map shards and their sidecars
+
+
+class CandidatePhase(PipelineStep):
+    """The first map of a map -> reduce -> map step (mine, review) as a step of its own: its shards
+    and sidecars live in ``OUT/_candidates``, keyed by the main step's inputs and settings, and each
+    shard is the main step's ``run_candidates(task)``."""
+
+    sidecar_dir = CANDIDATES
+
+    def __init__(self, main: PipelineStep):
+        super().__init__(main.outs)
+        self.main, self.name, self.round = main, main.name, main.round
+        self.inputs, self.input_files = main.inputs, main.input_files
+
+    def settings(self) -> dict:
+        return {"phase": "candidates", **self.main.settings()}
+
+    def run_shard(self, task: Task) -> dict:
+        return self.main.run_candidates(task)
+

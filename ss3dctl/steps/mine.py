@@ -35,7 +35,7 @@ from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.steps.init_density import init_density  # noqa: F401  (its command's home; kept importable here)
 from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, aligned_shards, json_digest
+from ss3dctl.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, json_digest
 from ss3dctl.shards import shard_name
 from ss3dctl.tables.common import boxes_from_table
 
@@ -228,7 +228,6 @@ def plot_histograms(report: dict, path: Path) -> None:
 
 # ---------------------------------------------------------------- the step: map -> reduce -> map
 
-CANDIDATES = "_candidates"  # phase-1 shards (with their sidecars); removed once the bank is written
 
 
 def apply_thresholds(cand: Candidates, report: dict, config: MineConfig) -> np.ndarray:
@@ -336,7 +335,7 @@ class MineStep(PipelineStep):
     def candidate_tasks(self) -> list[Task]:
         return [Task(i, ((0, f"{CANDIDATES}/{shard_name(i)}"),), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
 
-    # phase 1 (the candidate phase runs this through _CandidatePhase)
+    # phase 1 (the candidate phase runs this through pipeline.CandidatePhase)
     def run_candidates(self, task: Task) -> dict:
         from ss3dctl.tables.predictions import load_predictions
         from ss3dctl.tables.scenes import scenes_from_arrow
@@ -428,23 +427,6 @@ class MineStep(PipelineStep):
         }
 
 
-class _CandidatePhase(PipelineStep):
-    """Mine's first map as a step of its own (sidecars in ``_candidates``), sharing the main step's inputs."""
-
-    name = "mine"
-    sidecar_dir = CANDIDATES
-
-    def __init__(self, main: MineStep):
-        super().__init__(main.outs)
-        self.main, self.round, self.inputs, self.input_files = main, main.round, main.inputs, main.input_files
-
-    def settings(self) -> dict:
-        return {"phase": "candidates", **self.main.settings()}
-
-    def run_shard(self, task: Task) -> dict:
-        return self.main.run_candidates(task)
-
-
 def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: Path, out_dir: Path, config: MineConfig,
          executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
     """Algorithm 2: grow the bank of round t-1 into the bank of round t; returns the summary."""
@@ -460,7 +442,7 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
         require_ray()
     step = MineStep(dataset, bank, plain_pred, aug_pred, d0_path, out_dir, config)
     step.prepare()
-    phase = _CandidatePhase(step)
+    phase = CandidatePhase(step)
     created = prepare_outputs(step, force)
     written: list[Path] = []
     try:

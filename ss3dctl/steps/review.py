@@ -48,13 +48,12 @@ import pyarrow as pa
 
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, aligned_shards, cached, file_sha256
+from ss3dctl.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, cached, file_sha256
 from ss3dctl.tables.common import BOX_COLUMNS, CLASSES
 from ss3dctl.tables.review import REVIEW_REASONS
 from ss3dctl.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
 
 STEP = "review"
-CANDIDATES = "_candidates"
 RANKED = f"review/{shard_name(0)}"
 PAGE = "index.html"
 
@@ -411,23 +410,6 @@ class ReviewStep(PipelineStep):
                 "out": str(self.outs[0]), "page": str(self.outs[0] / PAGE), **counts[0]}
 
 
-class _CandidatePhase(PipelineStep):
-    """Review's first map (sidecars in ``_candidates``), sharing the main step's inputs."""
-
-    name = STEP
-    sidecar_dir = CANDIDATES
-
-    def __init__(self, main: ReviewStep):
-        super().__init__(main.outs)
-        self.main, self.round, self.inputs, self.input_files = main, main.round, main.inputs, main.input_files
-
-    def settings(self) -> dict:
-        return {"phase": "candidates", **self.main.settings()}
-
-    def run_shard(self, task: Task) -> dict:
-        return self.main.run_candidates(task)
-
-
 def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewConfig(), bank: Path | None = None, device: str = "auto",
            executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
     """Rank suspected label errors of ``dataset`` (or of ``bank``'s instances); returns the summary."""
@@ -441,7 +423,7 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
         require_ray()
     step = ReviewStep(dataset, model, out, config, bank, resolve_device(device))
     step.prepare()
-    phase = _CandidatePhase(step)
+    phase = CandidatePhase(step)
     cand_tasks = step.candidate_tasks()
     keys = [phase.fingerprint(t) for t in cand_tasks]  # the ranking depends on exactly what phase 1 depends on
     created = prepare_outputs(step, force)

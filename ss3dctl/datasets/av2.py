@@ -45,6 +45,7 @@ from typing import Sequence
 
 import numpy as np
 
+from ss3dctl.datasets.kitti import check_point_file, read_xyzi_bin
 from ss3dctl.datasets.stats import shard_counts, stats_of
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.executor import ExecutorConfig
@@ -208,25 +209,10 @@ def read_cuboids(path: Path, log_id: str | None = None, timestamp_ns: int | None
     return Cuboids(cats, tracks, np.asarray(boxes, np.float64).reshape(-1, 7), np.asarray(counts, np.int64))
 
 
-def _check_sweep_file(path: Path) -> None:
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such point cloud file") from None
-    if size % 16:
-        raise InputError(f"{path}: size {size} bytes is not a multiple of 16 (float32 x, y, z, intensity)")
-    if size == 0:
-        raise InputError(f"{path}: empty scene (no points)")
-
-
 def read_sweep(path: Path) -> np.ndarray:
     """A sweep ``.bin`` as ``(N, 4)`` float32 with intensity scaled from 0-255 to [0, 1]."""
     path = Path(path)
-    _check_sweep_file(path)
-    try:
-        points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
-    except OSError as exc:
-        raise InputError(f"{path}: unreadable point cloud ({type(exc).__name__})") from None
+    points = read_xyzi_bin(path)
     intensity = points[:, 3]
     if not np.isfinite(intensity).all() or intensity.min() < 0 or intensity.max() > INTENSITY_MAX:
         raise InputError(f"{path}: intensity outside 0-255")
@@ -280,7 +266,7 @@ def _prepare_tasks(logs: Sequence[Path]) -> list[_FrameTask]:
         poses = read_poses(log / "poses.json")
         for position, ts in enumerate(stamps):
             sweep = log / "lidar" / f"{ts}.bin"
-            _check_sweep_file(sweep)
+            check_point_file(sweep)
             label = log / "labels" / f"{ts}.json"
             if ts not in labelled:
                 raise InputError(f"{label}: no such label file for sweep {sweep.name}")

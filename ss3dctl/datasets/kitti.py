@@ -51,7 +51,8 @@ _VELODYNE_DIRS = (("velodyne", "HDL-64E"), ("velodyne_reduced", "HDL-64E-reduced
 # ---------------------------------------------------------------- labels and point clouds
 
 
-def _check_velodyne_file(path: Path) -> None:
+def check_point_file(path: Path) -> None:
+    """Refuse a missing, empty or truncated float32 ``x, y, z, intensity`` point file (KITTI, AV2)."""
     try:
         size = path.stat().st_size
     except FileNotFoundError:
@@ -62,15 +63,20 @@ def _check_velodyne_file(path: Path) -> None:
         raise InputError(f"{path}: empty scene (no points)")
 
 
+def read_xyzi_bin(path: Path) -> np.ndarray:
+    """The raw ``(N, 4)`` float32 rows of a checked point file (values not yet checked)."""
+    check_point_file(path)
+    try:
+        return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    except OSError as exc:
+        raise InputError(f"{path}: unreadable point cloud ({type(exc).__name__})") from None
+
+
 def read_velodyne(path: Path) -> np.ndarray:
     """A KITTI ``.bin`` as ``(N, 4)`` float32 ``[x, y, z, intensity]``; InputError if malformed or a
     point is NaN/inf, beyond ``tables.common.COORD_LIMIT_M`` or of an intensity outside [0, 1]."""
     path = Path(path)
-    _check_velodyne_file(path)
-    try:
-        points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
-    except OSError as exc:
-        raise InputError(f"{path}: unreadable point cloud ({type(exc).__name__})") from None
+    points = read_xyzi_bin(path)
     check_scene_points(points, str(path))
     return points.astype(np.float32, copy=False)
 
@@ -206,7 +212,7 @@ def _prepare_tasks(training: Path, velodyne: Path, sensor: str, ids: Sequence[st
     tasks = []
     for position, frame in enumerate(ids):
         velo = velodyne / f"{frame}.bin"
-        _check_velodyne_file(velo)
+        check_point_file(velo)
         label_path = training / "label_2" / f"{frame}.txt"
         labels = read_kitti_objects(label_path)
         calib = read_calib(training / "calib" / f"{frame}.txt")

@@ -45,15 +45,15 @@ from typing import Sequence
 
 import numpy as np
 
-from ss3dctl.datasets.kitti import check_point_file, read_xyzi_bin
-from ss3dctl.datasets.stats import shard_counts, stats_of
+from ss3dctl.datasets.kitti import check_point_file, read_xyzi_bin, write_frames_shard
+from ss3dctl.datasets.stats import stats_of
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.executor import ExecutorConfig
 from ss3dctl.pipeline import PipelineStep, Task, json_digest, run_step
-from ss3dctl.tables.boxes import Boxes, boxes_to_table, check_box_values, concat_boxes, make_boxes
-from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, check_scene_points, scenes_to_table
+from ss3dctl.tables.boxes import Boxes, boxes_to_table, check_box_values, make_boxes
+from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, check_scene_points
 from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, validate_values
-from ss3dctl.shards import sha256_file, shard_name, write_parquet
+from ss3dctl.shards import sha256_file, shard_name
 from ss3dctl.tracking import rigid_problem
 
 __all__ = ["STEP", "CATEGORY_CLASS", "av2_difficulty", "read_poses", "read_cuboids", "read_sweep", "log_dirs", "IngestAv2Step", "ingest_av2"]
@@ -353,12 +353,7 @@ class IngestAv2Step(PipelineStep):
         return json_digest({"step": STEP, "settings": self.settings(), "params": task.params, "files": files})
 
     def run_shard(self, task: Task) -> dict:
-        loaded = [_load_frame(f) for f in task.payload]
-        scenes = [scene for scene, _ in loaded]
-        boxes = concat_boxes([b for _, b in loaded])
-        write_parquet(self.outs[0] / task.outputs[0][1], scenes_to_table(scenes), "scenes", STEP)
-        write_parquet(self.outs[0] / task.outputs[1][1], boxes_to_table(boxes), "boxes", STEP)
-        return shard_counts([len(sc.points) for sc in scenes], boxes)
+        return write_frames_shard(self.outs[0], task, [_load_frame(f) for f in task.payload], STEP)
 
     def finalize(self, counts: list[dict]) -> dict:
         head = {"step": STEP, "out": str(self.outs[0]), "root": str(self.root), "logs": len({f.log_id for f in self.frames}), "sensor": SENSOR}

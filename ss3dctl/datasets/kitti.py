@@ -63,6 +63,16 @@ def check_point_file(path: Path) -> None:
         raise InputError(f"{path}: empty scene (no points)")
 
 
+def write_frames_shard(out: Path, task: Task, loaded, step: str) -> dict:
+    """Write an ingest task's ``(scene, boxes)`` frames as its scenes and boxes shards (KITTI, AV2);
+    returns the shard's dataset counts."""
+    scenes = [scene for scene, _ in loaded]
+    boxes = concat_boxes([b for _, b in loaded])
+    write_parquet(out / task.outputs[0][1], scenes_to_table(scenes), "scenes", step)
+    write_parquet(out / task.outputs[1][1], boxes_to_table(boxes), "boxes", step)
+    return shard_counts([len(s.points) for s in scenes], boxes)
+
+
 def read_xyzi_bin(path: Path) -> np.ndarray:
     """The raw ``(N, 4)`` float32 rows of a checked point file (values not yet checked)."""
     check_point_file(path)
@@ -271,12 +281,7 @@ class IngestKittiStep(PipelineStep):
         return json_digest({"step": STEP, "settings": self.settings(), "params": task.params, "files": files})
 
     def run_shard(self, task: Task) -> dict:
-        loaded = [_load_frame(f) for f in task.payload]
-        scenes = [scene for scene, _ in loaded]
-        boxes = concat_boxes([b for _, b in loaded])
-        write_parquet(self.outs[0] / task.outputs[0][1], scenes_to_table(scenes), "scenes", STEP)
-        write_parquet(self.outs[0] / task.outputs[1][1], boxes_to_table(boxes), "boxes", STEP)
-        return shard_counts([len(s.points) for s in scenes], boxes)
+        return write_frames_shard(self.outs[0], task, [_load_frame(f) for f in task.payload], STEP)
 
     def finalize(self, counts: list[dict]) -> dict:
         head = {"step": STEP, "out": str(self.outs[0]), "root": str(self.training),

@@ -8,10 +8,11 @@ PYTHON ?= $(VENV)/bin/python
 include pipelines/defaults.mk
 include pipelines/smoke.mk
 include pipelines/loop.mk
+include pipelines/stream.mk
 
 DEMO_RUN ?= runs/demo
 
-.PHONY: install test demo smoke check-smoke bench bench-ablation bench-kernels bench-eval bench-synth bench-detector bench-round bench-faults bench-review schemas bench-world bench-scale
+.PHONY: install test demo smoke check-smoke bench bench-ablation bench-kernels bench-eval bench-synth bench-detector bench-round bench-faults bench-review schemas bench-world bench-scale bench-stream bench-temporal bench-removal
 
 $(VENV)/bin/python:
 	python3 -m venv $(VENV)
@@ -60,8 +61,30 @@ bench-faults:
 bench-review:
 	$(PYTHON) bench/bench_review.py
 
+# One mining round on synthetic sequences with and without refine-temporal (issue 10: mean 3D IoU of
+# the mined boxes +0.03 or more, no loss of precision); --final-ap also trains round 2 both ways. Quick check:
+# make bench-temporal BENCH_TEMPORAL_ARGS="--train-scenes 20 --val-scenes 10 --size micro --pretrain-epochs 2 --train-epochs 1 --out runs/bench-temporal-tiny"
+BENCH_TEMPORAL_ARGS ?=
+bench-temporal:
+	$(PYTHON) bench/bench_temporal.py $(BENCH_TEMPORAL_ARGS)
+
+# Break-background's removal curve (issue 9 item 8): removal recall of the missing-annotated objects'
+# points and background removed against tau_low and the margin, with the round-1 teacher; picks the
+# cheapest setting at >= 98% removal. Default: 500 street scenes, small detector. Quick check:
+# make bench-removal BENCH_REMOVAL_ARGS="--train-scenes 16 --size micro --pretrain-epochs 1 --out runs/bench-removal-tiny"
+BENCH_REMOVAL_ARGS ?=
+bench-removal:
+	$(PYTHON) bench/bench_removal.py $(BENCH_REMOVAL_ARGS)
+
 bench:
 	$(PYTHON) bench/bench_loop.py
+
+# The stream (make stream) against the offline run on the same scenes: peak RSS after 5 and 10
+# batches, Car moderate AP after the last batch vs offline (targets: RSS flat, >= 95% of offline).
+# A quick check: make bench-stream BENCH_STREAM_ARGS="--tiny"
+BENCH_STREAM_ARGS ?=
+bench-stream:
+	$(PYTHON) bench/bench_stream.py $(BENCH_STREAM_ARGS)
 
 # One SS3D++ round, seconds per step (round 2 on 500/200 synthetic scenes; issue 8: at most half of
 # the time before). E.g. make bench-round BENCH_ROUND_ARGS="--pretrain-epochs 8 --train-epochs 4"

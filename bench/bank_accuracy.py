@@ -21,12 +21,12 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
 from ss3dctl.bank_accuracy import bank_accuracy  # noqa: E402
 from ss3dctl.dataset import read_boxes  # noqa: E402
 from ss3dctl.tables.common import CLASSES  # noqa: E402
-from ss3dctl.shards import read_table  # noqa: E402
+from ss3dctl.tables.bank import read_bank_table  # noqa: E402
 
 
 def measure(bank_dir: Path, sparse: Path) -> dict:
     gt = read_boxes(sparse, "gt_boxes")
-    bank = read_table(bank_dir, "bank")
+    bank = read_bank_table(bank_dir)  # resolved: base chain followed, retired instances out
     return {"bank": str(bank_dir), "mined": bank_accuracy(bank, gt, pseudo_only=True), "whole": bank_accuracy(bank, gt)}
 
 

@@ -6,6 +6,10 @@ or a corrupted KITTI point cloud) in a copy of a small valid workspace, and one 
 refuse it. A case *holds* when the command exits 2 with one line on stderr naming the file, writes
 no output and leaves its inputs unchanged. Cases that are known not to hold yet are counted as tried
 and listed under the table with the reason.
+
+Then (unless ``--no-kill``) the kill-rerun cases of ``tests/test_kill_rerun.py``: each sharded
+step run as a subprocess, SIGKILLed at a random shard and rerun; a case holds when the rerun's
+files are byte-identical to an uninterrupted run's (kind ``sigkill-rerun``, about a minute more).
 """
 
 from __future__ import annotations
@@ -26,9 +30,19 @@ sys.path.insert(0, str(REPO / "tests"))  # the corpus (and the toy dataset of co
 from test_reliability import build_workspace, fault_cases, run_case  # noqa: E402
 
 
+class _KillFailure:
+    """A kill-rerun case that did not hold, shaped like a corruption case for the listing below."""
+
+    known_gap = None
+
+    def __init__(self, name: str):
+        self.name = name
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--verbose", action="store_true", help="Print every case and its message.")
+    parser.add_argument("--no-kill", action="store_true", help="Skip the SIGKILL-and-rerun cases.")
     args = parser.parse_args()
     from ss3dctl.progress import set_quiet
 
@@ -46,6 +60,18 @@ def main() -> int:
                 failures.append((case, outcome))
             if args.verbose:
                 print(f"{'held' if outcome.held else 'FAIL'}  {case.name}: {outcome.message.replace(tmp, '')}")
+        if not args.no_kill:
+            from test_kill_rerun import build_world, run_kill_case
+
+            world = build_world(Path(tmp) / "kill-rerun")
+            for name, case in world.cases.items():
+                kill = run_kill_case(case, world.root)
+                tried["sigkill-rerun"] += 1
+                held["sigkill-rerun"] += kill.held
+                if not kill.held:
+                    failures.append((_KillFailure(f"sigkill-rerun {name}"), kill))
+                if args.verbose:
+                    print(f"{'held' if kill.held else 'FAIL'}  sigkill-rerun {name}: killed after {kill.done_at_kill} sidecars (target {kill.target}), {kill.unfinished_files} unfinished files {kill.problem}")
     width = max(len(k) for k in tried)
     print(f"\n{'kind':<{width}}  tried  held")
     for kind in sorted(tried):

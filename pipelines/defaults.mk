@@ -53,14 +53,48 @@ MINE_MIN_SCORE ?= 0.1
 # lambda_u <= -ln 0.5 (a mined box scores >= ~0.5), lambda_v <= 0.5 (paired IoU >= 0.5).
 MAX_CLS_LOSS ?= 0.6931471805599453
 MAX_REG_LOSS ?= 0.5
+# The density curriculum (DCF): lambda_k falls from d0 (init-density, floored at d_min) to d_min per
+# class over rounds 0..T_down, T_down = DOWN_FRACTION * T (the paper: 4/5), and never rises.
+DOWN_FRACTION ?= 0.8
+D_MIN_CAR ?= 10.0
+D_MIN_PEDESTRIAN ?= 5.0
+D_MIN_CYCLIST ?= 5.0
+D_MIN_FLAGS = --d-min-car $(D_MIN_CAR) --d-min-pedestrian $(D_MIN_PEDESTRIAN) --d-min-cyclist $(D_MIN_CYCLIST)
+# Bank self-correction: each mining round re-checks every mined bank instance with its teacher and
+# retires those no same-class candidate at 3D IoU >= REVISE_IOU supports at the round's thresholds.
+REVISE_IOU ?= 0.5
 # Ablations: MINE_FLAGS=--no-dlf (or --no-dcs, --no-dcf) switches one criterion off;
+# MINE_FLAGS=--no-revise keeps every mined instance (no bank self-correction);
 # MINE=0 mines nothing, so the bank stays the sparse annotations ("RBMM only");
 # BREAK_FLAGS=--keep-points deletes no background ("CMIM only").
 MINE_FLAGS ?=
 MINE ?= 1
+# TEMPORAL=1 refines each round's mined bank with the sequences (refine-temporal, the paper's appendix
+# Algorithm "refine"); the refined bank is what break-background, compose and the next round's mine read.
+TEMPORAL ?= 0
+# e.g. REFINE_FLAGS="--motion linear --size-from median" (beyond the paper's size alignment; see refine-temporal --help).
+REFINE_FLAGS ?=
 BREAK_FLAGS ?=
+# What a round trains on: composed (compose's VARIANTS per scene), broken+bank (the broken scenes,
+# GT-sampled from the round's bank at every step with the targets below; compose is not run), or both.
+TRAIN_SOURCE ?= composed
 VARIANTS ?= 2
 MIN_POINTS ?= 5
 CARS ?= 15
 PEDESTRIANS ?= 10
 CYCLISTS ?= 10
+
+# make stream (pipelines/stream.mk, `ss3dctl stream`): SS3D++ on streaming unlabeled scenes. The stream
+# starts from STREAM_INITIAL sparsely labeled scenes, then STREAM_BATCHES batches of STREAM_BATCH
+# unlabeled scenes arrive; each runs STREAM_ROUNDS rounds on the batch and the memory (at most
+# STREAM_MEMORY scenes, redrawn with STREAM_SEED after each batch). The loop settings above apply to
+# every round; STREAM_OFFLINE_ROUNDS is the offline run's T on the same scenes (make stream-offline).
+STREAM_RUN ?= runs/stream
+STREAM_INITIAL ?= 200
+STREAM_BATCH ?= 100
+STREAM_MEMORY ?= 100
+STREAM_ROUNDS ?= 2
+STREAM_INITIAL_ROUNDS ?= 2
+STREAM_SEED ?= 0
+STREAM_BATCHES ?= 10
+STREAM_OFFLINE_ROUNDS ?= 3

@@ -9,9 +9,10 @@
 #     predict plain / aug / no-NMS      -> RUN/round-t/pred/{plain,aug,nonms}
 #     init-density (t = 1)              -> RUN/round-00/d0.json       (line 3, from the pretrained teacher)
 #     mine (t > 1)                      -> RUN/round-t/mined          (lines 5-7, Algorithm 2)
+#     refine-temporal (t > 1, TEMPORAL=1) -> RUN/round-t/refined      (after line 7, appendix Algorithm "refine")
 #     break-background                  -> RUN/round-t/broken         (line 9, Algorithm 3)
-#     compose                           -> RUN/round-t/composed       (line 11)
-#     train (student + EMA teacher)     -> RUN/round-t/model          (lines 10-14)
+#     compose (TRAIN_SOURCE composed, both) -> RUN/round-t/composed   (line 11)
+#     train (student + EMA teacher)     -> RUN/round-t/model          (lines 10-14; TRAIN_SOURCE says on what)
 #     eval on VAL                       -> RUN/round-t/eval.json
 #   report                              -> RUN/report
 
@@ -21,7 +22,17 @@ pad = $(shell printf '%02d' $(1))
 prev = $(shell echo $$(( $(1) - 1 )))
 # The bank of round t: the sparse annotations in round 1, then what round t mined.
 # With MINE=0 (the "RBMM only" ablation) the bank stays the sparse annotations in every round.
-bank_of = $(if $(or $(filter 1,$(1)),$(filter 0,$(MINE))),$(SPARSE),$(RUN)/round-$(call pad,$(1))/mined)
+# With TEMPORAL=1 it is the refined bank of round t (refine-temporal on what round t mined).
+bank_of = $(if $(or $(filter 1,$(1)),$(filter 0,$(MINE))),$(SPARSE),$(RUN)/round-$(call pad,$(1))/$(if $(filter 1,$(TEMPORAL)),refined,mined))
+
+# What a round trains on (TRAIN_SOURCE, ss3dctl.layout.TrainSource): compose's variants (composed), the
+# broken scenes GT-sampled from the round's bank at every step (broken+bank: compose is not run), or both.
+# train_data: the folders train reads in round folder $(1); train_bank: its --bank for round t = $(1).
+ifeq ($(filter $(TRAIN_SOURCE),composed broken+bank both),)
+$(error TRAIN_SOURCE must be composed, broken+bank or both, not '$(TRAIN_SOURCE)')
+endif
+train_data = $(if $(filter-out broken+bank,$(TRAIN_SOURCE)),$(1)/composed) $(if $(filter-out composed,$(TRAIN_SOURCE)),$(1)/broken)
+train_bank = $(if $(filter-out composed,$(TRAIN_SOURCE)),$(call bank_of,$(1)))
 
 $(DATA)/manifest.json:
 	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
@@ -74,12 +85,18 @@ $$(R$(1))/pred/nonms/manifest.json: | $$(M$(1))
 
 $(if $(filter 1,$(1)),
 $(RUN)/round-00/d0.json: $$(R1)/pred/plain/manifest.json
-	$(SS3DCTL) $(QUIET) init-density $$(R1)/pred/plain $(ENGINE) --dataset $(SPARSE) --out $$@ --round 1 --force
+	$(SS3DCTL) $(QUIET) init-density $$(R1)/pred/plain $(ENGINE) --dataset $(SPARSE) --out $$@ --round 1 --force $(D_MIN_FLAGS)
 ,
 $$(R$(1))/mined/manifest.json: $$(R$(1))/pred/plain/manifest.json $$(R$(1))/pred/aug/manifest.json $(RUN)/round-00/d0.json | $(call bank_of,$(call prev,$(1)))/manifest.json
 	$(SS3DCTL) $(QUIET) mine $(SPARSE) $(ENGINE) --bank $(call bank_of,$(call prev,$(1))) --plain $$(R$(1))/pred/plain --aug $$(R$(1))/pred/aug \
 	  --d0 $(RUN)/round-00/d0.json --out $$(R$(1))/mined --round $(1) --rounds $(T) --min-score $(MINE_MIN_SCORE) \
-	  --max-cls-loss $(MAX_CLS_LOSS) --max-reg-loss $(MAX_REG_LOSS) --teacher $$(M$(1)) $(MINE_FLAGS)
+	  --max-cls-loss $(MAX_CLS_LOSS) --max-reg-loss $(MAX_REG_LOSS) --teacher $$(M$(1)) --down-fraction $(DOWN_FRACTION) $(D_MIN_FLAGS) --revise-iou $(REVISE_IOU) $(MINE_FLAGS)
+)
+
+# The round's mined bank refined along the sequences (a rule wherever the round mines; TEMPORAL=1 reads it).
+$(if $(and $(filter-out 1,$(1)),$(filter-out 0,$(MINE))),
+$$(R$(1))/refined/manifest.json: $$(R$(1))/mined/manifest.json
+	$(SS3DCTL) $(QUIET) refine-temporal $(SPARSE) $(ENGINE) --bank $$(R$(1))/mined --out $$(R$(1))/refined --round $(1) $(REFINE_FLAGS)
 )
 
 $$(R$(1))/broken/manifest.json: $$(R$(1))/pred/nonms/manifest.json $(call bank_of,$(1))/manifest.json $(if $(filter 1,$(1)),$(RUN)/round-00/d0.json)
@@ -90,9 +107,12 @@ $$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
 	$(SS3DCTL) $(QUIET) compose $$(R$(1))/broken $(ENGINE) --bank $(call bank_of,$(1)) --out $$(R$(1))/composed --round $(1) \
 	  --variants $(VARIANTS) --seed $(1) --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
-$$(R$(1))/model/student.pt: $$(R$(1))/composed/manifest.json
-	$(SS3DCTL) $(QUIET) train $$(R$(1))/composed --init $$(I$(1)) --out $$(R$(1))/model --epochs $(TRAIN_EPOCHS) \
-	  --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1)
+TD$(1) := $(strip $(call train_data,$(RUN)/round-$(call pad,$(1))))
+TB$(1) := $(call train_bank,$(1))
+$$(R$(1))/model/student.pt: $$(addsuffix /manifest.json,$$(TD$(1)) $$(TB$(1)))
+	$(SS3DCTL) $(QUIET) train $$(TD$(1)) --init $$(I$(1)) --out $$(R$(1))/model --source $(TRAIN_SOURCE)$$(if $$(TB$(1)), --bank $$(TB$(1))) \
+	  --epochs $(TRAIN_EPOCHS) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1) \
+	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
 	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/student.pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)

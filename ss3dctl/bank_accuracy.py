@@ -2,6 +2,8 @@
 
 For the with/without ``refine-temporal`` measurement of issue 10: mean 3D IoU of the correct
 instances, precision and recall, per class (``bench/bank_accuracy.py`` runs it on two banks).
+:func:`instance_kinds` sorts instances into correct / misplaced / other class / background (the
+report's breakdown of what a round mined, and of what it retired).
 """
 
 from __future__ import annotations
@@ -57,4 +59,71 @@ def bank_accuracy(bank: pa.Table, gt, pseudo_only: bool = False) -> dict:
                   "recall": float(found.mean()) if len(g_rows) else None}
     out["all"] = {"instances": all_n, "correct": all_correct, "mean_iou_correct": float(np.mean(all_ious)) if all_ious else None,
                   "precision": (all_correct / all_n) if all_n else None}
+    return out
+
+
+KINDS = ("correct", "misplaced", "other_class", "background")
+
+
+def instance_kinds(table: pa.Table, gt) -> dict:
+    """The bank instances of ``table`` (box columns, label, scene_id) per class, by kind (``KINDS``).
+
+    correct: 3D IoU >= the class threshold with a ground-truth box of its class; misplaced: BEV
+    IoU > 0.1 with one of its class but below that; other_class: BEV IoU > 0.1 only with a box of
+    another label; background: overlaps no ground-truth box at all.
+    """
+    from ss3dctl.geometry.iou import bev_iou, iou3d
+    from ss3dctl.report import IOU_THRESH
+    from ss3dctl.tables.common import boxes_from_table
+
+    boxes = boxes_from_table(table)
+    labels = np.asarray(table.column("label").to_pylist(), dtype=object)
+    scenes = np.asarray(table.column("scene_id").to_pylist(), dtype=object)
+    gt_rows: dict[str, list[int]] = {}
+    for j, sid in enumerate(gt.scene_id):
+        gt_rows.setdefault(sid, []).append(j)
+    out = {c: dict.fromkeys(KINDS, 0) for c in CLASSES}
+    for i in range(len(labels)):
+        if labels[i] not in out:
+            continue
+        g = np.asarray(gt_rows.get(scenes[i], []), dtype=np.int64)
+        kind = "background"
+        if len(g):
+            box = boxes[i : i + 1].astype(np.float64)
+            same = gt.label[g] == labels[i]
+            bev = bev_iou(box, gt.boxes[g].astype(np.float64))[0]
+            if same.any() and iou3d(box, gt.boxes[g[same]].astype(np.float64))[0].max() >= IOU_THRESH[labels[i]]:
+                kind = "correct"
+            elif (bev[same] > 0.1).any():
+                kind = "misplaced"
+            elif (bev > 0.1).any():
+                kind = "other_class"
+        out[labels[i]][kind] += 1
+    return out
+
+
+def retired_errors(bank_dir, gt, round_: int) -> dict:
+    """What the round ``round_`` retired from the bank of ``bank_dir`` (its mine output), per class:
+    ``retired``, its kinds against the truth (:func:`instance_kinds`), ``wrong`` (not correct) and
+    ``wrong_share``, and ``by_reason``."""
+    import pyarrow.compute as pc
+
+    from ss3dctl.tables.bank import BANK, resolve_bank
+
+    resolved = resolve_bank(bank_dir)
+    gone = resolved.retirements()
+    gone = gone.filter(pc.equal(gone.column("retired_round"), round_))
+    history = resolved.table(columns=[c for c in BANK.names if c != "points"], history=True)
+    rows = history.filter(pc.is_in(history.column("instance_id"), value_set=gone.column("instance_id").combine_chunks()))
+    kinds = instance_kinds(rows, gt)
+    reasons = dict(zip(gone.column("instance_id").to_pylist(), gone.column("retire_reason").to_pylist()))
+    out = {}
+    for c in CLASSES:
+        n = sum(kinds[c].values())
+        by_reason: dict[str, int] = {}
+        for iid, label in zip(rows.column("instance_id").to_pylist(), rows.column("label").to_pylist()):
+            if label == c:
+                by_reason[reasons[iid]] = by_reason.get(reasons[iid], 0) + 1
+        wrong = n - kinds[c]["correct"]
+        out[c] = {"retired": n, **kinds[c], "wrong": wrong, "wrong_share": (wrong / n) if n else None, "by_reason": by_reason}
     return out

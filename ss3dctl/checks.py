@@ -244,9 +244,10 @@ def check_run(run: Path) -> dict:
 
 
 def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> list[tuple[int, int]]:
-    """The sparse dataset of run.json is sound, the bank only grows and has unique ids, and every
-    trained round was evaluated."""
-    from ss3dctl.shards import has_table, read_table
+    """The sparse dataset of run.json is sound, the bank's history only grows (retired instances
+    stay in it) and has unique ids, and every trained round was evaluated."""
+    from ss3dctl.shards import has_table
+    from ss3dctl.tables.bank import resolve_bank
 
     sparse = layout.sparse()
     if sparse is not None and not sparse.is_dir():
@@ -261,11 +262,15 @@ def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> 
             problems.add(f"{r.folder}: has a model but no eval.json")
         if t == 0:
             continue
-        # With MINE=0 (the "RBMM only" ablation) no round mines: the bank stays the sparse one.
-        bank_dir = r.mined if (r.mined / "bank").is_dir() else sparse
+        # With MINE=0 (the "RBMM only" ablation) no round mines: the bank stays the sparse one; with
+        # TEMPORAL=1 the round's bank is the refined one (layout.held_bank).
+        bank_dir = layout.held_bank(t, sparse)
         if bank_dir is None or not has_table(bank_dir, "bank"):
             continue
-        bank = problems.run(bank_dir, lambda: read_table(bank_dir, "bank", columns=["instance_id"]))
+        # The resolved bank (tables.bank: base chain verified and followed); its history keeps every
+        # instance ever added, the retired ones included.
+        resolved = problems.run(bank_dir, lambda: resolve_bank(bank_dir, verify=False))  # the manifests are checked above
+        bank = problems.run(bank_dir, lambda: resolved.table(columns=["instance_id"], history=True)) if resolved is not None else None
         if bank is None:
             previous_ids = None
             continue
@@ -274,6 +279,6 @@ def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> 
             problems.add(f"{bank_dir}: the bank of round {t} does not keep every instance of round {t - 1}")
         if len(set(ids)) != len(ids):
             problems.add(f"{bank_dir}: duplicate instance ids in the bank")
-        previous_ids = ids
-        bank_sizes.append((t, len(ids)))
+        previous_ids = [i for i in ids if i not in resolved.retired_ids]  # a refined bank holds the active ones
+        bank_sizes.append((t, resolved.instances))
     return bank_sizes

@@ -7,6 +7,7 @@ click is imported only here, and library modules are imported inside each comman
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import sys
 from pathlib import Path
@@ -75,7 +76,8 @@ class ConfigDefault:
         module, name = self.target.split(":")
         value = getattr(importlib.import_module(module), name)
         value = value if self.field is None else getattr(value, self.field)
-        return value if self.key is None else dict(value)[self.key]
+        value = value if self.key is None else dict(value)[self.key]
+        return value.value if isinstance(value, enum.Enum) else value  # click compares a Choice default by its value
 
     def __str__(self) -> str:  # what --help shows
         return str(self())
@@ -282,6 +284,7 @@ def schemas_cmd(out):
 
 _PRETRAIN = "ss3dctl.detector.fit:TrainConfig"  # pretrain's defaults
 _TRAIN = "ss3dctl.steps.train:ROUND_TRAINING"  # a round's training defaults
+_ROUND_INPUT = "ss3dctl.steps.train:ROUND_INPUT"  # what a round trains on
 _SAMPLING = "ss3dctl.gt_sampling:SamplingConfig"  # compose's GT-sampling defaults
 
 
@@ -322,15 +325,26 @@ def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precisio
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=ConfigDefault(_TRAIN, "precision"), show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=ConfigDefault(_TRAIN, "device"), show_default=True,
               help="auto: CUDA when torch sees one.")
+@click.option("--source", type=click.Choice(["composed", "broken+bank", "both"]), default=ConfigDefault(_ROUND_INPUT, "source"),
+              show_default=True, help="composed: DATASETS are compose's variants; broken+bank: break-background's scenes, "
+              "GT-sampled from --bank at every step; both: the two, all GT-sampled.")
+@click.option("--bank", type=click.Path(path_type=Path), default=None, help="Folder holding the round's bank (--source broken+bank or both).")
+@click.option("--min-points", type=click.IntRange(0), default=ConfigDefault(_TRAIN, "gt_min_points"), show_default=True,
+              help="GT-sampled instances need this many points.")
+@click.option("--cars", type=click.IntRange(0), default=ConfigDefault(_TRAIN, "gt_sampling", "Car"), show_default=True,
+              help="Cars wanted per scene after GT-sampling.")
+@click.option("--pedestrians", type=click.IntRange(0), default=ConfigDefault(_TRAIN, "gt_sampling", "Pedestrian"), show_default=True)
+@click.option("--cyclists", type=click.IntRange(0), default=ConfigDefault(_TRAIN, "gt_sampling", "Cyclist"), show_default=True)
 @quiet_option
 @reports_errors
-def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precision, device):
-    """Train the student on composed scenes, keeping the teacher as its EMA (architecture from --init)."""
+def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precision, device, source, bank, min_points, cars, pedestrians, cyclists):
+    """Train the student on a round's scenes, keeping the teacher as its EMA (architecture from --init)."""
     from ss3dctl.steps.train import ROUND_TRAINING, train as run
 
     config = dataclasses.replace(ROUND_TRAINING, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, precision=precision,
-                                 ema_alpha=ema_alpha, device=device)
-    summary = run(list(datasets), out, init, config)
+                                 ema_alpha=ema_alpha, device=device, gt_min_points=min_points,
+                                 gt_sampling={"Car": cars, "Pedestrian": pedestrians, "Cyclist": cyclists})
+    summary = run(list(datasets), out, init, config, bank=bank, source=source)
     click.echo(f"trained student/teacher in {out}")
     print_summary(summary)
 
@@ -344,7 +358,7 @@ def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precisio
 @click.option("--augment-seed", type=int, default=None, help="Predict on A(P) with this seed; store both frames.")
 @click.option("--round", "round_", type=int, default=0, show_default=True)
 @click.option("--pass-id", default=None, help="Pass name stored with each row (default: plain/aug/nonms).")
-@click.option("--max-dets", type=click.IntRange(1), default=None, help="Boxes kept per scene (default 100, 500 with --no-nms).")
+@click.option("--max-dets", type=click.IntRange(1), default=None, help="Boxes kept per scene (default 100; with --no-nms no cap).")
 @click.option("--no-nms-out", type=click.Path(path_type=Path), default=None,
               help="Also write the no-NMS predictions of the same forward pass here (for break-background).")
 @click.option("--no-nms-score-thresh", type=float, default=ConfigDefault("ss3dctl.steps.break_background:TAU_LOW"),
@@ -426,6 +440,58 @@ def review(dataset, model, out, bank, top, min_missing_score, device, executor, 
 # ------------------------------------------------------------------ the loop
 
 
+_MINE = "ss3dctl.steps.mine:MineConfig"  # mine's defaults
+_CURRICULUM = "ss3dctl.curriculum:DEFAULT_D_MIN"  # d_min per class (mine's and init-density's)
+_CLASS_NAMES = ("Car", "Pedestrian", "Cyclist")  # ss3dctl.tables.common.CLASSES, not imported here (pyarrow at start-up)
+
+
+def d_min_options(fn):
+    """``--d-min-car/--d-min-pedestrian/--d-min-cyclist``, passed on as ``d_min`` ((class, value) pairs):
+    one typed option per class, like compose's --cars/--pedestrians/--cyclists."""
+    names = {c: f"d_min_{c.lower()}" for c in _CLASS_NAMES}
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        kwargs["d_min"] = tuple((c, float(kwargs.pop(n))) for c, n in names.items())
+        return fn(*args, **kwargs)
+
+    for c in reversed(_CLASS_NAMES):
+        wrapper = click.option(f"--d-min-{c.lower()}", names[c], type=click.FloatRange(min=0), default=ConfigDefault(_CURRICULUM, key=c),
+                               show_default=True, help=f"d_min of {c}: the density curriculum's end (points in the box).")(wrapper)
+    return wrapper
+
+
+_GUARDS = "ss3dctl.guards:GuardConfig"  # mine's clutter and weak-teacher guards
+
+
+def guard_options(fn):
+    """mine's guards (issue 9), passed on as ``guards`` (a GuardConfig): --no-clutter-guard, --clutter-z,
+    --no-teacher-guard and one --min-teacher-recall-CLASS per class."""
+    names = {c: f"min_teacher_recall_{c.lower()}" for c in _CLASS_NAMES}
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from ss3dctl.guards import GuardConfig
+
+        recall = tuple((c, float(kwargs.pop(n))) for c, n in names.items())
+        kwargs["guards"] = GuardConfig(use_clutter_guard=not kwargs.pop("no_clutter_guard"), clutter_z=kwargs.pop("clutter_z"),
+                                       use_teacher_guard=not kwargs.pop("no_teacher_guard"), min_teacher_recall=recall)
+        return fn(*args, **kwargs)
+
+    for c in reversed(_CLASS_NAMES):
+        wrapper = click.option(f"--min-teacher-recall-{c.lower()}", names[c], type=click.FloatRange(0, 1), default=ConfigDefault(_GUARDS, "min_teacher_recall", key=c),
+                               show_default=True, help=f"Weak-teacher guard: mine no {c} unless the teacher reproduces this share of the annotated {c} boxes.")(wrapper)
+    options = [
+        click.option("--no-clutter-guard", is_flag=True, help="Switch off the clutter guard (priors from the annotated instances)."),
+        click.option("--clutter-z", type=click.FloatRange(min=0, min_open=True), default=ConfigDefault(_GUARDS, "clutter_z"), show_default=True,
+                     help="Clutter guard: reject a candidate with a robust z-score above this on any feature."),
+        click.option("--no-teacher-guard", is_flag=True, help="Switch off the weak-teacher guard (every class mines)."),
+    ]
+    for option in reversed(options):
+        wrapper = option(wrapper)
+    return wrapper
+
+
 @main.command("init-density", context_settings=CONTEXT)
 @click.argument("predictions", type=click.Path(path_type=Path))
 @click.option("--dataset", required=True, type=click.Path(path_type=Path), help="The sparse dataset the predictions are of.")
@@ -436,9 +502,10 @@ def review(dataset, model, out, bank, top, min_missing_score, device, executor, 
 @click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True, help="Local worker processes (cores/N threads each).")
 @click.option("--executor", "executor_kind", type=click.Choice(["local", "ray"]), default="local", show_default=True)
 @click.option("--ray-address", default=None, help="Ray cluster to join (default: start a local Ray).")
+@d_min_options
 @quiet_option
 @reports_errors
-def init_density_cmd(predictions, dataset, out, min_score, round_, force, workers, executor_kind, ray_address):
+def init_density_cmd(predictions, dataset, out, min_score, round_, force, workers, executor_kind, ray_address, d_min):
     """d0 per class: mean points in the pretrained detector's boxes (Eq. con:init, once after pretrain)."""
     from ss3dctl.outputs import check_file_output
     from ss3dctl.executor import ExecutorConfig
@@ -446,9 +513,9 @@ def init_density_cmd(predictions, dataset, out, min_score, round_, force, worker
 
     check_file_output(out, force)
     executor = ExecutorConfig(workers=workers, kind=executor_kind, ray_address=ray_address)
-    result = init_density(dataset, predictions, out, min_score=min_score, round_=round_, executor=executor)
+    result = init_density(dataset, predictions, out, min_score=min_score, round_=round_, executor=executor, d_min=d_min)
     click.echo(f"wrote {out}")
-    print_summary(result, ["d0", "boxes", "fallback_to_bank"])
+    print_summary(result, ["d0", "d0_source", "boxes"])
 
 
 @main.command(context_settings=CONTEXT)
@@ -470,22 +537,34 @@ def init_density_cmd(predictions, dataset, out, min_score, round_, force, worker
               help="Cap on the adaptive lambda_v (1 - paired IoU).")
 @click.option("--teacher", type=click.Path(path_type=Path), default=None,
               help="The round's teacher checkpoint: refuse predictions another model made.")
+@click.option("--down-fraction", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault(_MINE, "down_fraction"), show_default=True,
+              help="T_down = this share of --rounds: lambda_k falls from d0 to d_min over rounds 0..T_down.")
+@click.option("--revise/--no-revise", default=ConfigDefault(_MINE, "revise"), show_default=True,
+              help="Re-check every mined bank instance with this teacher and retire those it no longer supports.")
+@click.option("--revise-iou", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault(_MINE, "revise_iou"), show_default=True,
+              help="3D IoU at which a same-class candidate supports a bank instance.")
+@d_min_options
+@guard_options
 @quiet_option
 @reports_errors
 @engine_options
 def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss, teacher,
-         executor, force):
+         down_fraction, revise, revise_iou, d_min, guards, executor, force):
     """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
     from ss3dctl.tables.predictions import teacher_model_id
+    from ss3dctl.guards import guard_lines
     from ss3dctl.steps.mine import MineConfig, mine as run
 
     config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score,
-                        max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss, teacher_id=teacher_model_id(teacher))
+                        max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss, teacher_id=teacher_model_id(teacher), revise=revise,
+                        revise_iou=revise_iou)
+    config = dataclasses.replace(config, d_min=d_min, down_fraction=down_fraction, guards=guards)  # DCF; the guards (ss3dctl.guards)
     summary = run(dataset, bank, plain, aug, d0_path, out, config, executor=executor, force=force)
     if not finished(summary):
         return
     click.echo(f"round {round_}: mined {summary['selected_total']} of {summary['candidates']} candidates; bank {summary['bank_before']} -> {summary['bank_after']}")
-    print_summary(summary, ["selected", "dropped"])
+    print_summary(summary, ["selected", "dropped", "retired"])
+    click.echo("\n".join(guard_lines(summary["guards"])))
 
 
 @main.command("refine-temporal", context_settings=CONTEXT)
@@ -493,18 +572,25 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
 @click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of this round (mine's output).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output folder (OUT/bank, OUT/refinement).")
 @click.option("--round", "round_", required=True, type=click.IntRange(1), help="This round t.")
-@click.option("--iou-threshold", type=click.FloatRange(0, 1, min_open=True), default=0.1, show_default=True, help="BEV IoU a track match needs.")
-@click.option("--max-age", type=click.IntRange(0), default=2, show_default=True, help="Frames a track may go unmatched.")
-@click.option("--anchor", type=click.Choice(["centre", "near_face"]), default="centre", show_default=True,
-              help="What stays in place when a box is resized (then clamped to cover its points).")
+@click.option("--iou-threshold", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault("ss3dctl.tracking:TrackerConfig", "iou_threshold"),
+              show_default=True, help="BEV IoU a track match needs.")
+@click.option("--max-age", type=click.IntRange(0), default=ConfigDefault("ss3dctl.tracking:TrackerConfig", "max_age"), show_default=True,
+              help="Frames a track may go unmatched.")
+@click.option("--anchor", type=click.Choice(["centre", "near_face"]), default=ConfigDefault("ss3dctl.steps.refine_temporal:RefineConfig", "anchor"),
+              show_default=True, help="What stays in place when a box is resized (then clamped to cover its points).")
+@click.option("--size-from", type=click.Choice(["confident", "median"]), default=ConfigDefault("ss3dctl.steps.refine_temporal:RefineConfig", "size_from"),
+              show_default=True, help="Size of a track without an annotation: its most confident instance's (the paper) or the score-weighted median.")
+@click.option("--motion", type=click.Choice(["none", "linear"]), default=ConfigDefault("ss3dctl.steps.refine_temporal:RefineConfig", "motion"),
+              show_default=True, help="linear: also move centres and headings onto the track's constant-velocity fit (beyond the paper).")
 @quiet_option
 @reports_errors
 @engine_options
-def refine_temporal_cmd(dataset, bank, out, round_, iou_threshold, max_age, anchor, executor, force):
+def refine_temporal_cmd(dataset, bank, out, round_, iou_threshold, max_age, anchor, size_from, motion, executor, force):
     """Track bank instances across each sequence and align their sizes within a track (appendix, Algorithm "refine")."""
     from ss3dctl.steps.refine_temporal import RefineConfig, TrackerConfig, refine_temporal
 
-    config = RefineConfig(round=round_, tracker=TrackerConfig(iou_threshold=iou_threshold, max_age=max_age), anchor=anchor)
+    config = RefineConfig(round=round_, tracker=TrackerConfig(iou_threshold=iou_threshold, max_age=max_age), anchor=anchor,
+                          size_from=size_from, motion=motion)
     summary = refine_temporal(dataset, bank, out, config, executor=executor, force=force)
     if not finished(summary):
         return
@@ -584,13 +670,16 @@ def export() -> None:
 @click.option("--fov", type=click.Choice(["camera", "all"]), default=None, help="camera (default): leave out boxes outside the image; all: keep them.")
 @quiet_option
 @reports_errors
-def export_kitti_cmd(dataset, out, table, augment_seed, allow_x_flip, split_file, val_fraction, fov):
+@engine_options
+def export_kitti_cmd(dataset, out, table, augment_seed, allow_x_flip, split_file, val_fraction, fov, executor, force):
     """Export scenes and boxes as training/{velodyne,label_2,calib,image_2} + ImageSets (OpenPCDet)."""
-    from ss3dctl.interop import ExportConfig, export_kitti
+    from ss3dctl.steps.export_kitti import ExportConfig, export_kitti
 
     given = {"val_fraction": val_fraction, "fov": fov, "split_file": None if split_file is None else str(split_file)}
     config = ExportConfig(table=table, augment_seed=augment_seed, forward_only=not allow_x_flip, **{k: v for k, v in given.items() if v is not None})
-    summary = export_kitti(dataset, out, config)
+    summary = export_kitti(dataset, out, config, executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"exported {summary['scenes']} scenes to {out}")
     print_summary(summary, ["splits", "boxes", "outside_camera", "empty_scenes", "difficulty_differs_from_table", "ids"])
 
@@ -611,12 +700,15 @@ def import_predictions() -> None:
 @click.option("--allow-x-flip", is_flag=True, help="The export used --allow-x-flip.")
 @quiet_option
 @reports_errors
-def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map, allow_x_flip):
+@engine_options
+def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map, allow_x_flip, executor, force):
     """Import KITTI-format result files (OpenPCDet output: 15 label columns + score)."""
-    from ss3dctl.interop import import_kitti_predictions
+    from ss3dctl.steps.import_predictions import import_kitti_predictions
 
     summary = import_kitti_predictions(result_dir, dataset, out, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map,
-                                       forward_only=not allow_x_flip)
+                                       forward_only=not allow_x_flip, executor=executor, force=force)
+    if not finished(summary):
+        return
     click.echo(f"imported {summary['files']} result files into {out}/predictions")
     print_summary(summary, ["boxes", "dropped_other_classes"])
 
@@ -633,6 +725,36 @@ def report(run_dir, dataset):
     result = write_report(run_dir, dataset)
     click.echo(format_rounds(result))
     click.echo(f"wrote {run_dir}/report/report.json and {len(result['pictures'])} pictures")
+
+
+_STREAM = "ss3dctl.stream:StreamConfig"  # the stream's defaults
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("sparse", type=click.Path(path_type=Path))
+@click.option("--val", required=True, type=click.Path(path_type=Path), help="Validation dataset (AP after every batch).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Stream folder (stream.json, stream.png, memory, detector).")
+@click.option("--initial", type=click.IntRange(1), default=ConfigDefault(_STREAM, "initial"), show_default=True, help="Labeled scenes of the split.")
+@click.option("--batch-size", type=click.IntRange(1), default=ConfigDefault(_STREAM, "batch_size"), show_default=True, help="Unlabeled scenes per batch.")
+@click.option("--memory", type=click.IntRange(1), default=ConfigDefault(_STREAM, "memory"), show_default=True, help="Scenes kept between batches.")
+@click.option("--rounds", type=click.IntRange(1), default=ConfigDefault(_STREAM, "rounds"), show_default=True, help="SS3D++ rounds per batch.")
+@click.option("--initial-rounds", type=click.IntRange(0), default=ConfigDefault(_STREAM, "initial_rounds"), show_default=True)
+@click.option("--seed", type=int, default=ConfigDefault(_STREAM, "seed"), show_default=True, help="The memory's draws.")
+@click.option("--max-batches", type=click.IntRange(0), default=ConfigDefault(_STREAM, "max_batches"), show_default=True, help="0: all.")
+@click.option("--offline", type=click.Path(path_type=Path), help="eval.json of the offline run on the same split (the dashed line).")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", help="A loop setting (pipelines/defaults.mk), e.g. TRAIN_EPOCHS=3.")
+@quiet_option
+@reports_errors
+def stream(sparse, val, out, initial, batch_size, memory, rounds, initial_rounds, seed, max_batches, offline, settings):
+    """SS3D++ on streaming unlabeled scenes with a bounded memory (paper: the online setting)."""
+    from ss3dctl.progress import is_quiet
+    from ss3dctl.stream import StreamConfig, format_entry, parse_settings, run_stream
+
+    config = StreamConfig(initial=initial, batch_size=batch_size, memory=memory, rounds=rounds, initial_rounds=initial_rounds,
+                          seed=seed, max_batches=max_batches)
+    run_stream(sparse, val, out, config, parse_settings(settings), offline, quiet=is_quiet(),
+               progress=lambda entry: click.echo(format_entry(entry)))
+    click.echo(f"wrote {out}/stream.json and {out}/stream.png")
 
 
 @main.command("check-run", context_settings=CONTEXT)

@@ -5,9 +5,16 @@ Pure functions, no I/O:
 - :func:`histogram_breakpoint` sets lambda_u (classification loss) and lambda_v (consistency loss)
   per class: histogram the values, find the adjacent-bin pair where the frequency falls fastest
   and put the threshold between them (the blue arrow of the paper's Fig. "his");
-- :func:`density_threshold` is the linear density curriculum lambda_k(t) of Eq. (con:linear);
+- :func:`density_threshold` is the linear density curriculum lambda_k(t) of Eq. (con:linear),
+  with T_down = ``down_fraction`` * T (the paper's 4/5). It never rises: d0 is floored at d_min and
+  t is clamped at T_down, so lambda_k(t) falls from d0 to d_min and stays there (as written, the
+  formula climbs above d_min after T_down whenever d0 < d_min); :func:`density_schedule` lists it;
 - :func:`initial_density` is d_0 of Eq. (con:init): the mean point count of the pretrained
-  detector's boxes, per class.
+  detector's boxes, per class; :func:`floor_d0` the floor every d0 gets (a class the detector
+  never found: the annotated instances' mean density; none of those either: d_min; never below d_min).
+
+``DEFAULT_D_MIN`` and ``DOWN_FRACTION`` are the one place of those defaults (mine's and
+init-density's; pipelines/defaults.mk sets D_MIN_* and DOWN_FRACTION to the same values).
 """
 
 from __future__ import annotations
@@ -15,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from ss3dctl.errors import ConfigError
 
 
 @dataclass(frozen=True)
@@ -59,10 +68,52 @@ def histogram_breakpoint(values: np.ndarray, bins: int = 20, value_range: tuple[
     return Breakpoint(float(edges[i + 1]), counts, edges, i)
 
 
-def density_threshold(d0: float, d_min: float, t: int, total_rounds: int, down_fraction: float = 0.8) -> float:
-    """lambda_k(t) = max(d_min, d0 - (d0 - d_min) * t / T_down) with T_down = down_fraction * T."""
+# d_min per class: the density (points inside the box) of the hardest instances mined at the end.
+DEFAULT_D_MIN: tuple[tuple[str, float], ...] = (("Car", 10.0), ("Pedestrian", 5.0), ("Cyclist", 5.0))
+DOWN_FRACTION = 0.8  # T_down = 4/5 of the rounds (the paper)
+
+
+def check_density_config(d_min, down_fraction: float) -> None:
+    """Refuse a d_min that misses a class or is not a finite number >= 0, and a down_fraction
+    outside (0, 1] (T_down lies within the run)."""
+    from ss3dctl.tables.common import CLASSES
+
+    given = dict(d_min)
+    for c in CLASSES:
+        v = given.get(c)
+        if v is None or not np.isfinite(float(v)) or float(v) < 0:
+            raise ConfigError(f"density curriculum: d_min for {c} must be a number >= 0, got {v!r}")
+    if not 0.0 < float(down_fraction) <= 1.0:
+        raise ConfigError(f"density curriculum: down_fraction must be in (0, 1], got {down_fraction}")
+
+
+def density_threshold(d0: float, d_min: float, t: int, total_rounds: int, down_fraction: float = DOWN_FRACTION) -> float:
+    """lambda_k(t) = max(d_min, d0 - (d0 - d_min) * t / T_down), T_down = down_fraction * T, with
+    d0 floored at d_min and t clamped to [0, T_down]: non-increasing in t, within [d_min, max(d0, d_min)]."""
+    if not down_fraction > 0:
+        raise ConfigError(f"the density curriculum's down_fraction must be > 0, got {down_fraction}")
+    d_min = float(d_min)
+    d0 = max(float(d0), d_min) if np.isfinite(d0) else d_min
     t_down = max(down_fraction * total_rounds, 1e-9)
-    return float(max(d_min, d0 - (d0 - d_min) * t / t_down))
+    progress = min(max(float(t), 0.0) / t_down, 1.0)
+    return float(max(d_min, d0 - (d0 - d_min) * progress))
+
+
+def density_schedule(d0: float, d_min: float, total_rounds: int, down_fraction: float = DOWN_FRACTION) -> list[float]:
+    """lambda_k(t) for t = 1..T (what the curriculum does over the rounds a run has)."""
+    return [density_threshold(d0, d_min, t, total_rounds, down_fraction) for t in range(1, int(total_rounds) + 1)]
+
+
+def floor_d0(detected: float | None, annotated: float | None, d_min: float) -> tuple[float, str]:
+    """d0 of one class and where it came from: the detector's mean density; where the detector found
+    no box of the class, the annotated instances' mean density; where neither exists, d_min. Never
+    below d_min (a start below the end would make the curriculum rise)."""
+    for value, source in ((detected, "detector"), (annotated, "annotated")):
+        if value is not None and np.isfinite(value) and value > 0:
+            if value < d_min:
+                return float(d_min), f"{source} (floored at d_min)"
+            return float(value), source
+    return float(d_min), "d_min"
 
 
 def initial_density(labels: np.ndarray, num_points: np.ndarray, classes: tuple[str, ...], fallback: float = 0.0) -> dict[str, float]:

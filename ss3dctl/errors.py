@@ -23,3 +23,16 @@ class ConfigError(SS3DError):
 
 class StepOrderError(SS3DError):
     """A step was run before the step whose output it needs."""
+
+
+def read_text_file(path, what: str, error: type[SS3DError] = InputError) -> str:
+    """The text of ``path``; a missing or unreadable file is one ``error`` line naming it as ``what``."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: unreadable {what} ({type(exc).__name__})") from None

@@ -144,33 +144,34 @@ def require_ray():
     return ray
 
 
+def _call_bounded_fresh(fn: Callable, task, threads: int):
+    """A Ray worker's call: bound the environment too (numba and BLAS read it when ``fn`` first loads them)."""
+    bound_threads(threads)
+    return fn(task)
+
+
 def _ray(fn, tasks, config: ExecutorConfig, keyed: bool) -> Iterator:
     ray = require_ray()
-    started = False
     if not ray.is_initialized():
-        env = {name: "1" for name in THREAD_ENV}  # one CPU per task (Ray's own default for OMP)
+        # No runtime_env (it makes Ray start a separate, slower worker pool) and no shutdown at the end:
+        # the connection, and so the job's warm workers, serve every later phase of this step (mine
+        # maps twice); Ray shuts down at interpreter exit on its own.
         try:
-            ray.init(address=config.ray_address, runtime_env={"env_vars": env}, log_to_driver=False,
-                     include_dashboard=False, configure_logging=False)
+            ray.init(address=config.ray_address, log_to_driver=False, include_dashboard=False, configure_logging=False)
         except (ConnectionError, RuntimeError, ValueError) as exc:
             where = config.ray_address or "a local Ray"
             raise ConfigError(f"could not start or reach {where}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}") from None
-        started = True
-    try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(_call_bounded)
-        refs = {}
-        for item in tasks:
-            key, task = item if keyed else (None, item)
-            refs[remote.remote(fn, task, 1)] = key
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            key = refs.pop(done[0])
-            try:
-                result = ray.get(done[0])
-            except ray.exceptions.RayTaskError as exc:
-                cause = getattr(exc, "cause", None)
-                raise (cause if isinstance(cause, BaseException) else exc.as_instanceof_cause()) from None
-            yield (key, result) if keyed else result
-    finally:
-        if started:
-            ray.shutdown()
+    remote = ray.remote(num_cpus=1, max_retries=0)(_call_bounded_fresh)
+    refs = {}
+    for item in tasks:
+        key, task = item if keyed else (None, item)
+        refs[remote.remote(fn, task, 1)] = key
+    while refs:
+        done, _ = ray.wait(list(refs), num_returns=1)
+        key = refs.pop(done[0])
+        try:
+            result = ray.get(done[0])
+        except ray.exceptions.RayTaskError as exc:
+            cause = getattr(exc, "cause", None)
+            raise (cause if isinstance(cause, BaseException) else exc.as_instanceof_cause()) from None
+        yield (key, result) if keyed else result

@@ -38,11 +38,16 @@ forward-looking (KITTI front-view) detector; ``--allow-x-flip`` draws that flip 
 ``import-predictions kitti RESULT_DIR --dataset DATASET --out PRED_DIR`` reads OpenPCDet-style
 result files (16 columns, the 16th the score), converts them to LiDAR boxes with each scene's calib
 and writes our ``predictions`` table (``pass_id`` "external").
+
+This module holds the format (label lines, splits, ids); both commands run on the step engine
+(:mod:`ss3dctl.pipeline`) from :mod:`ss3dctl.steps.export_kitti` and
+:mod:`ss3dctl.steps.import_predictions`: one task per scenes shard, resumable by content,
+``--workers``/``--executor``/``--rank``.
 """
 
 from __future__ import annotations
 
-import json
+import functools
 import os
 import re
 import zlib
@@ -51,13 +56,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.errors import ConfigError, InputError
+from ss3dctl.errors import ConfigError, InputError, read_text_file
 from ss3dctl.kitti_fields import DEFAULT_CALIB, IMAGE_SIZE, KittiFields, computed_fields, difficulty_of
-from ss3dctl.tables.predictions import predictions_to_table
-from ss3dctl.tables.boxes import Boxes, boxes_from_arrow
-from ss3dctl.tables.scenes import scenes_from_arrow
-from ss3dctl.tables.common import CLASSES
-from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
+from ss3dctl.tables.boxes import Boxes
 
 __all__ = ["DEFAULT_CALIB", "IMAGE_SIZE", "EMPTY_SCENE_LINE", "ExportConfig", "export_kitti", "kitti_lines",
            "scene_label_lines", "import_kitti_predictions"]
@@ -82,6 +83,14 @@ class ExportConfig:
     val_fraction: float = 0.1
     split_file: str | None = None
 
+    def validate(self) -> None:
+        if self.table == "gt_boxes":
+            raise InputError("export kitti never exports gt_boxes: the hidden ground truth is for evaluation only")
+        if self.fov not in FOV_CHOICES:
+            raise ConfigError(f"--fov must be one of {', '.join(FOV_CHOICES)}, got '{self.fov}'")
+        if not 0.0 <= float(self.val_fraction) <= 1.0:
+            raise ConfigError(f"--val-fraction must be in [0, 1], got {self.val_fraction}")
+
 
 @dataclass
 class SceneLabels:
@@ -96,7 +105,8 @@ class SceneLabels:
     empty: bool = False
 
 
-def _blank_png() -> bytes:
+@functools.lru_cache(maxsize=1)
+def blank_png() -> bytes:
     import io
 
     from PIL import Image
@@ -199,12 +209,7 @@ def scene_label_lines(b: Boxes, calib, fov: str = "camera") -> SceneLabels:
 def read_split_file(path: Path, scene_ids: list[str]) -> dict[str, str]:
     """``{scene_id: split}`` from lines ``<scene_id> train|val|test``; every scene exactly once."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such split file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: unreadable split file ({type(exc).__name__})") from None
+    text = read_text_file(path, "split file", InputError)
     known = set(scene_ids)
     split_of: dict[str, str] = {}
     for lineno, line in enumerate(text.splitlines(), 1):
@@ -240,149 +245,52 @@ def fraction_split(scene_ids: list[str], sequence_ids: list[str], val_fraction: 
     return {sid: ("val" if group_of[sid] in val else "train") for sid in scene_ids}
 
 
-def _umask_mode() -> int:
+def umask_mode() -> int:
+    """``0o666 & ~umask``: the mode of a file written by ``open`` (atomic writes give 0600)."""
     mask = os.umask(0)
     os.umask(mask)
     return 0o666 & ~mask
 
 
-# ---------------------------------------------------------------- export
+def kitti_names(scene_ids: list[str]) -> tuple[dict[str, str], bool]:
+    """``{scene_id: KITTI id}`` and whether the ids are the scene ids (all 6-digit and unique), else
+    sequential ``000000, 000001, ...`` in dataset order."""
+    use_own = all(_KITTI_ID.match(s) for s in scene_ids) and len(set(scene_ids)) == len(scene_ids)
+    return {sid: (sid if use_own else f"{i:06d}") for i, sid in enumerate(scene_ids)}, use_own
 
 
-def export_kitti(dataset: Path, out_root: Path, config: ExportConfig = ExportConfig()) -> dict:
-    """Write ``dataset`` (its scenes and ``config.table`` boxes) as a KITTI object root."""
-    from ss3dctl.eval.kitti_format import write_calib
-    from ss3dctl.geometry.augment import scene_augment
-    from ss3dctl.progress import progress
+def read_id_map(path: Path | None) -> dict[str, str]:
+    """``{KITTI id: scene id}`` from export's ``scene_ids.txt`` (lines ``<kitti id> <scene id>``)."""
+    if path is None:
+        return {}
+    path = Path(path)
+    text = read_text_file(path, "id map", InputError)
+    mapping = {}
+    for lineno, line in enumerate(text.splitlines(), 1):
+        parts = line.split()
+        if len(parts) != 2:
+            raise InputError(f"{path}:{lineno}: expected '<kitti id> <scene id>'")
+        mapping[parts[0]] = parts[1]
+    return mapping
 
-    dataset, out_root = Path(dataset), Path(out_root)
-    if config.table == "gt_boxes":
-        raise InputError("export kitti never exports gt_boxes: the hidden ground truth is for evaluation only")
-    if config.fov not in FOV_CHOICES:
-        raise ConfigError(f"--fov must be one of {', '.join(FOV_CHOICES)}, got '{config.fov}'")
-    scenes_meta = read_table(dataset, "scenes", columns=["scene_id", "sequence_id"])
-    all_ids = scenes_meta.column("scene_id").to_pylist()
-    if config.split_file is not None:
-        split_of = read_split_file(Path(config.split_file), all_ids)
-    else:
-        split_of = fraction_split(all_ids, scenes_meta.column("sequence_id").to_pylist(), config.val_fraction)
-    boxes = boxes_from_arrow(read_table(dataset, config.table)) if config.augment_seed is None else None
-    rows_of: dict[str, list[int]] = {}
-    if boxes is not None:
-        for i, sid in enumerate(boxes.scene_id):
-            rows_of.setdefault(sid, []).append(i)
-    use_own = all(_KITTI_ID.match(s) for s in all_ids) and len(set(all_ids)) == len(all_ids)
-    name_of = {sid: (sid if use_own else f"{i:06d}") for i, sid in enumerate(all_ids)}
-    png = _blank_png()
-    totals = {"boxes": {}, "outside_camera": 0, "empty_scenes": 0, "fields_from_table": 0, "fields_computed": 0,
-              "difficulty_differs_from_table": 0}
-    settings = {"dataset": str(dataset.resolve()), **{k: getattr(config, k) for k in ExportConfig.__dataclass_fields__}}
-    with StepOutput(out_root, "export-kitti", config=settings) as out:
-        for path in progress(list_shards(dataset, "scenes"), desc="export kitti", unit="shard"):
-            for scene in scenes_from_arrow(read_shard(path, "scenes")):
-                name, folder = name_of[scene.scene_id], SPLIT_FOLDER[split_of[scene.scene_id]]
-                calib = scene.calib or DEFAULT_CALIB
-                points = scene.points
-                if config.augment_seed is not None:
-                    points = scene_augment(config.augment_seed, scene.scene_id, forward_only=config.forward_only).apply_points(points)
-                out.write_file(f"{folder}/velodyne/{name}.bin", np.ascontiguousarray(points, np.float32).tobytes())
-                write_calib(out.out / folder / "calib" / f"{name}.txt", calib)
-                out.written.append(out.out / folder / "calib" / f"{name}.txt")
-                out.write_file(f"{folder}/image_2/{name}.png", png)
-                if boxes is None:
-                    labels = SceneLabels([EMPTY_SCENE_LINE], empty=True)
-                else:
-                    labels = scene_label_lines(boxes.take(rows_of.get(scene.scene_id, [])), calib, config.fov)
-                out.write_file(f"{folder}/label_2/{name}.txt", ("\n".join(labels.lines) + "\n").encode())
-                for lbl, count in labels.written.items():
-                    totals["boxes"][lbl] = totals["boxes"].get(lbl, 0) + count
-                totals["outside_camera"] += labels.outside
-                totals["empty_scenes"] += int(labels.empty)
-                totals["fields_from_table"] += labels.from_table
-                totals["fields_computed"] += labels.computed
-                totals["difficulty_differs_from_table"] += labels.differs
-        for split in SPLITS:
-            names = [name_of[s] for s in all_ids if split_of[s] == split]
-            out.write_file(f"ImageSets/{split}.txt", "".join(f"{n}\n" for n in names).encode())
-        out.write_file("scene_ids.txt", "".join(f"{name_of[s]} {s}\n" for s in all_ids).encode())
-        summary = {"step": "export-kitti", "output": str(out_root), "scenes": len(all_ids),
-                   "splits": {s: sum(1 for v in split_of.values() if v == s) for s in SPLITS}, **totals,
-                   "outside_camera_written": config.fov == "all", "labels": "omitted (augmented pass)" if boxes is None else config.table,
-                   "augment_seed": config.augment_seed, "ids": "scene ids" if use_own else "sequential (see scene_ids.txt)"}
-        out.write_summary(summary)
-        out.finish()
-    mode = _umask_mode()  # atomic writes go through mkstemp (0600): give every file the usual mode
-    for path in out_root.rglob("*"):
-        if path.is_file() and not path.is_symlink():
-            path.chmod(mode)
-    return summary
+
+# ---------------------------------------------------------------- the two steps (on the step engine)
+
+
+def export_kitti(dataset: Path, out_root: Path, config: ExportConfig = ExportConfig(), executor=None, force: bool = False) -> dict:
+    """Write ``dataset`` (its scenes and ``config.table`` boxes) as a KITTI object root
+    (:mod:`ss3dctl.steps.export_kitti`)."""
+    from ss3dctl.steps.export_kitti import export_kitti as run
+
+    return run(dataset, out_root, config, executor=executor, force=force)
 
 
 def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
-                             augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True) -> dict:
-    """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards."""
-    from ss3dctl.eval.kitti_format import Calib, camera_to_lidar_boxes, read_kitti_objects
-    from ss3dctl.geometry.augment import scene_augment
+                             augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True,
+                             executor=None, force: bool = False) -> dict:
+    """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards
+    (:mod:`ss3dctl.steps.import_predictions`)."""
+    from ss3dctl.steps.import_predictions import import_kitti_predictions as run
 
-    result_dir, dataset, out_dir = Path(result_dir), Path(dataset), Path(out_dir)
-    if not result_dir.is_dir():
-        raise InputError(f"{result_dir}: no such result folder")
-    mapping = {}
-    if id_map is not None:
-        for lineno, line in enumerate(Path(id_map).read_text().splitlines(), 1):
-            parts = line.split()
-            if len(parts) != 2:
-                raise InputError(f"{id_map}:{lineno}: expected '<kitti id> <scene id>'")
-            mapping[parts[0]] = parts[1]
-    model_id = model_id or f"external:{result_dir.name}"
-    files = {p.stem: p for p in sorted(result_dir.glob("*.txt"))}
-    ids_all = read_table(dataset, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
-    scene_of = {k: mapping.get(k, k) for k in files}
-    unknown = sorted(k for k, sid in scene_of.items() if sid not in set(ids_all))
-    if unknown:
-        raise InputError(f"{files[unknown[0]]}: no scene '{scene_of[unknown[0]]}' in {dataset} (pass --id-map ROOT/scene_ids.txt from export)")
-    file_of = {sid: files[k] for k, sid in scene_of.items()}
-    settings = {"results": str(result_dir.resolve()), "dataset": str(dataset.resolve()), "augment_seed": augment_seed, "model_id": model_id}
-    total = {c: 0 for c in CLASSES}
-    other = 0
-    with StepOutput(out_dir, "predict", round_=round_, config=settings) as out:
-        for index, path in enumerate(list_shards(dataset, "scenes")):
-            rows = {k: [] for k in ("scene_id", "label", "boxes", "score", "frame", "augment")}
-            for scene in scenes_from_arrow(read_shard(path, "scenes")):
-                if scene.scene_id not in file_of:
-                    continue
-                objects = read_kitti_objects(file_of[scene.scene_id], with_score=True)
-                labels, cam, scores = objects.names, objects.boxes_cam, objects.scores.astype(np.float32)
-                bad = ~((scores >= 0) & (scores <= 1))  # NaN too; every later reader refuses such scores
-                if bad.any():
-                    raise InputError(f"{file_of[scene.scene_id]}: object {int(np.argmax(bad)) + 1} has score {scores[bad][0]:g}, "
-                                     "not a probability in [0, 1] (apply a sigmoid to logits before importing)")
-                keep = np.array([l in CLASSES for l in labels], dtype=bool)
-                other += int((~keep).sum())
-                labels = [l for l, k in zip(labels, keep) if k]
-                cam, scores = cam[keep], scores[keep]
-                calib = Calib.from_dict(scene.calib or DEFAULT_CALIB)
-                boxes = camera_to_lidar_boxes(cam, calib) if len(cam) else np.zeros((0, 7))
-                for l in labels:
-                    total[l] += 1
-                frames = [("original", boxes, None)]
-                if augment_seed is not None:
-                    aug = scene_augment(augment_seed, scene.scene_id, forward_only=forward_only)
-                    frames = [("augmented", boxes, json.dumps(aug.to_dict())), ("original", aug.invert_boxes(boxes), json.dumps(aug.to_dict()))]
-                for frame, b, aug_json in frames:
-                    rows["scene_id"] += [scene.scene_id] * len(b)
-                    rows["label"] += labels
-                    rows["boxes"].append(b)
-                    rows["score"].append(scores)
-                    rows["frame"] += [frame] * len(b)
-                    rows["augment"] += [aug_json] * len(b)
-            boxes = np.concatenate(rows["boxes"]) if rows["boxes"] else np.zeros((0, 7))
-            scores = np.concatenate(rows["score"]) if rows["score"] else np.zeros(0, np.float32)
-            table = predictions_to_table(rows["scene_id"], rows["label"], boxes, scores, round_=round_, pass_id="external",
-                                         frame=rows["frame"], augment=rows["augment"], model_id=model_id)
-            out.write("predictions", index, table)
-        summary = {"step": "import-predictions", "output": str(out_dir), "files": len(files), "boxes": total,
-                   "dropped_other_classes": other, "round": round_, "model_id": model_id}
-        out.write_summary(summary)
-        out.finish()
-    return summary
+    return run(result_dir, dataset, out_dir, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map,
+               forward_only=forward_only, executor=executor, force=force)

@@ -9,19 +9,23 @@
     RUN/round-00/d0.json                 init-density, from round 1's plain predictions
     RUN/round-00/{val-pred, eval.json}   the pretrained student on VAL
     RUN/round-TT/pred/{plain,aug,nonms}  predict (aug only where the round mines, t > 1)
-    RUN/round-TT/mined                   mine (t > 1): the bank of round t, thresholds.json
+    RUN/round-TT/mined                   mine (t > 1): the bank of round t (append-only: what the round added
+                                         and retired, bank/_base.json -> the bank of round t-1), thresholds.json
+    RUN/round-TT/refined                 refine-temporal (t > 1, TEMPORAL=1): the mined bank refined
     RUN/round-TT/broken                  break-background
-    RUN/round-TT/composed                compose
+    RUN/round-TT/composed                compose (not made with TRAIN_SOURCE=broken+bank)
     RUN/round-TT/model/{student,teacher}.pt   train
     RUN/round-TT/{val-pred, eval.json}   the round's student on VAL
     RUN/report                           report (report.json and PNGs)
 
 The bank of round t is the sparse annotations in round 1 (and in every round with ``MINE=0``),
-else ``RUN/round-TT/mined``.
+else ``RUN/round-TT/mined``, or with ``TEMPORAL=1`` ``RUN/round-TT/refined`` (what break-background,
+compose and the next round's mine then read).
 """
 
 from __future__ import annotations
 
+import enum
 import json
 import re
 from dataclasses import dataclass
@@ -34,6 +38,22 @@ REPORT = "report"
 PRED_PASSES = ("plain", "aug", "nonms")
 # The passes a round predicts: the augmented pass serves only mining, which starts in round 2.
 _ROUND_DIR = re.compile(r"round-(\d+)")
+
+
+class TrainSource(enum.StrEnum):
+    """What a round's ``train`` reads (Algorithm 1, lines 10-14; ``TRAIN_SOURCE`` of the loop)."""
+
+    COMPOSED = "composed"  # compose's fixed variants, as they are (they hold no bank: no GT-sampling in train)
+    BROKEN_BANK = "broken+bank"  # the broken scenes, GT-sampled from the round's bank at every step; no compose
+    BOTH = "both"  # the composed variants and the broken scenes, every scene GT-sampled from the bank at every step
+
+    @property
+    def reads_composed(self) -> bool:
+        return self is not TrainSource.BROKEN_BANK
+
+    @property
+    def samples_bank(self) -> bool:
+        return self is not TrainSource.COMPOSED
 
 
 def round_name(t: int) -> str:
@@ -68,6 +88,10 @@ class RoundLayout:
         return self.mined / "thresholds.json"
 
     @property
+    def refined(self) -> Path:
+        return self.folder / "refined"
+
+    @property
     def broken(self) -> Path:
         return self.folder / "broken"
 
@@ -95,14 +119,23 @@ class RoundLayout:
     def eval_json(self) -> Path:
         return self.folder / "eval.json"
 
-    def step_folders(self) -> dict[str, Path]:
+    def train_data(self, source: "TrainSource | str") -> tuple[Path, ...]:
+        """The folders the round's ``train`` reads with ``source`` (a :class:`TrainSource`); with
+        ``source.samples_bank`` it also reads the round's bank (:meth:`RunLayout.bank_dir`)."""
+        source = TrainSource(source)
+        return ((self.composed,) if source.reads_composed else ()) + ((self.broken,) if source.samples_bank else ())
+
+    def step_folders(self, temporal: bool = False) -> dict[str, Path]:
         """The step output folders of this round (each holds a manifest.json when done), in the
-        order the loop makes them; a name maps to the step that writes it."""
+        order the loop makes them (``temporal``: with ``TEMPORAL=1``); a name maps to the step that
+        writes it."""
         if self.t == 0:
             return {"val-pred": self.val_pred}
         out = {f"pred/{p}": self.pred(p) for p in self.passes}
         if self.t >= 2:
             out["mined"] = self.mined
+            if temporal:
+                out["refined"] = self.refined
         out.update({"broken": self.broken, "composed": self.composed, "val-pred": self.val_pred})
         return out
 
@@ -144,11 +177,24 @@ class RunLayout:
                 out[int(m.group(1))] = RoundLayout(p, int(m.group(1)))
         return dict(sorted(out.items()))
 
-    def bank_dir(self, t: int, sparse: Path, mine: bool = True) -> Path:
-        """The folder holding the bank of round ``t`` >= 1 (``mine=False``: the "RBMM only" ablation)."""
+    def bank_dir(self, t: int, sparse: Path, mine: bool = True, temporal: bool = False) -> Path:
+        """The folder holding the bank of round ``t`` >= 1 that the loop's later steps read
+        (``mine=False``: the "RBMM only" ablation; ``temporal``: ``TEMPORAL=1``, the refined bank)."""
         if t <= 1 or not mine:
             return Path(sparse)
-        return self.round(t).mined
+        return self.round(t).refined if temporal else self.round(t).mined
+
+    def held_bank(self, t: int, sparse: Path | None) -> Path | None:
+        """The bank of round ``t`` as the run folder holds it (for report and check-run, which do not
+        know the loop's settings): the refined bank where refine-temporal wrote one (``TEMPORAL=1``),
+        else the mined one, else (round 1, ``MINE=0``) the sparse one; None for round 0."""
+        if t < 1:
+            return None
+        r = self.round(t)
+        for folder in (r.refined, r.mined):
+            if (folder / "bank").is_dir():
+                return folder
+        return Path(sparse) if sparse is not None else None
 
     def meta(self) -> dict:
         """``run.json`` (``{}`` if absent); a garbled one is an InputError."""

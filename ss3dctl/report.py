@@ -7,6 +7,8 @@ Per round t:
   ground-truth boxes that hold at least one point;
 - what the newly mined instances of round t are: correct, misplaced (on an object of their class,
   below the IoU), another class's object, or background (on no object at all);
+- what round t retired from the bank (mine's self-correction) per class, and the share of those that
+  were wrong against the truth (the same breakdown);
 - removal by break-background: the share of the points of missing-annotated objects (ground-truth
   boxes no bank instance matches) that the broken scenes no longer hold (the paper reports 98%),
   and the share of background points (outside every ground-truth box) removed;
@@ -30,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ss3dctl.bank_accuracy import KINDS, instance_kinds, retired_errors
 from ss3dctl.errors import InputError
 from ss3dctl.layout import PRED_PASSES, RunLayout, read_json
 from ss3dctl.tables.common import CLASSES
@@ -72,45 +75,14 @@ def bank_quality(bank_table, gt) -> dict:
     return out
 
 
-MINED_KINDS = ("correct", "misplaced", "other_class", "background")
+MINED_KINDS = KINDS  # correct / misplaced / other class / background (ss3dctl.bank_accuracy.instance_kinds)
 
 
 def mined_errors(bank_table, gt, round_: int) -> dict:
-    """The instances a round added to the bank, per class, by kind (``MINED_KINDS``).
-
-    correct: 3D IoU >= the class threshold with a ground-truth box of its class; misplaced: BEV
-    IoU > 0.1 with one of its class but below that; other_class: BEV IoU > 0.1 only with a box of
-    another label; background: overlaps no ground-truth box at all.
-    """
-    from ss3dctl.geometry.iou import bev_iou, iou3d
-    from ss3dctl.tables.common import boxes_from_table
-
+    """The instances a round added to the bank, per class, by kind (``MINED_KINDS``, see
+    :func:`ss3dctl.bank_accuracy.instance_kinds`)."""
     added = np.asarray(bank_table.column("round_added").to_numpy()) == round_
-    table = bank_table.filter(added)
-    boxes = boxes_from_table(table)
-    labels = np.asarray(table.column("label").to_pylist(), dtype=object)
-    scenes = np.asarray(table.column("scene_id").to_pylist(), dtype=object)
-    gt_rows: dict[str, list[int]] = {}
-    for j, sid in enumerate(gt.scene_id):
-        gt_rows.setdefault(sid, []).append(j)
-    out = {c: dict.fromkeys(MINED_KINDS, 0) for c in CLASSES}
-    for i in range(len(labels)):
-        if labels[i] not in out:
-            continue
-        g = np.asarray(gt_rows.get(scenes[i], []), dtype=np.int64)
-        kind = "background"
-        if len(g):
-            box = boxes[i : i + 1].astype(np.float64)
-            same = gt.label[g] == labels[i]
-            bev = bev_iou(box, gt.boxes[g].astype(np.float64))[0]
-            if same.any() and iou3d(box, gt.boxes[g[same]].astype(np.float64))[0].max() >= IOU_THRESH[labels[i]]:
-                kind = "correct"
-            elif (bev[same] > 0.1).any():
-                kind = "misplaced"
-            elif (bev > 0.1).any():
-                kind = "other_class"
-        out[labels[i]][kind] += 1
-    return out
+    return instance_kinds(bank_table.filter(added), gt)
 
 
 def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
@@ -155,7 +127,8 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
 def build_report(run: Path, sparse: Path | None = None) -> dict:
     from ss3dctl.eval.entry import ground_truth_table
     from ss3dctl.tables.boxes import boxes_from_arrow
-    from ss3dctl.shards import has_table, read_table
+    from ss3dctl.shards import has_table
+    from ss3dctl.tables.bank import read_bank_table
 
     layout = RunLayout(run)
     sparse = layout.sparse(sparse)
@@ -167,11 +140,18 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
         entry: dict = {"round": t}
         if r.eval_json.exists():
             entry["val_ap"] = read_json(r.eval_json)
-        # With MINE=0 no round mines, and every round's bank is the sparse one.
-        bank_dir = r.mined if has_table(r.mined, "bank") else (sparse if t >= 1 else None)
+        # With MINE=0 no round mines, and every round's bank is the sparse one; with TEMPORAL=1 it is
+        # the refined one (layout.held_bank), and the bank as mined is measured beside it.
+        bank_dir = layout.held_bank(t, sparse)
+        if bank_dir is not None and not has_table(bank_dir, "bank"):
+            bank_dir = sparse
         if bank_dir is not None:
-            bank = read_table(bank_dir, "bank")
+            bank = read_bank_table(bank_dir)  # the resolved, active bank (tables.bank)
             entry["bank"] = bank_quality(bank, gt)
+            if bank_dir == r.refined and has_table(r.mined, "bank"):
+                entry["bank_before_refinement"] = bank_quality(read_bank_table(r.mined), gt)
+            if t >= 2 and (r.mined / "manifest.json").exists() and has_table(r.mined, "bank"):
+                entry["retired"] = retired_errors(r.mined, gt, t)  # what the round's teacher retired, against the truth
             if t >= 2 and bank_dir != sparse:
                 entry["mined"] = mined_errors(bank, gt, t)
             if (r.broken / "manifest.json").exists():
@@ -179,6 +159,8 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
         if r.thresholds.exists():
             classes = read_json(r.thresholds).get("classes", {})
             entry["thresholds"] = {c: {k: v for k, v in classes[c].items() if k != "histogram"} for c in CLASSES if c in classes}
+        if (r.mined / "summary.json").exists() and "guards" in (mine_summary := read_json(r.mined / "summary.json")):
+            entry["guards"] = mine_summary["guards"]  # what the clutter and weak-teacher guards stopped (ss3dctl.guards)
         rounds.append(entry)
     seconds = step_seconds(layout)
     for entry in rounds:
@@ -193,7 +175,7 @@ def _timed_steps(layout: RunLayout, t: int) -> list[tuple[str, str, Path]]:
         steps = [("pretrain", "model", r.model)]
     else:
         steps = [(f"predict-{p}", "folder", r.pred(p)) for p in PRED_PASSES]
-        steps += [("init-density", "file", layout.d0)] if t == 1 else [("mine", "folder", r.mined)]
+        steps += [("init-density", "file", layout.d0)] if t == 1 else [("mine", "folder", r.mined), ("refine-temporal", "folder", r.refined)]
         steps += [("break-background", "folder", r.broken), ("compose", "folder", r.composed), ("train", "model", r.model)]
     return steps + [("predict-val", "folder", r.val_pred), ("eval", "file", r.eval_json)]
 
@@ -279,7 +261,39 @@ def format_rounds(report: dict) -> str:
         for r in mined:
             cells = "   ".join(f"{c[:3]} " + "/".join(str(r["mined"][c][k]) for k in MINED_KINDS) for c in CLASSES)
             lines.append(f"{r['round']:5d} | {cells}")
-    return "\n".join(lines + format_seconds(report))
+    retired = [r for r in report["rounds"] if r.get("retired")]
+    if retired:
+        lines += ["", "retired in the round (teacher no longer supports): n / wrong against the truth (share)"]
+        for r in retired:
+            cells = "   ".join(f"{c[:3]} {r['retired'][c]['retired']}/{r['retired'][c]['wrong']} ({f(r['retired'][c]['wrong_share'])}%)"
+                               for c in CLASSES)
+            lines.append(f"{r['round']:5d} | {cells}")
+    refined = [r for r in report["rounds"] if r.get("bank_before_refinement")]
+    if refined:
+        lines += ["", "bank P (Car/Ped/Cyc) as mined -> after refine-temporal (TEMPORAL=1)"]
+        for r in refined:
+            before, after = r["bank_before_refinement"], r["bank"]
+            lines.append(f"{r['round']:5d} | " + "/".join(f(before.get(c, {}).get("precision")) for c in CLASSES) + " -> "
+                         + "/".join(f(after.get(c, {}).get("precision")) for c in CLASSES))
+    return "\n".join(lines + format_guards(report) + format_seconds(report))
+
+
+def format_guards(report: dict) -> list[str]:
+    """Per mining round and class: new candidates the clutter guard rejected, and the weak-teacher
+    guard's decision with the teacher's recall of the annotated boxes (mine's summary.json)."""
+    rows = [r for r in report["rounds"] if r.get("guards")]
+    if not rows:
+        return []
+    lines = ["", "guards: clutter rejected | teacher recall of annotated boxes -> mines? (withheld)"]
+    for r in rows:
+        g, cells = r["guards"], []
+        for c in CLASSES:
+            t = g["teacher"].get(c, {})
+            recall = "-" if t.get("recall") is None else f"{100 * t['recall']:.0f}%"
+            decision = "yes" if t.get("mine", True) else f"NO ({t.get('withheld', 0)})"
+            cells.append(f"{c[:3]} {sum(g['clutter_rejected'].get(c, {}).values())} | {recall} -> {decision}")
+        lines.append(f"{r['round']:5d} | " + "   ".join(cells))
+    return lines
 
 
 def format_seconds(report: dict) -> list[str]:
@@ -289,7 +303,7 @@ def format_seconds(report: dict) -> list[str]:
         names += [n for n in r.get("seconds", {}).get("steps", {}) if n not in names]
     if not names:
         return []
-    order = ["pretrain", *(f"predict-{p}" for p in PRED_PASSES), "init-density", "mine", "break-background", "compose", "train",
+    order = ["pretrain", *(f"predict-{p}" for p in PRED_PASSES), "init-density", "mine", "refine-temporal", "break-background", "compose", "train",
              "predict-val", "eval"]
     names.sort(key=lambda n: order.index(n) if n in order else len(order))
     lines = ["", "seconds per step (~ estimated from file times)", "round | " + " | ".join(names) + " | total"]

@@ -68,6 +68,18 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    remove_stale_temps(path, keep=None)
+
+
+def remove_stale_temps(path: Path, keep: str | None = None) -> None:
+    """Delete temp files an earlier writer of ``path`` left when it was killed (``.NAME.*.tmp``)."""
+    path = Path(path)
+    for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        if stale.name != keep:
+            try:
+                stale.unlink()
+            except FileNotFoundError:  # pragma: no cover - raced with another cleanup
+                pass
 
 
 def atomic_write_json(path: Path, obj) -> None:

@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ANCHORS", "TrackerConfig", "rigid_problem", "pose_yaw", "boxes_to_world", "link_tracks", "fit_box"]
+__all__ = ["ANCHORS", "TrackerConfig", "rigid_problem", "pose_yaw", "boxes_to_world", "boxes_from_world", "link_tracks",
+           "fit_motion", "track_heading", "fit_box"]
 
 ANCHORS = ("centre", "near_face")  # what fit_box keeps in place along length and width
 RIGID_TOL = 1e-6  # |R^T R - I| and |det R - 1| a pose may have (AV2's are ~1e-16)
@@ -70,6 +71,51 @@ def boxes_to_world(boxes: np.ndarray, pose: np.ndarray) -> np.ndarray:
     out[:, :3] = boxes[:, :3] @ pose[:3, :3].T + pose[:3, 3]
     out[:, 6] = np.asarray(wrap_angle(boxes[:, 6] + pose_yaw(pose)), np.float64).reshape(-1)
     return out
+
+
+def boxes_from_world(boxes: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World-frame boxes ``(N, 7)`` -> the LiDAR frame of ``pose`` (world <- LiDAR): the inverse of :func:`boxes_to_world`."""
+    from ss3dctl.geometry.boxes import wrap_angle
+
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    pose = np.asarray(pose, np.float64).reshape(4, 4)
+    out = boxes.copy()
+    out[:, :3] = (boxes[:, :3] - pose[:3, 3]) @ pose[:3, :3]
+    out[:, 6] = np.asarray(wrap_angle(boxes[:, 6] - pose_yaw(pose)), np.float64).reshape(-1)
+    return out
+
+
+def fit_motion(times: np.ndarray, centres: np.ndarray, weights: np.ndarray, fixed: tuple[float, np.ndarray] | None = None) -> np.ndarray:
+    """A track's BEV centres ``(n, 2)`` at ``times (n,)`` replaced by a constant-velocity line fitted by
+    weighted least squares (``weights (n,)`` > 0): static objects get their weighted mean. With
+    ``fixed = (time, centre (2,))`` (an annotated box) the line goes through that centre."""
+    t = np.asarray(times, np.float64)
+    p = np.asarray(centres, np.float64).reshape(-1, 2)
+    w = np.asarray(weights, np.float64)
+    if fixed is not None:
+        t0, p0 = float(fixed[0]), np.asarray(fixed[1], np.float64).reshape(2)
+        dt = t - t0
+        denom = float((w * dt * dt).sum())
+        v = (w[:, None] * dt[:, None] * (p - p0)).sum(axis=0) / denom if denom > 0 else np.zeros(2)
+        return p0 + dt[:, None] * v
+    t_mean = float((w * t).sum() / w.sum())
+    p_mean = (w[:, None] * p).sum(axis=0) / w.sum()
+    dt = t - t_mean
+    denom = float((w * dt * dt).sum())
+    v = (w[:, None] * dt[:, None] * (p - p_mean)).sum(axis=0) / denom if denom > 0 else np.zeros(2)
+    return p_mean + dt[:, None] * v
+
+
+def track_heading(headings: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Each heading ``(n,)`` replaced by the track's weighted axial mean (headings taken modulo pi, so
+    a box flipped by pi counts as the same direction), turned by pi where that is nearer the box's own."""
+    from ss3dctl.geometry.boxes import wrap_angle
+
+    h = np.asarray(headings, np.float64)
+    w = np.asarray(weights, np.float64)
+    mean = 0.5 * np.arctan2((w * np.sin(2 * h)).sum(), (w * np.cos(2 * h)).sum())
+    flip = np.abs(np.asarray(wrap_angle(h - mean), np.float64)) > np.pi / 2
+    return np.asarray(wrap_angle(mean + np.where(flip, np.pi, 0.0)), np.float64).reshape(-1)
 
 
 @dataclass

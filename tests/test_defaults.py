@@ -27,17 +27,29 @@ MAKE_TO_CLI = {
     "TRAIN_EPOCHS": ("train", "epochs"),
     "TRAIN_LR": ("train", "lr"),
     "EMA": ("train", "ema_alpha"),
+    "TRAIN_SOURCE": ("train", "source"),
     "SCORE_THRESH": ("predict", "score_thresh"),
     "TAU_LOW": ("break-background", "score_thresh"),
     "MARGIN": ("break-background", "margin"),
     "MINE_MIN_SCORE": ("mine", "min_score"),
     "MAX_CLS_LOSS": ("mine", "max_cls_loss"),
     "MAX_REG_LOSS": ("mine", "max_reg_loss"),
+    "DOWN_FRACTION": ("mine", "down_fraction"),
+    "REVISE_IOU": ("mine", "revise_iou"),
+    "D_MIN_CAR": ("mine", "d_min_car"),
+    "D_MIN_PEDESTRIAN": ("mine", "d_min_pedestrian"),
+    "D_MIN_CYCLIST": ("mine", "d_min_cyclist"),
     "VARIANTS": ("compose", "variants"),
     "MIN_POINTS": ("compose", "min_points"),
     "CARS": ("compose", "cars"),
     "PEDESTRIANS": ("compose", "pedestrians"),
     "CYCLISTS": ("compose", "cyclists"),
+    "STREAM_INITIAL": ("stream", "initial"),
+    "STREAM_BATCH": ("stream", "batch_size"),
+    "STREAM_MEMORY": ("stream", "memory"),
+    "STREAM_ROUNDS": ("stream", "rounds"),
+    "STREAM_INITIAL_ROUNDS": ("stream", "initial_rounds"),
+    "STREAM_SEED": ("stream", "seed"),
 }
 
 
@@ -93,3 +105,11 @@ def test_help_shows_the_config_value():
     out = CliRunner().invoke(main, ["train", "--help"]).output
     assert "(dynamic)" not in out and "0.0015" in out
     assert isinstance(main.commands["train"], click.Command)
+
+
+def test_init_density_and_mine_share_d_min():
+    from ss3dctl.curriculum import DEFAULT_D_MIN
+
+    for cls, value in DEFAULT_D_MIN:
+        option = f"d_min_{cls.lower()}"
+        assert cli_default("init-density", option) == cli_default("mine", option) == value

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -157,3 +159,104 @@ def test_kitti_fields_of_boxes_without_a_camera():
     f = computed_fields(["Car", "Pedestrian", "Van"], [car(12, 0), ped, car(30, 20)], DEFAULT_CALIB)
     assert f.occlusion.tolist()[:2] == [0, 3] and f.difficulty.tolist()[:2] == [0, -1]
     assert f.difficulty[2] == -1  # not one of the classes
+
+
+# ---------------------------------------------------------------- on the step engine: content keys, ranks, workers
+
+
+def kitti_files(root):
+    """Every file of a KITTI export but the engine's records (manifest, summary, sidecars)."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name not in ("manifest.json", "summary.json") and "_shards" not in p.parts}
+
+
+def changed_copy(toy_data_dir, dest):
+    """The toy dataset with the first box of boxes shard 1 removed (a proper manifest)."""
+    import shutil
+
+    from helpers import write_manifest
+    from ss3dctl.shards import read_shard, write_parquet
+
+    shutil.copytree(toy_data_dir, dest)
+    shard = dest / "boxes" / "part-00001.parquet"
+    write_parquet(shard, read_shard(shard, "boxes").slice(1), "boxes", "synth")
+    write_manifest(dest)
+    return dest
+
+
+def test_export_rerun_reuses_only_matching_shards(tmp_path, toy_data_dir):
+    out = tmp_path / "kitti"
+    first = export_kitti(toy_data_dir, out)
+    assert first["shards"] == 2 and first["shards_written"] == 2
+    files = kitti_files(out)
+    again = export_kitti(toy_data_dir, out)
+    assert again["shards_reused"] == 2 and again["shards_written"] == 0 and kitti_files(out) == files
+    assert {k: again[k] for k in ("scenes", "boxes", "outside_camera")} == {k: first[k] for k in ("scenes", "boxes", "outside_camera")}
+    # A changed box table (same names, other content): only the shard it feeds is recomputed.
+    changed = export_kitti(changed_copy(toy_data_dir, tmp_path / "changed"), out)
+    assert changed["shards_written"] == 1 and changed["shards_reused"] == 1
+    now = kitti_files(out)
+    differ = sorted(rel for rel in files if files[rel] != now[rel])
+    assert set(differ) <= {"training/label_2/000004.txt"}  # the removed box was toy-0004's (written, or outside the camera)
+    assert sum(changed["boxes"].values()) + changed["outside_camera"] == sum(first["boxes"].values()) + first["outside_camera"] - 1
+    # A scene moved to the test split: its shard is rewritten, and its old training files are gone.
+    split = tmp_path / "split.txt"
+    split.write_text("".join(f"toy-{i:04d} {'test' if i == 5 else 'train'}\n" for i in range(6)))
+    moved = export_kitti(toy_data_dir, out, ExportConfig(split_file=str(split)))
+    assert moved["shards_written"] == 1 and moved["splits"] == {"train": 5, "val": 0, "test": 1}
+    assert (out / "testing" / "velodyne" / "000005.bin").is_file() and not (out / "training" / "velodyne" / "000005.bin").exists()
+    assert (out / "ImageSets" / "test.txt").read_text() == "000005\n"
+    assert len(json.loads((out / "manifest.json").read_text())["files"]) == 6 * 4
+
+
+def test_export_ranks_and_workers_give_the_same_files(tmp_path, toy_data_dir):
+    from ss3dctl.executor import ExecutorConfig
+
+    export_kitti(toy_data_dir, tmp_path / "one")
+    half = export_kitti(toy_data_dir, tmp_path / "ranked", executor=ExecutorConfig(rank=1, world_size=2))
+    assert half["finalized"] is False and not (tmp_path / "ranked" / "ImageSets").exists()
+    export_kitti(toy_data_dir, tmp_path / "ranked", executor=ExecutorConfig(rank=0, world_size=2))
+    export_kitti(toy_data_dir, tmp_path / "two", executor=ExecutorConfig(workers=2))
+    assert kitti_files(tmp_path / "one") == kitti_files(tmp_path / "ranked") == kitti_files(tmp_path / "two")
+
+
+def test_import_rerun_recomputes_only_the_changed_result(tmp_path, toy_data_dir):
+    b = read_boxes(toy_data_dir)
+    b = b.take(class_rows(b))
+    export_kitti(toy_data_dir, tmp_path / "kitti")
+    id_map = tmp_path / "kitti" / "scene_ids.txt"
+    names = dict(line.split()[::-1] for line in id_map.read_text().splitlines())
+    write_results(tmp_path / "results", b, names)
+    first = import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", round_=2, id_map=id_map)
+    assert first["shards_written"] == 2 and sorted(p.name for p in (tmp_path / "pred" / "predictions").iterdir()) == [
+        "part-00000.parquet", "part-00001.parquet"]
+    shard0 = (tmp_path / "pred" / "predictions" / "part-00000.parquet").read_bytes()
+    again = import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", round_=2, id_map=id_map)
+    assert again["shards_reused"] == 2 and again["boxes"] == first["boxes"]
+    result = tmp_path / "results" / f"{names['toy-0005']}.txt"  # a scene of scenes shard 1
+    result.write_text("".join(result.read_text().splitlines(True)[1:]))
+    changed = import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", round_=2, id_map=id_map)
+    assert changed["shards_written"] == 1 and changed["shards_reused"] == 1
+    assert sum(changed["boxes"].values()) == sum(first["boxes"].values()) - 1
+    assert (tmp_path / "pred" / "predictions" / "part-00000.parquet").read_bytes() == shard0
+    assert len(load_predictions(tmp_path / "pred", round_=2)["toy-0005"]) == int((b.scene_id == "toy-0005").sum()) - 1
+    other = import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", round_=3, id_map=id_map)
+    assert other["shards_written"] == 2  # another setting: nothing reused
+
+
+def test_import_cli_takes_engine_options(tmp_path, toy_data_dir):
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "000000.txt").write_text("Car 0 0 0 0 0 10 10 1.5 1.6 3.9 1 1 10 0.1 0.9\n")
+    (tmp_path / "map.txt").write_text("000000 toy-0000\n")
+    args = ["import-predictions", "kitti", str(tmp_path / "results"), "--dataset", str(toy_data_dir), "--out", str(tmp_path / "p"),
+            "--id-map", str(tmp_path / "map.txt"), "--quiet"]
+    r = CliRunner().invoke(main, [*args, "--rank", "1", "--world-size", "2"])
+    assert r.exit_code == 0 and "1 of 2 still missing" in r.output, r.output
+    r = CliRunner().invoke(main, [*args, "--rank", "0", "--world-size", "2"])
+    assert r.exit_code == 0 and "imported 1 result files" in r.output, r.output
+    r = CliRunner().invoke(main, [*args[:5], "--out", str(tmp_path / "results" / "p"), "--id-map", str(tmp_path / "map.txt")])
+    assert r.exit_code == 2 and "lies inside the input" in r.output, r.output

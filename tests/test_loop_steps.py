@@ -15,6 +15,7 @@ from ss3dctl.geometry.augment import GlobalAugment
 from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
 from ss3dctl.geometry.iou import bev_iou
 from ss3dctl.shards import read_table
+from ss3dctl.tables.bank import read_bank_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.mine import MineConfig, init_density, mine
@@ -158,7 +159,7 @@ def test_mine_selects_confident_consistent_dense(tmp_path, sparse_dir):
     summary = mine(sparse_dir, sparse_dir, plain, plain, tmp_path / "d0.json", tmp_path / "mined",
                    MineConfig(round=2, total_rounds=10, use_dlf=False))
     bank_before = read_table(sparse_dir, "bank")
-    bank = read_table(tmp_path / "mined", "bank")
+    bank = read_bank_table(tmp_path / "mined")
     assert bank.num_rows == bank_before.num_rows + summary["selected_total"] > bank_before.num_rows
     # the sparse annotations are kept as they were (bank shards follow the scenes shards: each holds
     # the previous bank's instances of its scenes, then the new ones)
@@ -198,7 +199,7 @@ def test_mine_inconsistent_predictions_are_suppressed(tmp_path, sparse_dir):
     summary = mine(sparse_dir, sparse_dir, plain, aug, tmp_path / "d0.json", tmp_path / "mined",
                    MineConfig(round=2, total_rounds=10, use_dlf=False, use_dcf=False))
     consistent = {(gt.scene_id[r], tuple(np.round(gt.boxes[r, :2], 3))) for r in rows[0::2]}
-    new = [r for r in read_table(tmp_path / "mined", "bank").to_pylist() if r["round_added"] == 2]
+    new = [r for r in read_bank_table(tmp_path / "mined").to_pylist() if r["round_added"] == 2]
     assert new, summary
     for r in new:
         assert (r["scene_id"], tuple(np.round([r["x"], r["y"]], 3))) in consistent
@@ -277,7 +278,7 @@ def test_unlabeled_scenes_go_through_the_loop(tmp_path, toy_data_dir):
     init_density(sparse, pred1, tmp_path / "d0.json", round_=1)
     plain = truth_predictions(sparse, tmp_path, "plain", round_=2, augment={"flip_x": True, "flip_y": False, "scale": 1.05, "rotation": 0.1})
     mine(sparse, sparse, plain, plain, tmp_path / "d0.json", tmp_path / "mined", MineConfig(round=2, total_rounds=4, use_dlf=False))
-    bank = read_table(tmp_path / "mined", "bank")
+    bank = read_bank_table(tmp_path / "mined")
     mined_scenes = set(bank.filter(np.asarray(bank.column("source").to_pylist()) == "pseudo").column("scene_id").to_pylist())
     assert mined_scenes & set(split["unlabeled"])
     nonms = truth_predictions(sparse, tmp_path, "nonms2", round_=2, score=0.05)

@@ -151,3 +151,15 @@ def test_schemas_folder_matches_code():
     for name in TABLES:
         on_disk = json.loads((folder / f"{name}.schema.json").read_text())
         assert on_disk == json.loads(schema.schema_as_json(name)), f"schemas/{name}.schema.json is stale: run `ss3dctl schemas`"
+
+
+def test_atomic_write_removes_what_a_killed_writer_left(tmp_path):
+    from ss3dctl.shards import atomic_write_json
+
+    stale = tmp_path / ".d0.json.x1y2z3.tmp"
+    stale.write_text("half")
+    other = tmp_path / ".other.json.x1y2z3.tmp"
+    other.write_text("not ours")
+    atomic_write_json(tmp_path / "d0.json", {"a": 1})
+    assert not stale.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.json.x1y2z3.tmp", "d0.json"]

@@ -25,7 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ss3dctl.errors import ConfigError, InputError
+from ss3dctl.errors import ConfigError, InputError, read_text_file
 from ss3dctl.eval.kitti_format import Calib, KittiLabels, camera_to_lidar_boxes, kitti_difficulty, read_calib, read_kitti_objects
 from ss3dctl.datasets.stats import shard_counts, stats_of
 from ss3dctl.executor import ExecutorConfig
@@ -186,12 +186,7 @@ def frame_ids(velodyne_dir: Path, split: Path | None = None) -> list[str]:
             raise InputError(f"{velodyne_dir}: no .bin point cloud files")
         return ids
     split = Path(split)
-    try:
-        text = split.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{split}: no such split file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{split}: unreadable split file ({type(exc).__name__})") from None
+    text = read_text_file(split, "split file", InputError)
     ids: list[str] = []
     seen: dict[str, int] = {}
     for lineno, line in enumerate(text.splitlines(), 1):

@@ -1,10 +1,10 @@
 """Training: ``pretrain`` (from scratch on a sparse or full dataset) and ``train`` (student/teacher
-rounds on composed scenes), both resumable and repeatable.
+rounds on composed or broken scenes), both resumable and repeatable.
 
 Per sample (deterministic in ``(seed, epoch, scene position)``): GT-sampling from the dataset's
-``bank`` (if present and enabled), then a random global augmentation; the detector collates and
-computes its loss (:class:`ss3dctl.detector.base.BaseDetector` hooks), so this loop is detector
-agnostic. AdamW with a one-cycle (or warm-up + cosine) schedule, gradient clipping.
+``bank`` or the bank given to ``train`` (if present and enabled), then a random global
+augmentation; the detector collates and computes its loss (:class:`ss3dctl.detector.base.BaseDetector`
+hooks), so this loop is detector agnostic. AdamW with a one-cycle (or warm-up + cosine) schedule, gradient clipping.
 
 A run folder holds::
 
@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from ss3dctl.dataset import boxes_by_scene, read_boxes, read_scenes, scene_shards
+from ss3dctl.detector.prefetch import Prefetch
 from ss3dctl.detector.base import (
     BaseDetector,
     Sample,
@@ -161,10 +162,18 @@ class _WorldPointsCache(InstancePool):
 
 
 def read_bank(dataset: Path) -> InstancePool | None:
-    """The ``bank`` table of a dataset as a GT-sampling pool (None when the dataset has none)."""
+    """The ``bank`` table of a dataset as a GT-sampling pool (None when the dataset has none).
+
+    The one place training reads a bank: pretrain (DATASET/bank) and ``train --bank`` (the round's
+    bank, TRAIN_SOURCE=broken+bank or both) both come through here. NOTE for the bank's storage
+    (issue 9 item 2, append-only with retired instances): whatever a round must no longer paste
+    (retired instances) has to be left out here, so training never pastes it: the resolved bank
+    of :func:`ss3dctl.tables.bank.read_bank_table` is the active one."""
+    from ss3dctl.tables.bank import read_bank_table
+
     if not has_table(dataset, "bank"):
         return None
-    pool = InstancePool.from_bank(read_table(dataset, "bank"))
+    pool = InstancePool.from_bank(read_bank_table(dataset))
     return _WorldPointsCache(**{f.name: getattr(pool, f.name) for f in dataclasses.fields(pool)})
 
 
@@ -185,8 +194,16 @@ class SceneSource:
     """Scenes of one or more datasets by position; shards are read on demand and kept in an LRU
     cache (all of them when the point clouds fit in ``cache_bytes``)."""
 
-    def __init__(self, datasets: Sequence[Path], cache_bytes: int = 3 << 30):
+    def __init__(self, datasets: Sequence[Path], cache_bytes: int = 3 << 30, bank: Path | None = None,
+                 scene_ids: frozenset[str] | None = None):
+        """``bank``: a folder whose bank every scene of every dataset is GT-sampled from (instead
+        of each dataset's own ``bank``); a folder without one is refused. ``scene_ids``: train on
+        these scenes only (pretrain: the labeled scenes of split.json); the others are never read."""
         self.datasets = [Path(d) for d in datasets]
+        self.scene_ids = None if scene_ids is None else frozenset(scene_ids)
+        shared = None if bank is None else read_bank(Path(bank))
+        if bank is not None and shared is None:
+            raise InputError(f"{bank}: holds no bank table to GT-sample from")
         self.entries: list[tuple[int, int, int]] = []  # (dataset, shard, row)
         self.shards: list[Path] = []
         self.shard_dataset: list[int] = []
@@ -198,17 +215,20 @@ class SceneSource:
                 raise InputError(f"{ds}: no such dataset folder")
             for path in scene_shards(ds):
                 table = read_shard(path, "scenes", columns=["scene_id", "num_points"])
-                counts = table.column("num_points").to_numpy()
+                ids = table.column("scene_id").to_pylist()
+                rows = [r for r, sid in enumerate(ids) if self.scene_ids is None or sid in self.scene_ids]
+                if not rows:
+                    continue
+                counts = table.column("num_points").to_numpy()[rows]
                 if (counts <= 0).any():
-                    sid = table.column("scene_id")[int(np.argmax(counts <= 0))].as_py()
-                    raise InputError(f"{path}: scene '{sid}' is empty (no points)")
+                    raise InputError(f"{path}: scene '{ids[rows[int(np.argmax(counts <= 0))]]}' is empty (no points)")
                 si = len(self.shards)
                 self.shards.append(path)
                 self.shard_dataset.append(di)
-                total_points += int(np.sum(table.column("num_points").to_numpy()))
-                self.entries.extend((di, si, r) for r in range(table.num_rows))
+                total_points += int(np.sum(counts))
+                self.entries.extend((di, si, r) for r in rows)
             self.boxes.append(boxes_by_scene(read_boxes(ds)))
-            self.banks.append(read_bank(ds))
+            self.banks.append(shared if bank is not None else read_bank(ds))
         if not self.entries:
             raise InputError(f"{', '.join(map(str, self.datasets))}: no scenes to train on")
         per_shard = max(1, total_points * 16 // max(len(self.shards), 1))
@@ -309,55 +329,6 @@ def ema_update(teacher: torch.nn.Module, student: torch.nn.Module, alpha: float)
         t.copy_(s)
 
 
-# ---------------------------------------------------------------- batches ahead of the model
-
-
-class _Prefetch:
-    """Iterate ``make(k)`` for k in range(n) with a background thread ``depth`` batches ahead, so the
-    numpy/numba data preparation (which releases the GIL) overlaps the model's step. The batches
-    come in order, so training is exactly what it is without it; an exception raised while making
-    a batch is raised again here, and ``close`` stops the thread."""
-
-    def __init__(self, make, n: int, depth: int):
-        import queue
-        import threading
-
-        self._queue: "queue.Queue" = queue.Queue(maxsize=max(1, depth))
-        self._stop = threading.Event()
-        self._n = n
-        self._thread = threading.Thread(target=self._run, args=(make,), name="ss3dctl-batches", daemon=True)
-        self._thread.start()
-
-    def _run(self, make) -> None:
-        import queue
-
-        for k in range(self._n):
-            try:
-                item = (True, make(k))
-            except BaseException as exc:  # handed to the consumer, which raises it
-                item = (False, exc)
-            while not self._stop.is_set():
-                try:
-                    self._queue.put(item, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            if self._stop.is_set() or not item[0]:
-                return
-
-    def __iter__(self):
-        for _ in range(self._n):
-            ok, value = self._queue.get()
-            if not ok:
-                self.close()
-                raise value
-            yield value
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join()
-
-
 # ---------------------------------------------------------------- the loop
 
 
@@ -381,11 +352,18 @@ def _make_scheduler(optimizer, config: TrainConfig, total_steps: int):
 _RUNTIME_KEYS = ("num_workers", "prefetch", "device")
 
 
-def _identity(kind: str, detector: BaseDetector, datasets, init, config: TrainConfig) -> dict:
+def _identity(kind: str, detector: BaseDetector, datasets, init, config: TrainConfig, bank: Path | None = None,
+              scene_ids: frozenset[str] | None = None) -> dict:
     cfg = config.to_dict()
     for key in _RUNTIME_KEYS:  # how the run is executed, not what it computes
         cfg.pop(key, None)
-    return {
+    if scene_ids is not None:  # trained on a subset of the scenes (the labeled ones): which, recorded
+        import hashlib
+
+        digest = hashlib.sha256("\n".join(sorted(scene_ids)).encode()).hexdigest()
+        cfg = {**cfg, "scenes_only": {"count": len(scene_ids), "sha256": digest}}
+    # Only a run that samples from a --bank records it, so the identity of every other run is unchanged.
+    return ({"bank": str(Path(bank).resolve())} if bank is not None else {}) | {
         "kind": kind,
         "datasets": [str(Path(d).resolve()) for d in datasets],
         "init": None if init is None else str(Path(init).resolve()),
@@ -396,16 +374,19 @@ def _identity(kind: str, detector: BaseDetector, datasets, init, config: TrainCo
 
 
 def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path, config: TrainConfig,
-                 init: Path | None = None, kind: str | None = None) -> dict:
+                 init: Path | None = None, kind: str | None = None, bank: Path | None = None,
+                 scene_ids: frozenset[str] | None = None) -> dict:
     """Train ``detector`` on ``datasets`` into ``run_dir``. With ``init`` (a checkpoint file, or a
     run folder holding student.pt and teacher.pt) student and teacher start from it and the
-    teacher follows the student by EMA; without, the teacher is a copy of the final student."""
+    teacher follows the student by EMA; without, the teacher is a copy of the final student.
+    With ``bank`` (a folder holding a bank) every scene is GT-sampled from that bank at every step.
+    With ``scene_ids`` only those scenes are trained on."""
     kind = kind or ("train" if init is not None else "pretrain")
     run_dir = Path(run_dir)
     datasets = [Path(d) for d in datasets]
     if not datasets:
         raise InputError("train: no datasets given")
-    ident = _identity(kind, detector, datasets, init, config)
+    ident = _identity(kind, detector, datasets, init, config, bank, scene_ids)
     cfg_path = run_dir / "train_config.json"
     if cfg_path.exists():
         try:
@@ -425,7 +406,7 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
     from ss3dctl.detector.base import resolve_device
 
     device = resolve_device(config.device)  # a bad --device is refused before anything is written
-    source = SceneSource(datasets)  # checks the inputs before anything is written
+    source = SceneSource(datasets, bank=bank, scene_ids=scene_ids)  # checks the inputs before anything is written
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(cfg_path, ident)
 
@@ -486,7 +467,7 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
             loader = torch.utils.data.DataLoader(data, batch_size=None, shuffle=False, num_workers=config.num_workers,
                                                  persistent_workers=False, prefetch_factor=2)
         elif config.prefetch > 0:
-            loader = _Prefetch(data.__getitem__, len(data), config.prefetch)
+            loader = Prefetch(data.__getitem__, len(data), config.prefetch)
         else:
             loader = (data[k] for k in range(len(data)))
         student.module.train()
@@ -517,7 +498,7 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
                     parts_sum[k] = parts_sum.get(k, 0.0) + v
                 bar.set_postfix(loss=f"{total / count:.3f}")
         finally:
-            if isinstance(loader, _Prefetch):
+            if isinstance(loader, Prefetch):
                 loader.close()
         bar.close()
         seconds = time.time() - t0
@@ -573,17 +554,19 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
     return summary
 
 
-def pretrain(dataset: Path, run_dir: Path, config: TrainConfig = TrainConfig()) -> dict:
+def pretrain(dataset: Path, run_dir: Path, config: TrainConfig = TrainConfig(), scene_ids: frozenset[str] | None = None) -> dict:
     """Train from scratch on ``dataset`` (targets DATASET/boxes, GT-sampling from DATASET/bank);
-    writes RUN_DIR/{student,teacher}.pt (teacher = the same weights) and train_log.jsonl."""
+    writes RUN_DIR/{student,teacher}.pt (teacher = the same weights) and train_log.jsonl. With
+    ``scene_ids`` only those scenes (steps/pretrain.py passes the labeled scenes of split.json)."""
     detector = config.build_detector()
-    return fit_detector(detector, [Path(dataset)], run_dir, config, init=None, kind="pretrain")
+    return fit_detector(detector, [Path(dataset)], run_dir, config, init=None, kind="pretrain", scene_ids=scene_ids)
 
 
-def train(datasets: Sequence[Path], run_dir: Path, init: Path, config: TrainConfig = TrainConfig()) -> dict:
-    """Train the student on (composed) ``datasets`` starting from ``init`` (a checkpoint, or a run
-    folder with student.pt/teacher.pt); the teacher follows by EMA after every step. The detector
-    architecture comes from the checkpoint; ``config.precision`` applies."""
+def train(datasets: Sequence[Path], run_dir: Path, init: Path, config: TrainConfig = TrainConfig(), bank: Path | None = None) -> dict:
+    """Train the student on (composed, or broken) ``datasets`` starting from ``init`` (a checkpoint,
+    or a run folder with student.pt/teacher.pt); the teacher follows by EMA after every step. With
+    ``bank``, every scene is GT-sampled from that folder's bank at every step (``config.gt_sampling``
+    targets). The detector architecture comes from the checkpoint; ``config.precision`` applies."""
     init = Path(init)
     ckpt_path = init / "student.pt" if init.is_dir() else init
     ckpt = read_checkpoint(ckpt_path)
@@ -594,4 +577,4 @@ def train(datasets: Sequence[Path], run_dir: Path, init: Path, config: TrainConf
         raise InputError(f"{ckpt_path}: checkpoint is of detector '{ckpt.detector}', the train config names '{config.detector}'")
     if isinstance(datasets, (str, Path)):
         datasets = [datasets]
-    return fit_detector(detector, [Path(d) for d in datasets], run_dir, config, init=init, kind="train")
+    return fit_detector(detector, [Path(d) for d in datasets], run_dir, config, init=init, kind="train", bank=bank)

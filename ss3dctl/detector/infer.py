@@ -45,7 +45,10 @@ class PredictConfig:
     nms: bool = True
     nms_iou: float | tuple[float, ...] = 0.1  # one value, or one per class (Car, Pedestrian, Cyclist)
     max_dets: int = 100  # per scene, with NMS
-    nonms_max_dets: int = 500  # per scene, without NMS (highest scores first)
+    # Per scene without NMS (highest scores first); None: no cap, every box above the threshold (tau_low).
+    # A cap of 500 bound on crowded scenes (issue 9: 492 boxes a scene on average), so the cap, not
+    # tau_low, decided what break-background deleted.
+    nonms_max_dets: int | None = None
     augment_seed: int | None = None
     augment: AugmentConfig = AugmentConfig()
     batch_size: int = 4
@@ -58,7 +61,7 @@ class PredictConfig:
             object.__setattr__(self, "nms_iou", tuple(float(v) for v in self.nms_iou))
         if not 0.0 <= self.score_thresh < 1.0:
             raise ConfigError(f"predict: score_thresh must be in [0, 1), got {self.score_thresh}")
-        if self.batch_size < 1 or self.max_dets < 1 or self.nonms_max_dets < 1:
+        if self.batch_size < 1 or self.max_dets < 1 or (self.nonms_max_dets is not None and self.nonms_max_dets < 1):
             raise ConfigError("predict: batch_size, max_dets and nonms_max_dets must be >= 1")
 
 

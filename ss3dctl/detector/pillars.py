@@ -15,8 +15,9 @@ Pipeline for a batch of point clouds:
    (``pillar_ops.pillar_max``: numba kernels on CPU), a 2D CNN (strided blocks, upsample + concat to the head stride),
    a heatmap head (focal loss on Gaussian targets) and a regression head (L1 at the centres).
 3. ``detect``: sigmoid heatmap, 3x3 max-pool peak extraction, top-K, score threshold, per-class
-   rotated NMS. With ``nms=False`` neither the peak suppression nor NMS is applied (every cell above
-   the threshold is a detection: the near-duplicates background mining wants).
+   rotated NMS. With ``nms=False`` neither the peak suppression nor NMS nor the top-K is applied
+   (every cell above the threshold is a detection: the near-duplicates background mining wants;
+   ``max_dets=None`` keeps all of them).
 
 bf16 autocast + channels_last are used where the CPU has bf16 support (``precision="auto"``), fp32
 elsewhere. Setting ``detector.device = "cuda"`` moves the weights; the batches follow in ``forward``
@@ -508,8 +509,12 @@ class PillarDetector(BaseDetector):
         else:
             cand = heat
         b, _, oh, ow = heat.shape
-        k = min(c.pre_max, n_cls * oh * ow)
-        scores, idx = cand.reshape(b, -1).topk(k, dim=1)
+        flat = cand.reshape(b, -1)
+        if nms:
+            k = min(c.pre_max, n_cls * oh * ow)
+        else:  # every cell above the threshold: no top-K cap on the near-duplicates
+            k = int((flat > score_thresh).sum(dim=1).max()) if b else 0
+        scores, idx = flat.topk(k, dim=1)
         if isinstance(nms_iou, (int, float)):
             ious = [float(nms_iou)] * n_cls
         else:

@@ -23,7 +23,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ss3dctl.errors import InputError
+from ss3dctl.errors import InputError, read_text_file
 
 __all__ = [
     "DONT_CARE",
@@ -133,12 +133,7 @@ def _as_calib(calib) -> Calib:
 def read_calib(path: Path) -> Calib:
     """Read a KITTI calib text file (``KEY: v v v ...`` per line). P2, R0_rect, Tr_velo_to_cam required."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise KittiFormatError(f"{path}: no such calib file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KittiFormatError(f"{path}: unreadable calib file ({type(exc).__name__})") from None
+    text = read_text_file(path, "calib file", KittiFormatError)
     alias = {name: key for key, (_, names) in _CALIB_KEYS.items() for name in (key, *names)}
     found: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(text.splitlines(), 1):
@@ -313,12 +308,7 @@ def read_kitti_objects(path: Path, with_score: bool = False, ignore_extra: bool 
     ``DontCare`` rows are kept (their 3D fields may be placeholders, their 2D box must be finite).
     Checks: field count, numbers, integer occlusion in -1..3, finite values and positive sizes."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise KittiFormatError(f"{path}: no such label file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise KittiFormatError(f"{path}: unreadable label file ({type(exc).__name__})") from None
+    text = read_text_file(path, "label file", KittiFormatError)
     want = LABEL_FIELDS + 1 if with_score else LABEL_FIELDS
     names: list[str] = []
     rows: list[list[float]] = []

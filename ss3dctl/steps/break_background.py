@@ -3,7 +3,8 @@
 For every scene: take the teacher's predictions made with NMS off and score threshold tau_low
 (0.01), delete every point inside any predicted box (optionally enlarged by a margin) and inside any
 of the scene's bank boxes, then put back the points of the scene's bank instances (the sparse
-annotation and the instances mined so far). What remains outside the bank instances is background
+annotation and the instances mined so far and not retired: the resolved bank of
+:func:`ss3dctl.tables.bank.resolve_bank`). What remains outside the bank instances is background
 the detector has no reason to call foreground: reliable background.
 
 Output: ``OUT/scenes`` (the broken scenes) and ``OUT/boxes`` (their bank boxes), aligned with the
@@ -24,7 +25,7 @@ from ss3dctl.pipeline import PipelineStep, Task, aligned_shards, run_step
 from ss3dctl.tables.boxes import boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
-from ss3dctl.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
+from ss3dctl.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 TAU_LOW = 0.01
 
@@ -38,71 +39,17 @@ class BackgroundConfig:
     teacher_id: str | None = None  # model id the predictions must carry
 
 
-def load_bank(bank_dir: Path, scene_ids: set[str] | None = None) -> InstancePool:
-    """The instance bank of ``bank_dir``; refuses a bank holding scenes not in ``scene_ids``."""
-    table = read_table(Path(bank_dir), "bank")
-    if scene_ids is not None and table.num_rows:
-        foreign = set(table.column("scene_id").to_pylist()) - scene_ids
-        if foreign:
-            raise InputError(f"{bank_dir}: bank holds instances of scene '{sorted(foreign)[0]}' which is not in this dataset")
-    return InstancePool.from_bank(table)
+def load_bank(bank_dir: Path) -> InstancePool:
+    """The active instance bank of ``bank_dir`` (resolved: its base chain followed, retired instances
+    left out) as a GT-sampling pool."""
+    from ss3dctl.tables.bank import read_bank_table
 
-
-@dataclass(frozen=True)
-class BankIndex:
-    """What a step needs to know of a bank before its shards run, read without the points."""
-
-    shards: tuple[tuple[Path, ...], ...]  # per scenes shard: the bank shards that can hold its scenes' instances
-    instances: int
-    max_round: int  # -1 for an empty bank
+    return InstancePool.from_bank(read_bank_table(Path(bank_dir)))
 
 
 def scene_ids_by_shard(scene_files) -> list[list[str]]:
     """The scene ids of each scenes shard (the key column only)."""
     return [read_shard(Path(p), "scenes", columns=["scene_id"]).column("scene_id").to_pylist() for p in scene_files]
-
-
-def index_bank(bank_dir: Path, scene_files, shard_ids: list[list[str]]) -> BankIndex:
-    """Check the whole bank of ``bank_dir`` one shard at a time without its points (values of every
-    other column, scenes all in the dataset, ``instance_id`` unique across shards), so nothing is
-    written for a bad bank and no step holds all of it. Bank shard ``i`` serves scenes shard ``i``
-    when the bank is laid out like the scenes (what sparsify and mine write: same names, each shard
-    holding only that scenes shard's instances); otherwise every scenes shard reads every bank
-    shard, filtered by scene. The points are validated where a shard reads them."""
-    from ss3dctl.tables.common import check_unique_across
-    from ss3dctl.tables.registry import TABLES
-
-    import pyarrow.compute as pc
-
-    files = list_shards(Path(bank_dir), "bank")
-    all_ids = set().union(*map(set, shard_ids))
-    aligned = [p.name for p in files] == [Path(p).name for p in scene_files]
-    columns = [c for c in TABLES["bank"].names if c != "points"]
-    keys, instances, max_round = [], 0, -1
-    for k, path in enumerate(files):
-        table = read_shard(path, "bank", columns=columns)
-        ids = set(pc.unique(table.column("scene_id")).to_pylist())
-        foreign = ids - all_ids
-        if foreign:
-            raise InputError(f"{bank_dir}: bank holds instances of scene '{sorted(foreign)[0]}' which is not in this dataset")
-        aligned = aligned and ids <= set(shard_ids[k])
-        keys.append((str(path), table.select(["instance_id"])))
-        instances += table.num_rows
-        if table.num_rows:
-            max_round = max(max_round, int(pc.max(table.column("round_added")).as_py()))
-    check_unique_across(keys, "bank")
-    shards = tuple((p,) for p in files) if aligned else tuple(tuple(files) for _ in scene_files)
-    return BankIndex(shards, instances, max_round)
-
-
-def read_bank_rows(files, scene_ids) -> "pa.Table":
-    """The bank rows of ``scene_ids`` in ``files`` (shard order, then row order: the order of the whole bank)."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
-    wanted = pa.array(sorted(set(scene_ids)), pa.string())
-    parts = [t.filter(pc.is_in(t.column("scene_id"), value_set=wanted)) for t in (read_shard(Path(p), "bank") for p in files)]
-    return pa.concat_tables(parts)
 
 
 def break_scene(scene: Scene, pred_boxes: np.ndarray, pool: InstancePool, rows: np.ndarray, margin: float) -> tuple[np.ndarray, int, int]:
@@ -132,6 +79,7 @@ class BreakBackgroundStep(PipelineStep):
         self.round = config.round
 
     def prepare(self) -> None:
+        from ss3dctl.tables.bank import resolve_bank
         from ss3dctl.tables.predictions import scan_predictions
 
         self.inputs = [verify_folder(self.dataset), verify_folder(self.predictions), verify_folder(self.bank)]
@@ -143,9 +91,11 @@ class BreakBackgroundStep(PipelineStep):
         unknown = pred_ids - all_ids
         if unknown:
             raise InputError(f"{self.predictions}: predictions for scene '{sorted(unknown)[0]}' which is not in {self.dataset}")
-        self.bank_files = index_bank(self.bank, self.scene_files, shard_ids).shards  # refuses a bad bank before anything is written
+        # The resolved bank (base chain followed, retired instances out), refused before anything is written if bad.
+        self.resolved = resolve_bank(self.bank, self.scene_files, shard_ids)
+        self.extra_roots = self.resolved.folders
         self.pred_files = aligned_shards(self.predictions, "predictions", self.scene_files)
-        self.bank_digest = self.inputs[2].table_digest("bank")
+        self.bank_digest = self.resolved.digest
 
     def settings(self) -> dict:
         c = self.config
@@ -161,7 +111,7 @@ class BreakBackgroundStep(PipelineStep):
 
         c = self.config
         scene_table = read_shard(Path(task.inputs[0]), "scenes")
-        pool, by_scene = _pool_by_scene(read_bank_rows(self.bank_files[task.index], scene_table.column("scene_id").to_pylist()))
+        pool, by_scene = _pool_by_scene(self.resolved.rows(task.index, scene_table.column("scene_id").to_pylist()))
         preds = load_predictions(self.predictions, frame="original", round_=c.round, min_score=c.score_thresh, model_id=c.teacher_id,
                                  shards=[Path(p) for p in task.inputs[1:]])
         totals = {"scenes": 0, "points_before": 0, "points_after": 0, "points_deleted": 0, "points_restored": 0,

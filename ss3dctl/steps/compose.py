@@ -1,6 +1,6 @@
 """``compose``: confident fully-annotated scene generation (SS3D++ Sec. "Scene Generation").
 
-GT-sampling from the whole instance bank into the broken scenes of ``break-background``: every
+GT-sampling from the whole (resolved, active) instance bank into the broken scenes of ``break-background``: every
 broken scene yields ``variants`` composed scenes, each with its own seeded draw of bank instances
 (per-class targets, a minimum point count, BEV-overlap rejection, scene points under a pasted box
 removed). The composed scene's box list is complete by construction: its bank instances plus the
@@ -49,7 +49,8 @@ class ComposeStep(PipelineStep):
         self.round = config.round
 
     def prepare(self) -> None:
-        from ss3dctl.steps.break_background import index_bank, scene_ids_by_shard
+        from ss3dctl.steps.break_background import scene_ids_by_shard
+        from ss3dctl.tables.bank import resolve_bank
 
         if self.config.variants < 1:
             raise InputError(f"--variants must be >= 1, got {self.config.variants}")
@@ -62,8 +63,9 @@ class ComposeStep(PipelineStep):
         if [p.name for p in self.scene_files] != [p.name for p in self.box_files]:
             raise InputError(f"{self.broken}: scenes and boxes shards are not aligned")
         # Checked without its points (they are validated where a worker loads the pool, once).
-        self.bank_instances = index_bank(self.bank, self.scene_files, scene_ids_by_shard(self.scene_files)).instances
-        self.bank_digest = self.inputs[1].table_digest("bank")
+        # The resolved bank (base chain followed; retired instances are never pasted).
+        resolved = resolve_bank(self.bank, self.scene_files, scene_ids_by_shard(self.scene_files))
+        self.bank_instances, self.bank_digest, self.extra_roots = resolved.instances, resolved.digest, resolved.folders
 
     def settings(self) -> dict:
         c = self.config

@@ -3,7 +3,10 @@
 A map over the dataset's scenes shards (points inside the pretrained detector's boxes, summed per
 class in each shard, on any executor) and a reduce to the mean per class, written to one JSON file.
 A class the detector never predicted above ``min_score`` falls back to the mean point count of its
-annotated bank instances (the sparse annotations), so the curriculum still has a start.
+annotated boxes (the sparse annotations), and one with neither starts at d_min; no d0 is below its
+class's d_min (:func:`ss3dctl.curriculum.floor_d0`), so the curriculum starts at or above where it
+ends and never rises. The file records the detector's own mean (``d0_detected``) and where each d0
+came from (``d0_source``).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ss3dctl.curriculum import DEFAULT_D_MIN
 from ss3dctl.executor import ExecutorConfig, execute
 from ss3dctl.tables.common import CLASSES
 
@@ -51,12 +55,16 @@ def shard_density(task: DensityTask) -> dict:
 
 
 def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: float = 0.3, round_: int | None = None,
-                 executor: ExecutorConfig = ExecutorConfig()) -> dict:
-    """d0 per class: the mean points inside the pretrained detector's boxes; writes ``out_path``."""
+                 executor: ExecutorConfig = ExecutorConfig(), d_min=DEFAULT_D_MIN) -> dict:
+    """d0 per class: the mean points inside the pretrained detector's boxes (floored, see the module
+    docstring); writes ``out_path``."""
+    from ss3dctl.curriculum import check_density_config, floor_d0
     from ss3dctl.pipeline import aligned_shards
     from ss3dctl.tables.predictions import scan_predictions
     from ss3dctl.shards import atomic_write_json, list_shards, read_table, verify_folder
 
+    check_density_config(d_min, 1.0)
+    d_min = {c: float(v) for c, v in dict(d_min).items()}
     dataset, predictions = Path(dataset), Path(predictions)
     verify_folder(dataset)
     verify_folder(predictions)
@@ -70,19 +78,26 @@ def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: fl
         for c in CLASSES:
             totals[c][0] += sums[c][0]
             totals[c][1] += sums[c][1]
-    d0 = {c: (totals[c][0] / totals[c][1]) if totals[c][1] else float("nan") for c in CLASSES}
-    fallback_used = []
-    bank = read_table(dataset, "bank", columns=["label", "num_points"], required=False)  # the counts, not the points
+    detected = {c: (totals[c][0] / totals[c][1]) if totals[c][1] else None for c in CLASSES}
+    annotated = annotated_density(read_table(dataset, "boxes", columns=["label", "num_points"], required=False))
+    d0, source = {}, {}
     for c in CLASSES:
-        if not np.isfinite(d0[c]):
-            if bank.num_rows:
-                lbl = np.asarray(bank.column("label").to_pylist(), dtype=object)
-                n = bank.column("num_points").to_numpy()[lbl == c]
-                d0[c] = float(n.mean()) if len(n) else 0.0
-            else:
-                d0[c] = 0.0
-            fallback_used.append(c)
-    result = {"step": STEP, "d0": d0, "boxes": {c: totals[c][1] for c in CLASSES}, "min_score": min_score,
-              "fallback_to_bank": fallback_used, "predictions": str(predictions)}
+        d0[c], source[c] = floor_d0(detected[c], annotated[c], d_min[c])
+    result = {"step": STEP, "d0": d0, "d0_source": source, "d0_detected": detected, "d0_annotated": annotated, "d_min": d_min,
+              "boxes": {c: totals[c][1] for c in CLASSES}, "min_score": min_score,
+              "fallback_to_bank": [c for c in CLASSES if detected[c] is None], "predictions": str(predictions)}
     atomic_write_json(Path(out_path), result)
     return result
+
+
+def annotated_density(boxes) -> dict[str, float | None]:
+    """Mean points inside the annotated boxes of each class (boxes with points only; None: no such box)."""
+    out = {c: None for c in CLASSES}
+    if boxes is None or boxes.num_rows == 0:
+        return out
+    labels = np.asarray(boxes.column("label").to_pylist(), dtype=object)
+    counts = boxes.column("num_points").to_numpy(zero_copy_only=False).astype(np.float64)
+    for c in CLASSES:
+        n = counts[(labels == c) & (counts > 0)]
+        out[c] = float(n.mean()) if len(n) else None
+    return out

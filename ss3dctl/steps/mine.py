@@ -1,7 +1,9 @@
 """``mine``: confident missing-annotated instance mining (SS3D++ Algorithm 2; rounds t > 1).
 
-Candidates are the teacher's plain predictions on P_i that do not overlap an annotated box or an
-instance already in the bank. Three criteria, each switchable for ablations, select among them:
+Candidates are the teacher's plain predictions on P_i (score >= ``min_score``, a class). The
+per-class thresholds come from the histograms of *all* of the round's candidates; a candidate that
+overlaps an annotated box or an instance the bank keeps (BEV IoU > ``overlap_iou``) is then not
+new and is dropped. Three criteria, each switchable for ablations, select among them:
 
 - DLF, dynamic loss-based filtering: the candidate's classification loss must be below lambda_u,
   set per class at the histogram breakpoint of the candidates' losses;
@@ -9,7 +11,8 @@ instance already in the bank. Three criteria, each switchable for ablations, sel
   augmentation A, A(r), is paired with the best-overlapping same-class prediction on A(P_i), r~;
   the regression loss 1 - IoU3D(A(r), r~) must be below lambda_v, set per class the same way;
 - DCF, density-aware curriculum filtering: the candidate must hold at least
-  lambda_k(t) = max(d_min, d0 - (d0 - d_min) t / T_down) points, T_down = 4/5 of the rounds.
+  lambda_k(t) = max(d_min, d0 - (d0 - d_min) t / T_down) points, T_down = ``down_fraction`` (4/5)
+  of the rounds, d_min per class; lambda_k never rises (ss3dctl.curriculum.density_threshold).
 
 Each adaptive threshold is capped by an absolute bound (``max_cls_loss``, ``max_reg_loss``): the
 breakpoint follows the teacher's loss distribution, and a weak teacher's distribution is a broad
@@ -18,7 +21,11 @@ hump whose steepest fall can sit far to the right, admitting nearly every candid
 augmented twin at IoU >= 0.5. A strong teacher's breakpoints lie below them, so they do not bind.
 
 Selected instances join the bank with their points in the box frame, the round, the score and each
-criterion's value; nothing already in the bank is replaced or dropped, so the bank only grows.
+criterion's value. Before that the round's teacher re-checks every mined bank instance with the same
+criteria (``revise``, :mod:`ss3dctl.bank_revision`); those it no longer supports are retired, so they
+no longer block candidates. The bank is append-only: ``OUT/bank`` holds only this round's instances
+(shards aligned with the scenes), ``OUT/retired`` this round's retirements, and ``OUT/bank/_base.json``
+names the bank of round t-1 it grew from (:func:`ss3dctl.tables.bank.resolve_bank` reads the chain).
 """
 
 from __future__ import annotations
@@ -39,7 +46,9 @@ from ss3dctl.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, ali
 from ss3dctl.shards import shard_name
 from ss3dctl.tables.common import boxes_from_table
 
-DEFAULT_D_MIN: tuple[tuple[str, float], ...] = (("Car", 10.0), ("Pedestrian", 5.0), ("Cyclist", 5.0))
+from ss3dctl.curriculum import DEFAULT_D_MIN, DOWN_FRACTION, check_density_config  # the DCF defaults live there
+from ss3dctl.guards import GuardConfig  # the clutter and weak-teacher guards (issue 9)
+from ss3dctl.bank_revision import count_retired, merge_counts, overlaps_known  # the bank's self-correction (issue 9)
 
 
 @dataclass(frozen=True)
@@ -56,7 +65,10 @@ class MineConfig:
     overlap_iou: float = 0.1  # BEV IoU above which a candidate is "already known"
     bins: int = 20
     d_min: tuple[tuple[str, float], ...] = DEFAULT_D_MIN
-    down_fraction: float = 0.8
+    down_fraction: float = DOWN_FRACTION  # T_down = down_fraction * total_rounds
+    guards: GuardConfig = GuardConfig()  # clutter guard and weak-teacher guard (ss3dctl.guards)
+    revise: bool = True  # re-check every mined bank instance with this round's teacher, retire the unsupported (ss3dctl.bank_revision)
+    revise_iou: float = 0.5  # 3D IoU at which a same-class candidate supports a bank instance
 
 
 @dataclass
@@ -141,7 +153,7 @@ def shard_candidates(scenes, known: dict[str, list[np.ndarray]], plain: dict, au
 
 def select(cand: Candidates, d0: dict[str, float], config: MineConfig) -> tuple[np.ndarray, dict]:
     """Boolean mask of selected candidates and the per-class thresholds/histograms behind it."""
-    from ss3dctl.curriculum import density_threshold, histogram_breakpoint
+    from ss3dctl.curriculum import density_schedule, density_threshold, histogram_breakpoint
 
     labels = np.asarray(cand.label, dtype=object)
     loss = np.asarray(cand.cls_loss, np.float64)
@@ -156,7 +168,7 @@ def select(cand: Candidates, d0: dict[str, float], config: MineConfig) -> tuple[
         entry = {"candidates": int(m.sum())}
         dlf = histogram_breakpoint(loss[m], bins=config.bins, value_range=(0.0, loss_hi))
         dcs = histogram_breakpoint(reg[m], bins=config.bins, value_range=(0.0, 1.0))
-        lam_k = density_threshold(d0[c], d_min.get(c, 5.0), config.round, config.total_rounds, config.down_fraction)
+        lam_k = density_threshold(d0[c], d_min[c], config.round, config.total_rounds, config.down_fraction)
         lam_u = min(dlf.threshold, config.max_cls_loss)
         lam_v = min(dcs.threshold, config.max_reg_loss)
         pass_u = loss < lam_u
@@ -166,7 +178,9 @@ def select(cand: Candidates, d0: dict[str, float], config: MineConfig) -> tuple[
                         "passed": int((m & pass_u).sum()), "histogram": dlf.to_dict()}
         entry["dcs"] = {"enabled": config.use_dcs, "lambda_v": lam_v, "breakpoint": dcs.threshold, "capped": bool(dcs.threshold > lam_v),
                         "passed": int((m & pass_v).sum()), "histogram": dcs.to_dict()}
-        entry["dcf"] = {"enabled": config.use_dcf, "lambda_k": lam_k, "d0": d0[c], "d_min": d_min.get(c, 5.0), "passed": int((m & pass_k).sum())}
+        entry["dcf"] = {"enabled": config.use_dcf, "lambda_k": lam_k, "d0": d0[c], "d_min": d_min[c], "passed": int((m & pass_k).sum()),
+                        "down_fraction": config.down_fraction,
+                        "schedule": density_schedule(d0[c], d_min[c], config.total_rounds, config.down_fraction)}
         mask = m.copy()
         if config.use_dlf:
             mask &= pass_u
@@ -275,9 +289,11 @@ def _candidates_of(table, with_points: bool = True) -> Candidates:
 
 class MineStep(PipelineStep):
     """``mine`` on the step engine. Map: candidates of scenes shard ``i`` (``_candidates``); reduce:
-    per-class histograms and thresholds over all candidates (``thresholds.json``); map: select,
-    suppress overlaps and write bank shard ``i`` = the previous bank's instances of those scenes plus
-    the new ones. Every shard is keyed by all inputs (thresholds are step-wide)."""
+    per-class histograms and thresholds over all candidates (``thresholds.json``); map: retire the
+    mined instances of those scenes the teacher no longer supports (``retired`` shard ``i``), drop
+    candidates overlapping what the bank keeps, select, suppress overlaps and write bank shard ``i``
+    = the new instances only (the earlier ones stay in the base bank, ``bank/_base.json``). Every
+    shard is keyed by all inputs (thresholds are step-wide)."""
 
     name = "mine"
 
@@ -292,20 +308,23 @@ class MineStep(PipelineStep):
         from ss3dctl.pipeline import file_sha256
         from ss3dctl.tables.predictions import scan_predictions
         from ss3dctl.shards import list_shards, verify_folder
-        from ss3dctl.steps.break_background import index_bank, scene_ids_by_shard
+        from ss3dctl.steps.break_background import scene_ids_by_shard
+        from ss3dctl.tables.bank import resolve_bank
 
         config = self.config
+        check_density_config(config.d_min, config.down_fraction)
         if config.round < 2:
             raise StepOrderError(f"mine runs from round 2 on (the paper mines nothing in round 1), got --round {config.round}")
         self.inputs = [verify_folder(p) for p in (self.dataset, self.bank, self.plain, self.aug)]
         self.scene_files = list_shards(self.dataset, "scenes")
         shard_ids = scene_ids_by_shard(self.scene_files)
         scene_ids = set().union(*map(set, shard_ids))
-        bank = index_bank(self.bank, self.scene_files, shard_ids)  # the whole bank checked, its points never held
+        # The resolved bank (base chain followed, retired instances out): the whole of it checked, its points never held.
+        self.resolved = bank = resolve_bank(self.bank, self.scene_files, shard_ids)
         if bank.max_round >= config.round:
             raise StepOrderError(f"{self.bank}: bank already holds instances of round {bank.max_round}; "
                                  f"mine round {config.round} needs the bank of round {config.round - 1}")
-        self.bank_before, self.bank_files = bank.instances, bank.shards
+        self.bank_before, self.extra_roots = bank.instances, bank.folders
         self.d0 = read_d0(self.d0_path)
         self.input_files = dict([file_sha256(self.d0_path, "initial density d0")])
         # Folder-wide prediction checks from the key columns; each shard reads (and validates) its own rows.
@@ -321,22 +340,26 @@ class MineStep(PipelineStep):
         self.box_files = aligned_shards(self.dataset, "boxes", self.scene_files)
         self.plain_files = aligned_shards(self.plain, "predictions", self.scene_files)
         self.aug_files = aligned_shards(self.aug, "predictions", self.scene_files)
-        self.bank_digest = self.inputs[1].table_digest("bank")
+        self.bank_digest = bank.digest
         self.global_digest = json_digest([self.bank_digest, self.inputs[2].table_digest("predictions"),
                                           self.inputs[3].table_digest("predictions"), self.inputs[0].table_digest("boxes"),
                                           self.inputs[0].table_digest("scenes"), sorted(self.input_files.values())])
 
     def settings(self) -> dict:
-        return {**{k: v for k, v in vars(self.config).items()}, "inputs": self.global_digest}
+        from dataclasses import asdict
+
+        return {**asdict(self.config), "inputs": self.global_digest}
 
     def tasks(self) -> list[Task]:
-        return [Task(i, ((0, f"bank/{shard_name(i)}"),), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
+        return [Task(i, ((0, f"bank/{shard_name(i)}"), (0, f"retired/{shard_name(i)}")), inputs=(str(p),))
+                for i, p in enumerate(self.scene_files)]
 
     def candidate_tasks(self) -> list[Task]:
         return [Task(i, ((0, f"{CANDIDATES}/{shard_name(i)}"),), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
 
     # phase 1 (the candidate phase runs this through pipeline.CandidatePhase)
     def run_candidates(self, task: Task) -> dict:
+        from ss3dctl.guards import annotated_boxes, shard_guard_data, write_guard_data
         from ss3dctl.tables.predictions import load_predictions
         from ss3dctl.tables.scenes import scenes_from_arrow
         from ss3dctl.shards import read_shard, write_parquet
@@ -344,38 +367,46 @@ class MineStep(PipelineStep):
         i, config = task.index, self.config
         ids = read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
         wanted = set(ids)
-        known: dict[str, list[np.ndarray]] = {}
-        for table in [read_shard(p, "boxes") for p in self.box_files[i]] + [self._previous_bank(i, wanted)]:
-            for sid, box in zip(table.column("scene_id").to_pylist(), boxes_from_table(table)):
-                if sid in wanted:
-                    known.setdefault(sid, []).append(box)
+        box_tables = [read_shard(p, "boxes") for p in self.box_files[i]]
         plain = load_predictions(self.plain, frame="original", round_=config.round, model_id=config.teacher_id, shards=self.plain_files[i])
         aug = load_predictions(self.aug, frame="augmented", round_=config.round, model_id=config.teacher_id, shards=self.aug_files[i])
         scenes = [s for s in scenes_from_arrow(read_shard(Path(task.inputs[0]), "scenes")) if plain.get(s.scene_id) is not None]
-        cand, dropped = shard_candidates(scenes, known, plain, aug, config)
+        # Every prediction is a candidate here, those overlapping an annotation or a bank instance
+        # included: the thresholds come from the histograms of all of the round's candidates, and
+        # the overlap rule is applied after the bank's revision (phase 2).
+        cand, dropped = shard_candidates(scenes, {}, plain, aug, config)
+        guard_data = shard_guard_data(scenes, cand.scene_id, cand.boxes, cand.points, annotated_boxes(box_tables, wanted), plain, config.guards)
+        write_guard_data((self.outs[0] / task.outputs[0][1]).with_suffix(".guard.npz"), guard_data)  # before the shard: it marks both done
         write_parquet(self.outs[0] / task.outputs[0][1], _candidates_table(cand, config.round), "bank", self.name, self.round)
         return {"candidates": len(cand.label), "dropped": dropped}
 
     def _previous_bank(self, index: int, scene_ids: set[str]):
-        """The previous bank's instances of these scenes, from the bank shards of scenes shard ``index`` only."""
-        from ss3dctl.steps.break_background import read_bank_rows
+        """The previous (resolved, active) bank's instances of these scenes, without their points, from
+        the bank shards of scenes shard ``index`` only."""
+        from ss3dctl.tables.bank import BANK
 
-        return read_bank_rows(self.bank_files[index], scene_ids)
+        return self.resolved.rows(index, scene_ids, columns=[c for c in BANK.names if c != "points"])
 
     # reduce
     def thresholds(self) -> dict:
+        from ss3dctl.guards import read_guard_data, round_guards
         from ss3dctl.shards import atomic_write_json, read_shard
 
         files = sorted((self.outs[0] / CANDIDATES).glob("part-*.parquet"))
         tables = [read_shard(p, "bank", columns=["scene_id", "label", "cls_loss", "consistency", "num_points"]) for p in files]
         cand = _candidates_of(pa.concat_tables(tables), with_points=False) if tables else Candidates()
         _, report = select(cand, self.d0, self.config)
-        atomic_write_json(self.outs[0] / "thresholds.json", {"round": self.config.round, "classes": report})
+        loss_hi = float(-np.log(max(self.config.min_score, 1e-6)))  # lambda_u with DLF off: every candidate's loss passes
+        lambda_u = {c: report[c]["dlf"]["lambda_u"] if self.config.use_dlf else loss_hi for c in CLASSES}
+        guards = round_guards(cand.label, apply_thresholds(cand, report, self.config), lambda_u,
+                              [read_guard_data(p.with_suffix(".guard.npz")) for p in files], report, self.config.guards)
+        atomic_write_json(self.outs[0] / "thresholds.json", {"round": self.config.round, "classes": report, "guards": guards})
         plot_histograms(report, self.outs[0] / "histograms.png")
         return report
 
     # phase 2
     def run_shard(self, task: Task) -> dict:
+        from ss3dctl.guards import guard_counts, guard_keep, read_guard_data
         from ss3dctl.tables.common import conform
         from ss3dctl.shards import read_shard, write_parquet
 
@@ -384,6 +415,19 @@ class MineStep(PipelineStep):
         phase1 = json.loads(cand_path.with_suffix(".json").read_text())["counts"]
         cand = _candidates_of(read_shard(cand_path, "bank"))
         passed = apply_thresholds(cand, self.report, config)
+        guard_data = read_guard_data(cand_path.with_suffix(".guard.npz"))
+        keep, why = guard_keep(cand.label, guard_data["cand_features"], self.report, config.guards)
+        stopped = passed & ~keep  # what the guards stop among what passed the three criteria
+        passed &= keep
+        scene_ids = set(read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
+        previous = self._previous_bank(task.index, scene_ids)
+        retire, retired = self._revise(previous, cand, passed)
+        # The overlap rule, against what stays known: the annotations and the bank instances kept.
+        known = [read_shard(p, "boxes") for p in self.box_files[task.index]] + [previous.filter(pa.array(~retire))]
+        new = ~overlaps_known(cand, known, config.overlap_iou)
+        guarded = guard_counts(cand.label, why, stopped & new)  # counted among the new candidates only
+        overlapping = int((~new).sum())
+        passed &= new
         selected = suppress_overlaps(cand, passed, config.overlap_iou)
         rows = np.nonzero(selected)[0]
         per_scene: dict[str, int] = {}
@@ -398,16 +442,33 @@ class MineStep(PipelineStep):
             score=[cand.score[i] for i in rows], num_points=[cand.num_points[i] for i in rows], difficulty=-1,
             points=[cand.points[i] for i in rows], cls_loss=[cand.cls_loss[i] for i in rows],
             consistency=[cand.consistency[i] for i in rows])
-        scene_ids = set(read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
-        previous = self._previous_bank(task.index, scene_ids)
-        # The previous bank's instances are kept as they are (never replaced), then the new ones.
-        write_parquet(self.outs[0] / task.outputs[0][1], pa.concat_tables([conform(previous, "bank"), conform(new_table, "bank")]),
-                      "bank", self.name, self.round)
+        # Append only: this round's shard holds its new instances; the earlier ones stay in the earlier
+        # rounds' shards (bank/_base.json), and its retirements go to the retired table.
+        write_parquet(self.outs[0] / task.outputs[0][1], conform(new_table, "bank"), "bank", self.name, self.round)
+        write_parquet(self.outs[0] / task.outputs[1][1], retired, "retired", self.name, self.round)
         labels = [cand.label[i] for i in rows]
-        return {**phase1, "selected": {c: labels.count(c) for c in CLASSES}, "overlaps_selected": int(passed.sum() - selected.sum()),
-                "bank_before": previous.num_rows, "bank_after": previous.num_rows + len(rows)}
+        gone = retired.column("label").to_pylist()
+        return {**phase1, "dropped": {**phase1["dropped"], "overlaps_known": overlapping},
+                "selected": {c: labels.count(c) for c in CLASSES}, "overlaps_selected": int(passed.sum() - selected.sum()), "guards": guarded,
+                "retired": {c: gone.count(c) for c in CLASSES}, "retired_by_reason": count_retired(retired)["by_reason"],
+                "bank_before": previous.num_rows, "bank_after": previous.num_rows - len(gone) + len(rows)}
+
+    def _revise(self, previous, cand: Candidates, supported: np.ndarray):
+        """Which of ``previous`` (the shard's active bank) this round retires, and their ``retired`` rows
+        (none with ``revise`` off; a class the weak-teacher guard withholds is not revised)."""
+        from ss3dctl.bank_revision import criterion_failures, revise_instances
+
+        config = self.config
+        skip = tuple(CLASSES) if not config.revise else tuple(
+            c for c in CLASSES if not self.report.get(c, {}).get("teacher_guard", {}).get("mine", True))
+        fails = criterion_failures(cand.label, cand.cls_loss, cand.consistency, cand.num_points, self.report, config)
+        return revise_instances(previous, cand, supported, fails, config.round, config.revise_iou, skip_classes=skip)
 
     def finalize(self, counts: list[dict]) -> dict:
+        from ss3dctl.guards import guard_summary
+        from ss3dctl.tables.bank import write_base
+
+        write_base(self.outs[0], self.bank, self.resolved.digest)  # this bank = the bank it grew from + bank/ - retired/
         phase1 = counts  # each shard's counts carry its candidate phase's
         dropped = {key: sum(c["dropped"][key] for c in phase1) for key in ("below_min_score", "overlaps_known", "not_a_class")}
         dropped["overlaps_selected"] = sum(c["overlaps_selected"] for c in counts)
@@ -417,13 +478,17 @@ class MineStep(PipelineStep):
             "round": self.config.round,
             "output": str(self.outs[0]),
             "candidates": sum(c["candidates"] for c in phase1),
-            "selected": {c: report[c]["selected"] for c in CLASSES},
+            "selected": {c: sum(n["selected"][c] for n in counts) for c in CLASSES},
+            "revise": self.config.revise,
+            "retired": {c: sum(n["retired"][c] for n in counts) for c in CLASSES},
+            "retired_by_reason": merge_counts([n["retired_by_reason"] for n in counts]),
             "selected_total": sum(sum(c["selected"].values()) for c in counts),
             "dropped": dropped,
             "bank_before": self.bank_before,
             "bank_after": sum(c["bank_after"] for c in counts),
             "thresholds": {c: {"lambda_u": report[c]["dlf"]["lambda_u"], "lambda_v": report[c]["dcs"]["lambda_v"],
                                "lambda_k": report[c]["dcf"]["lambda_k"]} for c in CLASSES},
+            "guards": guard_summary(report, [c["guards"] for c in counts]),  # ss3dctl.guards
         }
 
 

@@ -11,6 +11,13 @@ Runs after mining (line 7 of Algorithm 1). For every sequence of the sparse data
    points (:func:`ss3dctl.tracking.fit_box`: by default the centre stays, the bottom stays on the
    ground, and the box then moves only as far as its points need). Annotated boxes are never changed.
 
+Beyond the paper (off by default, so the default is the paper's algorithm): ``size_from="median"``
+gives a track without an annotation the score-weighted median size of its pseudo instances (one
+detection's size error is not every frame's), and ``motion="linear"`` also puts each pseudo
+instance's BEV centre on the track's constant-velocity line (weighted least squares over the world
+centres, through the annotation where there is one) and its heading on the track's axial mean (the
+annotation's), before the same fit to its points (reason ``moved_to_track`` where only that changed).
+
 A changed instance's points are collected again from its scene inside the new box (so the bank
 keeps its rule: an instance's points are the scene's points inside its box, in the box frame), and
 its ``num_points`` recounted. Every other bank row is copied unchanged.
@@ -52,7 +59,12 @@ SAME_SIZE = "same_size"  # already had the reference's size
 NOT_REFINED = "class_not_refined"  # its class is not in RefineConfig.classes
 TO_ANNOTATION = "aligned_to_annotation"
 TO_CONFIDENT = "aligned_to_confident"
-REASONS = (ANNOTATION, REFERENCE, LONE, SAME_SIZE, NOT_REFINED, TO_ANNOTATION, TO_CONFIDENT)
+TO_MEDIAN = "aligned_to_track_median"  # size_from="median": the score-weighted median size of the track's pseudo instances
+TO_TRACK = "moved_to_track"  # kept its size, but its centre and heading moved to the track's motion (motion="linear")
+REASONS = (ANNOTATION, REFERENCE, LONE, SAME_SIZE, NOT_REFINED, TO_ANNOTATION, TO_CONFIDENT, TO_MEDIAN, TO_TRACK)
+CHANGED = (TO_ANNOTATION, TO_CONFIDENT, TO_MEDIAN, TO_TRACK)
+SIZE_SOURCES = ("confident", "median")  # a track without an annotation: its most confident instance's size, or the score-weighted median
+MOTIONS = ("none", "linear")  # centres and headings as detected, or on the track's fitted constant-velocity line
 
 
 @dataclass(frozen=True)
@@ -62,6 +74,12 @@ class RefineConfig:
     classes: tuple[str, ...] = CLASSES  # classes whose tracks are size-aligned (all are tracked)
     anchor: str = "centre"  # what stays in place when a box is resized (ss3dctl.tracking.ANCHORS)
     margin: float = 1e-3  # m every instance point stays inside its refined box
+    # Beyond the paper (which aligns sizes only; the defaults are the paper's algorithm):
+    size_from: str = "confident"  # SIZE_SOURCES: the size of a track without an annotation
+    motion: str = "none"  # MOTIONS: "linear" also puts each pseudo instance's BEV centre on the track's
+    # constant-velocity line (weighted by score, through the annotation where there is one) and its heading
+    # on the track's mean, then fits it to its points as a resize does
+    motion_min_instances: int = 3  # instances a track without an annotation needs for motion="linear"
 
 
 # ---------------------------------------------------------------- scenes: poses and frame order
@@ -160,8 +178,57 @@ def _reference(members: np.ndarray, seq: SequenceInstances) -> tuple[int, bool]:
     return int(members[order[0]]), False
 
 
+def _median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    cum = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+
+def _track_size(members: np.ndarray, ref: int, ref_annotated: bool, seq: SequenceInstances, config: RefineConfig) -> np.ndarray:
+    """The size every pseudo instance of a track takes: the annotation's, else per ``config.size_from``."""
+    if ref_annotated or config.size_from == "confident":
+        return seq.boxes[ref, 3:6].astype(np.float64)
+    pseudo = members[~seq.annotated[members]]
+    weights = np.maximum(seq.score[pseudo], 1e-6)
+    return np.array([_median(seq.boxes[pseudo, 3 + j].astype(np.float64), weights) for j in range(3)])
+
+
+def _track_motion(members: np.ndarray, seq: SequenceInstances, world: np.ndarray, config: RefineConfig) -> dict[int, np.ndarray] | None:
+    """World BEV centre and heading ``(3,)`` of each pseudo member on the track's fitted motion (None: not enough instances)."""
+    from ss3dctl.tracking import fit_motion, track_heading
+
+    annotated = members[seq.annotated[members]]
+    if not len(annotated) and len(members) < config.motion_min_instances:
+        return None
+    times = seq.frame_times[seq.frame_of[members]]
+    weights = np.where(seq.annotated[members], 1.0, np.maximum(seq.score[members], 1e-6))
+    if len(annotated):
+        a = int(annotated[np.lexsort((-seq.num_points[annotated],))][0])
+        centres = fit_motion(times, world[members, :2], weights, fixed=(seq.frame_times[seq.frame_of[a]], world[a, :2]))
+        headings = track_heading(world[members, 6], np.where(members == a, 1.0, 0.0) + 1e-9)  # the annotation's heading
+    else:
+        centres = fit_motion(times, world[members, :2], weights)
+        headings = track_heading(world[members, 6], weights)
+    return {int(i): np.array([c[0], c[1], h]) for i, c, h in zip(members, centres, headings)}
+
+
+def _moved_box(i: int, seq: SequenceInstances, world: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Instance ``i``'s box with its world BEV centre and heading set to ``target (3,)`` (size and z kept),
+    in its scene's LiDAR frame, and its points in that box's frame."""
+    from ss3dctl.geometry.boxes import points_from_box_frame, points_to_box_frame
+    from ss3dctl.tracking import boxes_from_world
+
+    moved = world[i].copy()
+    moved[0], moved[1], moved[6] = target
+    box = boxes_from_world(moved[None], seq.poses[seq.frame_of[i]])[0]
+    box[2] = seq.boxes[i, 2]
+    pts = np.asarray(seq.points[i], np.float64).reshape(-1, 4)
+    return box, points_to_box_frame(points_from_box_frame(pts, seq.boxes[i].astype(np.float64)), box)
+
+
 def refine_sequence(seq: SequenceInstances, config: RefineConfig = RefineConfig()) -> SequenceRefinement:
-    """Track the sequence's instances and align each pseudo instance's size within its track."""
+    """Track the sequence's instances and align each pseudo instance's size within its track (with
+    ``config.motion == "linear"`` also its centre and heading to the track's motion)."""
     from ss3dctl.tracking import boxes_to_world, fit_box, link_tracks
 
     n = len(seq.label)
@@ -180,6 +247,8 @@ def refine_sequence(seq: SequenceInstances, config: RefineConfig = RefineConfig(
         members = np.nonzero(track == k)[0]
         length[members] = len(members)
         ref, ref_annotated = _reference(members, seq)
+        size = _track_size(members, ref, ref_annotated, seq, config) if len(members) > 1 else None
+        motion = _track_motion(members, seq, world, config) if config.motion == "linear" and len(members) > 1 else None
         for i in members:
             if seq.annotated[i]:
                 reason[i] = ANNOTATION
@@ -187,19 +256,20 @@ def refine_sequence(seq: SequenceInstances, config: RefineConfig = RefineConfig(
             if len(members) == 1:
                 continue
             reference[i] = seq.instance_id[ref]
-            if i == ref:
+            if i == ref and config.size_from == "confident" and motion is None:
                 reason[i] = REFERENCE
                 continue
             if seq.label[i] not in config.classes:
                 reason[i] = NOT_REFINED
                 continue
-            size = seq.boxes[ref, 3:6].astype(np.float64)
-            if np.abs(size - seq.boxes[i, 3:6]).max() <= SIZE_TOL:
-                reason[i] = SAME_SIZE
+            resize = not (i == ref and config.size_from == "confident") and np.abs(size - seq.boxes[i, 3:6]).max() > SIZE_TOL
+            if not resize and motion is None:
+                reason[i] = REFERENCE if i == ref else SAME_SIZE
                 continue
-            new_boxes[i], _, fit[i] = fit_box(seq.boxes[i], seq.points[i], size, config.anchor, config.margin)
+            box, points = (seq.boxes[i].astype(np.float64), seq.points[i]) if motion is None else _moved_box(i, seq, world, motion[int(i)])
+            new_boxes[i], _, fit[i] = fit_box(box, points, size if resize else seq.boxes[i, 3:6].astype(np.float64), config.anchor, config.margin)
             shift[i] = new_boxes[i, :3] - seq.boxes[i, :3]
-            reason[i] = TO_ANNOTATION if ref_annotated else TO_CONFIDENT
+            reason[i] = (TO_ANNOTATION if ref_annotated else TO_CONFIDENT if config.size_from == "confident" else TO_MEDIAN) if resize else TO_TRACK
     track_ids = np.asarray([f"{seq.sequence_id}/T{int(k)}" for k in track], dtype=object)
     return SequenceRefinement(seq.rows, track_ids, length, reference, reason, new_boxes, shift, fit)
 
@@ -237,7 +307,7 @@ class Plan:
 
     @property
     def changed(self) -> np.ndarray:
-        return np.isin(self.reason, (TO_ANNOTATION, TO_CONFIDENT))
+        return np.isin(self.reason, CHANGED)
 
     def take(self, rows) -> "Plan":
         rows = np.asarray(rows, np.int64)
@@ -399,15 +469,18 @@ class RefineTemporalStep(PipelineStep):
         self.round = config.round
 
     def prepare(self) -> None:
-        from ss3dctl.tables.common import conform
-        from ss3dctl.shards import read_table, verify_folder
+        from ss3dctl.shards import verify_folder
+        from ss3dctl.tables.bank import resolve_bank
         from ss3dctl.tracking import ANCHORS
 
-        if self.config.anchor not in ANCHORS:
-            raise ConfigError(f"anchor must be one of {', '.join(ANCHORS)}, got {self.config.anchor!r}")
+        for name, allowed in (("anchor", ANCHORS), ("size_from", SIZE_SOURCES), ("motion", MOTIONS)):
+            if getattr(self.config, name) not in allowed:
+                raise ConfigError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self.config, name)!r}")
         self.inputs = [verify_folder(self.dataset), verify_folder(self.bank)]
         meta, self.scene_files, shard_ids = read_scene_meta(self.dataset)
-        bank = conform(read_table(self.bank, "bank"), "bank")
+        resolved = resolve_bank(self.bank)  # the active bank (base chain followed, retired instances out)
+        self.extra_roots = resolved.folders
+        bank = resolved.table()
         scene = np.asarray(bank.column("scene_id").to_pylist(), dtype=object)
         foreign = set(scene.tolist()) - set(meta.column("scene_id").to_pylist())
         if foreign:
@@ -420,13 +493,14 @@ class RefineTemporalStep(PipelineStep):
         self.shard_rows = [np.nonzero(np.isin(scene, ids))[0] for ids in shard_ids]
         self.shard_plans = [plan.take(rows) for rows in self.shard_rows]
         self.tracks = _track_stats(plan, bank)
-        self.bank_digest = self.inputs[1].table_digest("bank")
+        self.bank_digest = resolved.digest
         self.global_digest = json_digest([self.bank_digest, self.inputs[0].table_digest("scenes")])
 
     def settings(self) -> dict:
         c = self.config
         return {"iou_threshold": c.tracker.iou_threshold, "max_age": c.tracker.max_age, "velocity_weight": c.tracker.velocity_weight,
-                "classes": list(c.classes), "anchor": c.anchor, "margin": c.margin, "inputs": self.global_digest}
+                "classes": list(c.classes), "anchor": c.anchor, "margin": c.margin, "size_from": c.size_from, "motion": c.motion,
+                "motion_min_instances": c.motion_min_instances, "inputs": self.global_digest}
 
     def tasks(self) -> list[Task]:
         return [Task(i, ((0, f"bank/{shard_name(i)}"), (0, f"refinement/{shard_name(i)}")), inputs=(str(p),))
@@ -434,10 +508,10 @@ class RefineTemporalStep(PipelineStep):
 
     def run_shard(self, task: Task) -> dict:
         from ss3dctl.tables.scenes import scenes_from_arrow
-        from ss3dctl.tables.common import conform
-        from ss3dctl.shards import read_shard, read_table, write_parquet
+        from ss3dctl.shards import read_shard, write_parquet
+        from ss3dctl.tables.bank import read_bank_table
 
-        bank = cached(("bank", self.bank_digest), lambda: conform(read_table(self.bank, "bank"), "bank"))
+        bank = cached(("bank", self.bank_digest), lambda: read_bank_table(self.bank))
         rows, plan = self.shard_rows[task.index], self.shard_plans[task.index]
         part = bank.take(pa.array(rows, pa.int64()))
         scenes = scenes_from_arrow(read_shard(Path(task.inputs[0]), "scenes")) if plan.changed.any() else []

@@ -1,0 +1,144 @@
+"""``import-predictions kitti``: an external detector's KITTI result files as a ``predictions`` table.
+
+On the step engine: one task per scenes shard of the dataset writes ``OUT/predictions/part-NNNNN.parquet``
+(same index, so the shards align with the scenes as ``predict``'s do) from the result files of its
+scenes. A shard's fingerprint covers the content of the scenes shard (each scene's calib), the
+content of each of its result files and which scene each belongs to, and the settings (round,
+model id, augment seed, x-flip); a rerun reuses only shards whose fingerprint matches. Scenes
+without a result file get no rows. Results are read with the one KITTI parser
+(:func:`ss3dctl.eval.kitti_format.read_kitti_objects`), converted to LiDAR boxes with each
+scene's calib (or :data:`ss3dctl.interop.DEFAULT_CALIB`), classes other than Car, Pedestrian and
+Cyclist are dropped and counted, and a score outside [0, 1] is refused. With ``augment_seed`` the
+results are on A(P) (``export kitti --augment-seed``) and each box is stored twice: ``augmented``
+as detected and ``original`` mapped back by A's inverse.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ss3dctl.errors import InputError
+from ss3dctl.executor import ExecutorConfig
+from ss3dctl.interop import DEFAULT_CALIB, read_id_map
+from ss3dctl.pipeline import PipelineStep, Task, run_step
+from ss3dctl.shards import list_shards, read_shard, sha256_file, shard_name, verify_folder, write_parquet
+from ss3dctl.tables.common import CLASSES
+
+STEP = "import-predictions"
+PASS_ID = "external"
+
+
+class ImportPredictionsStep(PipelineStep):
+    """Shard ``i``: the predictions of the scenes of scenes shard ``i`` (module docstring)."""
+
+    name = STEP
+
+    def __init__(self, result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
+                 augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True):
+        super().__init__([out_dir])
+        self.result_dir, self.dataset, self.id_map = Path(result_dir), Path(dataset), id_map
+        self.round, self.augment_seed, self.forward_only = int(round_), augment_seed, bool(forward_only)
+        self.model_id = model_id or f"external:{self.result_dir.name}"
+
+    def prepare(self) -> None:
+        from ss3dctl.tables.common import check_unique_across
+
+        if not self.result_dir.is_dir():
+            raise InputError(f"{self.result_dir}: no such result folder")
+        mapping = read_id_map(self.id_map)
+        self.inputs = [verify_folder(self.dataset)]
+        self.extra_roots = [self.result_dir]
+        self.scene_files = list_shards(self.dataset, "scenes")
+        ids = [read_shard(p, "scenes", columns=["scene_id"]) for p in self.scene_files]
+        check_unique_across(zip(map(str, self.scene_files), ids), "scenes")
+        self.ids_by_shard = [t.column("scene_id").to_pylist() for t in ids]
+        known = {sid for shard in self.ids_by_shard for sid in shard}
+        files = {p.stem: p for p in sorted(self.result_dir.glob("*.txt"))}
+        scene_of = {k: mapping.get(k, k) for k in files}
+        unknown = sorted(k for k, sid in scene_of.items() if sid not in known)
+        if unknown:
+            raise InputError(f"{files[unknown[0]]}: no scene '{scene_of[unknown[0]]}' in {self.dataset} "
+                             "(pass --id-map ROOT/scene_ids.txt from export)")
+        self.file_of = {}
+        for k, sid in scene_of.items():
+            if sid in self.file_of:
+                raise InputError(f"{files[k]}: a second result file of scene '{sid}' (also {self.file_of[sid].name})")
+            self.file_of[sid] = files[k]
+        self.n_files = len(files)
+        self.input_files = {str(p.resolve()): sha256_file(p) for p in files.values()}
+
+    def settings(self) -> dict:
+        return {"round": self.round, "model_id": self.model_id, "augment_seed": self.augment_seed, "forward_only": self.forward_only}
+
+    def tasks(self) -> list[Task]:
+        out = []
+        for i, (path, ids) in enumerate(zip(self.scene_files, self.ids_by_shard)):
+            with_results = [sid for sid in ids if sid in self.file_of]
+            results = [str(self.file_of[sid]) for sid in with_results]
+            out.append(Task(i, ((0, f"predictions/{shard_name(i)}"),), inputs=(str(path), *results),
+                            params={"scenes": with_results}, payload=list(zip(with_results, results))))
+        return out
+
+    def run_shard(self, task: Task) -> dict:
+        from ss3dctl.eval.kitti_format import Calib, camera_to_lidar_boxes, read_kitti_objects
+        from ss3dctl.geometry.augment import scene_augment
+        from ss3dctl.tables.predictions import predictions_to_table
+
+        table = read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id", "calib"])
+        calib_of = dict(zip(table.column("scene_id").to_pylist(), table.column("calib").to_pylist()))
+        rows = {k: [] for k in ("scene_id", "label", "boxes", "score", "frame", "augment")}
+        counts = {"files": len(task.payload), "boxes": {c: 0 for c in CLASSES}, "dropped_other_classes": 0}
+        for sid, result in task.payload:
+            objects = read_kitti_objects(Path(result), with_score=True)
+            labels, cam, scores = objects.names, objects.boxes_cam, objects.scores.astype(np.float32)
+            bad = ~((scores >= 0) & (scores <= 1))  # NaN too; every later reader refuses such scores
+            if bad.any():
+                raise InputError(f"{result}: object {int(np.argmax(bad)) + 1} has score {scores[bad][0]:g}, "
+                                 "not a probability in [0, 1] (apply a sigmoid to logits before importing)")
+            keep = np.array([lbl in CLASSES for lbl in labels], dtype=bool)
+            counts["dropped_other_classes"] += int((~keep).sum())
+            labels = [lbl for lbl, k in zip(labels, keep) if k]
+            cam, scores = cam[keep], scores[keep]
+            calib = Calib.from_dict(json.loads(calib_of[sid]) if calib_of.get(sid) else DEFAULT_CALIB)
+            boxes = camera_to_lidar_boxes(cam, calib) if len(cam) else np.zeros((0, 7))
+            for lbl in labels:
+                counts["boxes"][lbl] += 1
+            frames = [("original", boxes, None)]
+            if self.augment_seed is not None:
+                aug = scene_augment(self.augment_seed, sid, forward_only=self.forward_only)
+                aug_json = json.dumps(aug.to_dict())
+                frames = [("augmented", boxes, aug_json), ("original", aug.invert_boxes(boxes), aug_json)]
+            for frame, b, aug_json in frames:
+                rows["scene_id"] += [sid] * len(b)
+                rows["label"] += labels
+                rows["boxes"].append(b)
+                rows["score"].append(scores)
+                rows["frame"] += [frame] * len(b)
+                rows["augment"] += [aug_json] * len(b)
+        boxes = np.concatenate(rows["boxes"]) if rows["boxes"] else np.zeros((0, 7))
+        scores = np.concatenate(rows["score"]) if rows["score"] else np.zeros(0, np.float32)
+        out = predictions_to_table(rows["scene_id"], rows["label"], boxes, scores, round_=self.round, pass_id=PASS_ID,
+                                   frame=rows["frame"], augment=rows["augment"], model_id=self.model_id)
+        write_parquet(self.outs[0] / task.outputs[0][1], out, "predictions", STEP, self.round)
+        return counts
+
+    def finalize(self, counts: list[dict]) -> dict:
+        return {"step": STEP, "results": str(self.result_dir), "dataset": str(self.dataset), "output": str(self.outs[0]),
+                "files": sum(c["files"] for c in counts), "boxes": {cls: sum(c["boxes"][cls] for c in counts) for cls in CLASSES},
+                "dropped_other_classes": sum(c["dropped_other_classes"] for c in counts), "round": self.round,
+                "pass_id": PASS_ID, "model_id": self.model_id, "augmented": self.augment_seed is not None}
+
+    def manifest_extra(self) -> dict:
+        return {"predict": {"model_id": self.model_id, "pass_id": PASS_ID, "augment_seed": self.augment_seed}}
+
+
+def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
+                             augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True,
+                             executor: ExecutorConfig | None = None, force: bool = False) -> dict:
+    """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards; returns the summary."""
+    step = ImportPredictionsStep(result_dir, dataset, out_dir, round_=round_, model_id=model_id, augment_seed=augment_seed,
+                                 id_map=id_map, forward_only=forward_only)
+    return run_step(step, executor or ExecutorConfig(), force=force)

@@ -46,8 +46,9 @@ EMA ?= 0.99
 
 # Curation thresholds.
 SCORE_THRESH ?= 0.1
-TAU_LOW ?= 0.01
-MARGIN ?= 0.0
+# From the removal curve (make bench-removal): >= 98% of the missing objects' points removed, 4.4% of the background.
+TAU_LOW ?= 0.1
+MARGIN ?= 0.2
 MINE_MIN_SCORE ?= 0.1
 # Caps on the adaptive thresholds (a weak teacher's breakpoints can admit nearly everything):
 # lambda_u <= -ln 0.5 (a mined box scores >= ~0.5), lambda_v <= 0.5 (paired IoU >= 0.5).

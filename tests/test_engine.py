@@ -428,4 +428,4 @@ def test_loop_mk_passes_workers_and_executor_to_every_sharded_step(tmp_path):
         assert argv[argv.index("--workers") + 1] == "3" and argv[argv.index("--executor") + 1] == "ray", argv
         assert argv[argv.index("--ray-address") + 1] == "10.0.0.1:6379", argv
     plain = [argv for argv in commands if argv[0] == "predict" and "--no-nms-out" in argv]
-    assert plain and all(argv[argv.index("--no-nms-score-thresh") + 1] == "0.01" for argv in plain)
+    assert plain and all(argv[argv.index("--no-nms-score-thresh") + 1] == "0.1" for argv in plain)

@@ -66,7 +66,7 @@ def test_density_curriculum_is_linear_then_flat():
 
 
 def test_break_background_removes_predicted_keeps_bank(tmp_path, sparse_dir):
-    pred = truth_predictions(sparse_dir, tmp_path, "nonms", round_=1, score=0.05)
+    pred = truth_predictions(sparse_dir, tmp_path, "nonms", round_=1, score=0.2)  # above the default tau_low
     summary = break_background(sparse_dir, pred, sparse_dir, tmp_path / "broken", BackgroundConfig(round=1))
     gt = read_boxes(sparse_dir, "gt_boxes")
     bank = read_table(sparse_dir, "bank")

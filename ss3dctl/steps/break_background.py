@@ -1,7 +1,7 @@
 """``break-background``: reliable background mining (SS3D++ Algorithm 3).
 
 For every scene: take the teacher's predictions made with NMS off and score threshold tau_low
-(0.01), delete every point inside any predicted box (optionally enlarged by a margin) and inside any
+(0.1; the paper uses 0.01 for its detector, see TAU_LOW), delete every point inside any predicted box (optionally enlarged by a margin) and inside any
 of the scene's bank boxes, then put back the points of the scene's bank instances (the sparse
 annotation and the instances mined so far and not retired: the resolved bank of
 :func:`ss3dctl.tables.bank.resolve_bank`). What remains outside the bank instances is background
@@ -27,13 +27,16 @@ from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
 from ss3dctl.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
-TAU_LOW = 0.01
+# Chosen from the removal curve (make bench-removal; README "Measured"): on this detector the paper's
+# 0.01 deletes a quarter of the background for 98.5% removal; 0.1 with a 0.2 m margin removes 98.8% of the
+# missing objects' points and 4.4% of the background, and trained better (round 1, moderate AP).
+TAU_LOW = 0.1
 
 
 @dataclass(frozen=True)
 class BackgroundConfig:
     score_thresh: float = TAU_LOW
-    margin: float = 0.0  # metres added on every side of a predicted box before deleting its points
+    margin: float = 0.2  # metres added on every side of a predicted box before deleting its points
     round: int = 1
     delete_predicted: bool = True  # False: keep every point (the "CMIM only" ablation: no RBMM)
     teacher_id: str | None = None  # model id the predictions must carry

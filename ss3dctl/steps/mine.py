@@ -109,14 +109,14 @@ def paired_consistency(boxes: np.ndarray, labels: np.ndarray, augment: dict | No
     return iou.max(axis=1)
 
 
-def shard_candidates(scenes, known: dict[str, list[np.ndarray]], plain: dict, aug: dict, config: MineConfig) -> tuple[Candidates, dict]:
-    """Every new candidate of these scenes with its three criterion values (nothing selected yet)."""
+def shard_candidates(scenes, plain: dict, aug: dict, config: MineConfig) -> tuple[Candidates, dict]:
+    """Every candidate of these scenes with its three criterion values (nothing selected yet; what
+    overlaps the annotations or the bank is dropped after the bank's revision, in phase 2)."""
     from ss3dctl.geometry.boxes import points_to_box_frame
     from ss3dctl.geometry.inside import points_in_boxes
-    from ss3dctl.geometry.iou import bev_iou
 
     cand = Candidates()
-    dropped = {"below_min_score": 0, "overlaps_known": 0, "not_a_class": 0}
+    dropped = {"below_min_score": 0, "not_a_class": 0}
     for scene in scenes:
         p = plain.get(scene.scene_id)
         if p is None or len(p) == 0:
@@ -127,11 +127,6 @@ def shard_candidates(scenes, known: dict[str, list[np.ndarray]], plain: dict, au
         dropped["not_a_class"] += int((keep & ~is_class).sum())
         keep &= is_class
         rows = np.nonzero(keep)[0]
-        if scene.scene_id in known and len(rows):
-            iou = bev_iou(p.boxes[rows], np.stack(known[scene.scene_id]))
-            new = iou.max(axis=1) <= config.overlap_iou
-            dropped["overlaps_known"] += int((~new).sum())
-            rows = rows[new]
         if len(rows) == 0:
             continue
         boxes = p.boxes[rows]
@@ -374,7 +369,7 @@ class MineStep(PipelineStep):
         # Every prediction is a candidate here, those overlapping an annotation or a bank instance
         # included: the thresholds come from the histograms of all of the round's candidates, and
         # the overlap rule is applied after the bank's revision (phase 2).
-        cand, dropped = shard_candidates(scenes, {}, plain, aug, config)
+        cand, dropped = shard_candidates(scenes, plain, aug, config)
         guard_data = shard_guard_data(scenes, cand.scene_id, cand.boxes, cand.points, annotated_boxes(box_tables, wanted), plain, config.guards)
         write_guard_data((self.outs[0] / task.outputs[0][1]).with_suffix(".guard.npz"), guard_data)  # before the shard: it marks both done
         write_parquet(self.outs[0] / task.outputs[0][1], _candidates_table(cand, config.round), "bank", self.name, self.round)

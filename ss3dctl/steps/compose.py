@@ -64,7 +64,7 @@ class ComposeStep(PipelineStep):
             raise InputError(f"{self.broken}: scenes and boxes shards are not aligned")
         # Checked without its points (they are validated where a worker loads the pool, once).
         # The resolved bank (base chain followed; retired instances are never pasted).
-        resolved = resolve_bank(self.bank, self.scene_files, scene_ids_by_shard(self.scene_files))
+        self.resolved = resolved = resolve_bank(self.bank, self.scene_files, scene_ids_by_shard(self.scene_files))
         self.bank_instances, self.bank_digest, self.extra_roots = resolved.instances, resolved.digest, resolved.folders
 
     def settings(self) -> dict:
@@ -77,10 +77,11 @@ class ComposeStep(PipelineStep):
                 for i, (s, b) in enumerate(zip(self.scene_files, self.box_files))]
 
     def run_shard(self, task: Task) -> dict:
-        from ss3dctl.steps.break_background import load_bank
+        from ss3dctl.gt_sampling import InstancePool
 
         config = self.config
-        pool = cached(("bank", self.bank_digest), lambda: load_bank(self.bank))
+        # The bank resolved (and checked) in prepare; a worker reads its files once, points included.
+        pool = cached(("bank", self.bank_digest), lambda: InstancePool.from_bank(self.resolved.table()))
         scenes = scenes_from_arrow(read_shard(Path(task.inputs[0]), "scenes"))
         boxes = boxes_from_arrow(read_shard(Path(task.inputs[1]), "boxes"))
         totals = {"scenes_in": 0, "scenes_out": 0, "boxes_in_scene": 0, "pasted": {}}

@@ -478,7 +478,7 @@ class RefineTemporalStep(PipelineStep):
                 raise ConfigError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self.config, name)!r}")
         self.inputs = [verify_folder(self.dataset), verify_folder(self.bank)]
         meta, self.scene_files, shard_ids = read_scene_meta(self.dataset)
-        resolved = resolve_bank(self.bank)  # the active bank (base chain followed, retired instances out)
+        self.resolved = resolved = resolve_bank(self.bank)  # the active bank (base chain followed, retired instances out)
         self.extra_roots = resolved.folders
         bank = resolved.table()
         scene = np.asarray(bank.column("scene_id").to_pylist(), dtype=object)
@@ -509,9 +509,7 @@ class RefineTemporalStep(PipelineStep):
     def run_shard(self, task: Task) -> dict:
         from ss3dctl.tables.scenes import scenes_from_arrow
         from ss3dctl.shards import read_shard, write_parquet
-        from ss3dctl.tables.bank import read_bank_table
-
-        bank = cached(("bank", self.bank_digest), lambda: read_bank_table(self.bank))
+        bank = cached(("bank", self.bank_digest), lambda: self.resolved.table())
         rows, plan = self.shard_rows[task.index], self.shard_plans[task.index]
         part = bank.take(pa.array(rows, pa.int64()))
         scenes = scenes_from_arrow(read_shard(Path(task.inputs[0]), "scenes")) if plan.changed.any() else []

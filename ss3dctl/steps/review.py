@@ -52,7 +52,6 @@ from ss3dctl.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, ali
 from ss3dctl.tables.common import BOX_COLUMNS, CLASSES
 from ss3dctl.tables.review import REVIEW_REASONS
 from ss3dctl.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
-from ss3dctl.tables.bank import read_bank_table
 
 STEP = "review"
 RANKED = f"review/{shard_name(0)}"
@@ -301,7 +300,7 @@ class ReviewStep(PipelineStep):
         if self.bank:
             from ss3dctl.tables.bank import resolve_bank
 
-            resolved = resolve_bank(self.bank)  # the active bank (base chain followed, retired instances out)
+            self.resolved = resolved = resolve_bank(self.bank)  # the active bank (base chain followed, retired instances out)
             self.extra_roots = resolved.folders
             table = resolved.table(columns=["scene_id", "label", "difficulty", *BOX_COLUMNS])
             foreign = set(table.column("scene_id").to_pylist()) - scene_ids
@@ -355,7 +354,7 @@ class ReviewStep(PipelineStep):
         preds = load_predictions(self.outs[0], frame="original", shards=[self.outs[0] / task.outputs[0][1]])
         ids = read_shard(shard, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
         if self.bank:
-            bank = cached(("review-bank", self.bank_digest), lambda: read_bank_table(self.bank, columns=[
+            bank = cached(("review-bank", self.bank_digest), lambda: self.resolved.table(columns=[
                 "instance_id", "scene_id", "label", *BOX_COLUMNS, "source", "num_points", "difficulty"]))
             mask = np.isin(np.asarray(bank.column("scene_id").to_pylist(), object), ids)
             table = bank.filter(pa.array(mask))

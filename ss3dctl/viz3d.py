@@ -212,7 +212,7 @@ def class_meshes(dims: dict[str, Sequence[float]] | None = None) -> dict:
     in the box frame (origin at the box centre, +x forward): ``{label: trimesh.Trimesh}``."""
     import trimesh
 
-    from ss3dctl.datasets.synth import SIZE_MEAN, class_shape
+    from ss3dctl.datasets.shapes import SIZE_MEAN, class_shape
 
     out = {}
     for label, mean in SIZE_MEAN.items():

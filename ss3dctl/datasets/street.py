@@ -23,18 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from ss3dctl.datasets import raycast as rc
-from ss3dctl.datasets.synth import (
-    LABEL_PAD,
-    Shape,
-    _footprint,
-    _Layout,
-    _Object,
-    _Placer,
-    _sample_object,
-    _track,
-    class_shape,
-    sample_size,
-)
+from ss3dctl.datasets.kind_street import _footprint, _Layout, _Object, _Placer, _sample_object, _track
+from ss3dctl.datasets.shapes import LABEL_PAD, Shape, class_shape, sample_size
 from ss3dctl.tables.common import CLASSES
 
 __all__ = ["CONFUSER_KINDS", "IGNORED_LABELS", "SMALL_CLUTTER_KINDS", "bicycle_shape", "small_clutter_shape", "street_objects", "vehicle_shape"]
@@ -105,7 +95,7 @@ def _vehicle_rows(label: str, l: float, w: float, h: float, rng: np.random.Gener
 
 def vehicle_shape(label: str, dims, rng: np.random.Generator) -> Shape:
     """A Van, Truck or Bus whose label box has size ``dims``: the geometry fills the box less
-    :data:`~ss3dctl.datasets.synth.LABEL_PAD`, as :func:`~ss3dctl.datasets.synth.class_shape`."""
+    :data:`~ss3dctl.datasets.shapes.LABEL_PAD`, as :func:`~ss3dctl.datasets.shapes.class_shape`."""
     l, w, h = (float(v) for v in dims)
     shape = Shape.build(_vehicle_rows(label, l - 2 * LABEL_PAD, w - 2 * LABEL_PAD, h - LABEL_PAD, rng))
     shape.params[:, 2] -= 0.5 * LABEL_PAD

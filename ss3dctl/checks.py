@@ -247,7 +247,7 @@ def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> 
     """The sparse dataset of run.json is sound, the bank's history only grows (retired instances
     stay in it) and has unique ids, and every trained round was evaluated."""
     from ss3dctl.shards import has_table
-    from ss3dctl.tables.bank import resolve_bank
+    from ss3dctl.tables.bank import changed_base, resolve_bank
 
     sparse = layout.sparse()
     if sparse is not None and not sparse.is_dir():
@@ -270,6 +270,9 @@ def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> 
         # The resolved bank (tables.bank: base chain verified and followed); its history keeps every
         # instance ever added, the retired ones included.
         resolved = problems.run(bank_dir, lambda: resolve_bank(bank_dir, verify=False))  # the manifests are checked above
+        stale = changed_base(bank_dir)  # a base bank remade after this round's bank was made from it
+        if stale is not None:
+            problems.add(stale)
         bank = problems.run(bank_dir, lambda: resolved.table(columns=["instance_id"], history=True)) if resolved is not None else None
         if bank is None:
             previous_ids = None

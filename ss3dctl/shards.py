@@ -388,11 +388,12 @@ class VerifiedFolder:
 _VERIFIED: dict = {}
 
 
-def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None) -> VerifiedFolder:
+def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None, rehash: bool = True) -> VerifiedFolder:
     """Refuse (one-line InputError naming the folder) a step output whose manifest is missing,
     unreadable, lists an absent file, disagrees with a file's size or sha256, or leaves a part
     file unlisted (a half-written or foreign shard); tables referenced by ``_ref.json`` are
-    verified against their own folder's manifest. ``step``: the step(s) that must have made it."""
+    verified against their own folder's manifest. ``step``: the step(s) that must have made it.
+    ``rehash=False`` trusts the manifest's sha256s (for a caller that compares them itself)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"{folder}: no such folder")
@@ -426,7 +427,7 @@ def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None) -> Ve
             raise InputError(f"{folder}: {rel} has {st.st_size} bytes, manifest.json says {entry['bytes']}")
         stats.append((str(file.resolve()), st.st_size, st.st_mtime_ns, entry["sha256"]))
     key = (str(path.resolve()), path.stat().st_mtime_ns, tuple(stats))
-    if key not in _VERIFIED:
+    if rehash and key not in _VERIFIED:
         digests = _sha256_many([Path(s[0]) for s in stats])
         for (resolved, _, _, want), got in zip(stats, digests):
             if got != want:
@@ -436,7 +437,7 @@ def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None) -> Ve
     for ref in sorted(folder.glob(f"*/{REF_FILE}")):
         table = ref.parent.name
         target = table_dir(folder, table).parent
-        files.update(verify_folder(target).files)
+        files.update(verify_folder(target, rehash=rehash).files)
     return VerifiedFolder(folder, manifest, files)
 
 

@@ -103,6 +103,17 @@ def test_a_changed_base_is_refused(round2):
         resolve_bank(round2["mined"])
 
 
+def test_check_run_sees_a_base_bank_remade_after_the_round(round2, toy_data_dir):
+    from ss3dctl.tables.bank import changed_base
+
+    assert changed_base(round2["mined"]) is None
+    sparsify(toy_data_dir, round2["sparse"], SparsifyConfig(seed=1))  # the base remade, its manifest consistent
+    line = changed_base(round2["mined"])
+    assert line is not None and str(round2["mined"]) in line and "changed since" in line
+    with pytest.raises(InputError, match="changed since"):
+        resolve_bank(round2["mined"])
+
+
 def test_unsupported_mined_instance_is_retired_with_its_history(tmp_path, round2):
     summary, bank = round3(tmp_path, round2, "mined3")
     assert bank.retired_ids == {round2["planted"]}

@@ -234,24 +234,9 @@ def write_base(out: Path, base: Path, digest: str) -> Path:
     return path
 
 
-def resolve_bank(bank_dir: Path, scene_files=None, shard_ids: list[list[str]] | None = None, verify: bool = True) -> ResolvedBank:
-    """The bank of ``bank_dir`` with its base chain: every level's folder verified against its
-    manifest, its recorded base digest checked, every column but the points checked one shard at a
-    time (values, scenes all in the dataset when ``shard_ids`` is given, ``instance_id`` unique over
-    the whole history, retirements naming instances of the history), so nothing is written for a bad
-    bank and no step holds all of it. A level's bank shard ``i`` serves scenes shard ``i`` when it is
-    laid out like the scenes; otherwise every scenes shard reads all of that level's shards,
-    filtered by scene. The points are validated where a shard reads them. ``verify=False`` (check-run,
-    which checks every manifest itself) skips the manifests and the digests (``digest`` is then "")."""
-    import json
-
-    import pyarrow.compute as pc
-
+def bank_chain(bank_dir: Path) -> list[Path]:
+    """The bank folders ``bank_dir`` grew from, oldest first, ending with ``bank_dir`` (a cycle is an InputError)."""
     from ss3dctl.errors import InputError
-    from ss3dctl.pipeline import json_digest
-    from ss3dctl.shards import list_shards, read_shard, verify_folder
-    from ss3dctl.tables.common import SOURCE_SPARSE, check_unique_across
-    from ss3dctl.tables.registry import TABLES
 
     chain, seen, folder = [], set(), Path(bank_dir)
     while folder is not None:
@@ -261,19 +246,62 @@ def resolve_bank(bank_dir: Path, scene_files=None, shard_ids: list[list[str]] | 
         seen.add(key)
         chain.append(folder)
         folder = base_of(folder)
-    chain.reverse()
-    levels, digest = [], None
+    return chain[::-1]
+
+
+def chain_digest(chain: list[Path], rehash: bool = True) -> str:
+    """The content digest of a bank chain (oldest first): every level's manifest verified (``rehash=False``:
+    its listing only, trusting its sha256s, for check-run, which compares files with manifests itself)
+    and each level's recorded base digest checked against the levels below it; a mismatch is an InputError."""
+    import json
+
+    from ss3dctl.errors import InputError
+    from ss3dctl.pipeline import json_digest
+    from ss3dctl.shards import verify_folder
+
+    digest = None
     for k, folder in enumerate(chain):
-        if not verify:
-            levels.append(BankLevel(folder, tuple(list_shards(folder, "bank", required=k == 0)), tuple(list_shards(folder, "retired", required=False))))
-            continue
-        verified = verify_folder(folder)
+        verified = verify_folder(folder, rehash=rehash)
         if k:
             recorded = json.loads((folder / "bank" / BASE_FILE).read_text()).get("digest")
             if recorded != digest:
                 raise InputError(f"{folder}: its base bank {chain[k - 1]} changed since this bank was made from it (rerun the step that made {folder})")
         digest = json_digest([digest, verified.table_digest("bank", "retired")])
-        levels.append(BankLevel(folder, tuple(list_shards(folder, "bank", required=k == 0)), tuple(list_shards(folder, "retired", required=False))))
+    return digest
+
+
+def changed_base(bank_dir: Path) -> str | None:
+    """check-run's test of ``bank_dir``'s recorded base digests, without rehashing: the problem line, or
+    None when they hold (or a manifest is unreadable: check-run reports that on its own)."""
+    from ss3dctl.errors import InputError
+
+    try:
+        chain_digest(bank_chain(bank_dir), rehash=False)
+    except InputError as exc:
+        return str(exc) if "changed since" in str(exc) else None
+    return None
+
+
+def resolve_bank(bank_dir: Path, scene_files=None, shard_ids: list[list[str]] | None = None, verify: bool = True) -> ResolvedBank:
+    """The bank of ``bank_dir`` with its base chain: every level's folder verified against its
+    manifest, its recorded base digest checked, every column but the points checked one shard at a
+    time (values, scenes all in the dataset when ``shard_ids`` is given, ``instance_id`` unique over
+    the whole history, retirements naming instances of the history), so nothing is written for a bad
+    bank and no step holds all of it. A level's bank shard ``i`` serves scenes shard ``i`` when it is
+    laid out like the scenes; otherwise every scenes shard reads all of that level's shards,
+    filtered by scene. The points are validated where a shard reads them. ``verify=False`` (check-run,
+    which checks every manifest itself) skips the manifests and the digests (``digest`` is then "")."""
+    import pyarrow.compute as pc
+
+    from ss3dctl.errors import InputError
+    from ss3dctl.shards import list_shards, read_shard
+    from ss3dctl.tables.common import SOURCE_SPARSE, check_unique_across
+    from ss3dctl.tables.registry import TABLES
+
+    chain = bank_chain(bank_dir)
+    digest = chain_digest(chain) if verify else None
+    levels = [BankLevel(folder, tuple(list_shards(folder, "bank", required=k == 0)), tuple(list_shards(folder, "retired", required=False)))
+              for k, folder in enumerate(chain)]
     all_ids = set().union(*map(set, shard_ids)) if shard_ids is not None else None
     columns = [c for c in TABLES["bank"].names if c != "points"]
     keys, history, max_round, per_shard = [], {}, -1, []

@@ -76,8 +76,13 @@ BENCH_REMOVAL_ARGS ?=
 bench-removal:
 	$(PYTHON) bench/bench_removal.py $(BENCH_REMOVAL_ARGS)
 
+# Issue 9's bench: T=10 on 500/200 street-world scenes; prints the per-round table and the targets
+# (bench/round_table.py), and the full-label reference continued FULL_ROUNDS rounds (its AP curve;
+# FULL_ROUNDS=10 gives it SS3D++'s optimizer steps). E.g. make bench BENCH_ARGS="--world kind --rounds 3"
+BENCH_ARGS ?=
+FULL_ROUNDS ?= 2
 bench:
-	$(PYTHON) bench/bench_loop.py
+	$(PYTHON) bench/bench_loop.py --full-rounds $(FULL_ROUNDS) $(BENCH_ARGS)
 
 # The stream (make stream) against the offline run on the same scenes: peak RSS after 5 and 10
 # batches, Car moderate AP after the last batch vs offline (targets: RSS flat, >= 95% of offline).
@@ -107,8 +112,9 @@ BENCH_SCALE_ARGS ?=
 bench-scale:
 	$(PYTHON) bench/bench_scale.py $(BENCH_SCALE_ARGS)
 
-# The ablations run to round ABLATION_ROUNDS (each of the four that share round 1 with the main run
-# costs one round from there, "CMIM only" all of its rounds); ABLATION_ROUNDS=3 compares final rounds.
-ABLATION_ROUNDS ?= 2
+# The ablations run to round ABLATION_ROUNDS (each of the seven that share round 1 with the main run
+# costs ABLATION_ROUNDS - 1 rounds, "CMIM only" all of its rounds). The bank revision first acts in
+# round 3 (round 2 mines from the sparse bank), so 3 is the least that measures its row; 10 = T.
+ABLATION_ROUNDS ?= 3
 bench-ablation:
-	$(PYTHON) bench/bench_loop.py --ablation --ablation-rounds $(ABLATION_ROUNDS)
+	$(PYTHON) bench/bench_loop.py --ablation --ablation-rounds $(ABLATION_ROUNDS) --full-rounds $(FULL_ROUNDS) $(BENCH_ARGS)

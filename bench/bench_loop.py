@@ -1,12 +1,18 @@
 """The paper's table on our data: full labels vs sparse labels vs SS3D++ (and the ablations).
 
-    python bench/bench_loop.py [--train-scenes 500 --val-scenes 200 --rounds 3 --size small]
-    python bench/bench_loop.py --ablation      # adds RBMM only, CMIM only, and DLF/DCS/DCF off
-    python bench/bench_loop.py --ablation --ablation-rounds 2   # the ablations compared at round 2
+    python bench/bench_loop.py [--world street --train-scenes 500 --val-scenes 200 --rounds 10 --size small]
+    python bench/bench_loop.py --ablation      # adds RBMM only, CMIM only, DLF/DCS/DCF off, revision and guards off
+    python bench/bench_loop.py --ablation --ablation-rounds 3   # the ablations compared at round 3
 
+The default is issue 9's `make bench`: the paper's KITTI schedule (T = 10) on the street world.
 Everything runs through the Makefile (pipelines/loop.mk) into runs/bench/, so an interrupted bench
 resumes where it stopped. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
-bank precision, and wall time; writes runs/bench/bench.json.
+bank precision and wall time, then SS3D++'s per-round table (bench/round_table.py: AP per class, bank
+precision / recall per class, retirements, removal recall, seconds) with issue 9's targets, and the
+full-label reference's AP by round with both detectors' optimizer steps. The reference is pretrained
+like round 0, then continued ``--full-rounds`` rounds of the same loop with every box annotated and
+nothing mined (MINE=0): ``--full-rounds`` = ``--rounds`` gives it SS3D++'s own budget of optimizer
+steps; fewer rounds print its curve, to show whether it has plateaued. Writes runs/bench/bench.json.
 """
 
 from __future__ import annotations
@@ -20,6 +26,11 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from bench import round_table  # noqa: E402
+
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 LEVELS = ("easy", "moderate", "hard")
 
@@ -70,7 +81,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train-scenes", type=int, default=500)
     parser.add_argument("--val-scenes", type=int, default=200)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--world", default="street", choices=("kind", "street"))
+    parser.add_argument("--rounds", type=int, default=10)
+    parser.add_argument("--full-rounds", type=int, default=2,
+                        help="rounds the full-label reference continues (MINE=0); = --rounds: the same optimizer steps as SS3D++")
     parser.add_argument("--size", default="small")
     parser.add_argument("--pretrain-epochs", type=int, default=20)
     parser.add_argument("--train-epochs", type=int, default=4)
@@ -90,7 +104,7 @@ def main() -> int:
 
     bench_start = time.time()
     out = args.out
-    data = dict(DATA=args.data or out / "data" / "train", VAL=args.val or out / "data" / "val", TRAIN_SCENES=args.train_scenes,
+    data = dict(WORLD=args.world, DATA=args.data or out / "data" / "train", VAL=args.val or out / "data" / "val", TRAIN_SCENES=args.train_scenes,
                 VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
                 TRAIN_EPOCHS=args.train_epochs, VARIANTS=args.variants, T=args.rounds)
     full_extra = {"SPARSE": args.full_sparse} if args.full_sparse else {}
@@ -101,6 +115,10 @@ def main() -> int:
     # 1. the detector on full labels: every annotatable box kept, all instances in the bank
     t = make("pretrain-round", RUN=out / "full", PER_SCENE=100000, **data, **full_extra)
     rows.append(("detector, full labels", ap_row(out / "full" / "round-00" / "eval.json"), {"seconds": t}))
+    if args.full_rounds > 0:  # the same loop on full labels, nothing mined: its budget and its curve
+        t = make("rounds", RUN=out / "full", PER_SCENE=100000, MINE=0, **{**data, "T": args.full_rounds}, **full_extra)
+        rows.append((f"full labels, {args.full_rounds} more rounds", ap_row(out / "full" / f"round-{args.full_rounds:02d}" / "eval.json"),
+                     {"seconds": t}))
     # 2. sparse labels (one box per scene) and 3. SS3D++ on them (round 0 is the sparse baseline)
     t0 = time.time()
     make("rounds", RUN=out / "ss3d", **data, **ss3d_extra)
@@ -118,6 +136,9 @@ def main() -> int:
         # predictions of round 2, made by round 1's teacher) with the main run: copy them.
         ablations = [("RBMM only (no mining)", {"MINE": 0}, True), ("SS3D++ without DLF", {"MINE_FLAGS": "--no-dlf"}, True),
                      ("SS3D++ without DCS", {"MINE_FLAGS": "--no-dcs"}, True), ("SS3D++ without DCF", {"MINE_FLAGS": "--no-dcf"}, True),
+                     ("SS3D++ without bank revision", {"MINE_FLAGS": "--no-revise"}, True),
+                     ("SS3D++ without clutter guard", {"MINE_FLAGS": "--no-clutter-guard"}, True),
+                     ("SS3D++ without teacher guard", {"MINE_FLAGS": "--no-teacher-guard"}, True),
                      ("CMIM only (no RBMM)", {"BREAK_FLAGS": "--keep-points"}, False)]
         for name, extra, shares_round1 in ablations:
             tag = "-".join(f"{k}{v}" for k, v in extra.items()).replace("--", "").replace(" ", "").lower()
@@ -141,8 +162,20 @@ def main() -> int:
     print(table)
     total = time.time() - bench_start
     print(f"whole bench (this call, steps already done are skipped): {total:.0f} s")
+    per_round = round_table.round_rows(report)
+    print("\n" + round_table.format_rounds(per_round))
+    moderate = lambda ap: {c: round_table.moderate(ap, c) for c in CLASSES}  # noqa: E731
+    full_curve = [(t, moderate(ap_row(out / "full" / f"round-{t:02d}" / "eval.json"))) for t in range(args.full_rounds + 1)]
+    steps = {"ss3d": round_table.run_steps(out / "ss3d", args.rounds), "full": round_table.run_steps(out / "full", args.full_rounds)}
+    print("\n" + round_table.format_curve("full-label reference", full_curve, steps["full"]))
+    print(f"SS3D++: {steps['ss3d']} optimizer steps in all (pretraining and {args.rounds} rounds)")
+    # The targets compare with the best the full-label reference reached (its own budget or SS3D++'s).
+    best_full = {c: max((ap[c] for _, ap in full_curve if ap[c] is not None), default=None) for c in CLASSES}
+    targets = round_table.check_targets(per_round, best_full, moderate(ap_row(out / "ss3d" / "round-00" / "eval.json")), total / 60.0)
+    print("\nissue 9 targets (wall time: this call; a resumed bench counts only what it ran):\n" + round_table.format_targets(targets))
     (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "seconds": total, "rows": [
-        {"name": n, "ap": ap, **extra} for n, ap, extra in rows]}, indent=2))
+        {"name": n, "ap": ap, **extra} for n, ap, extra in rows], "per_round": per_round, "full_curve": full_curve,
+        "optimizer_steps": steps, "targets": [{"target": n, "met": ok, "numbers": v} for n, ok, v in targets]}, indent=2))
     return 0
 
 

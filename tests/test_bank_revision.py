@@ -13,7 +13,7 @@ from ss3dctl.dataset import read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import GlobalAugment
 from ss3dctl.shards import list_shards, read_shard, read_table
-from ss3dctl.steps.break_background import BackgroundConfig, break_background, load_bank
+from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.mine import Candidates, MineConfig, init_density, mine
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
@@ -158,7 +158,8 @@ def test_break_background_compose_and_training_skip_retired(tmp_path, round2):
     compose(tmp_path / "broken", mined3, tmp_path / "composed", ComposeConfig(variants=3, round=3))
     composed = read_boxes(tmp_path / "composed")
     assert (composed.source == "sampled").any() and planted not in set(composed.instance_id)
-    assert planted not in set(load_bank(mined3).instance_id) and planted in set(load_bank(round2["mined"]).instance_id)
+    active = lambda folder: set(read_bank_table(folder, columns=["instance_id"]).column("instance_id").to_pylist())  # noqa: E731
+    assert planted not in active(mined3) and planted in active(round2["mined"])
     assert planted not in set(read_bank(mined3).instance_id)  # GT-sampling in training
 
 

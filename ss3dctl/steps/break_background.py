@@ -42,14 +42,6 @@ class BackgroundConfig:
     teacher_id: str | None = None  # model id the predictions must carry
 
 
-def load_bank(bank_dir: Path) -> InstancePool:
-    """The active instance bank of ``bank_dir`` (resolved: its base chain followed, retired instances
-    left out) as a GT-sampling pool."""
-    from ss3dctl.tables.bank import read_bank_table
-
-    return InstancePool.from_bank(read_bank_table(Path(bank_dir)))
-
-
 def scene_ids_by_shard(scene_files) -> list[list[str]]:
     """The scene ids of each scenes shard (the key column only)."""
     return [read_shard(Path(p), "scenes", columns=["scene_id"]).column("scene_id").to_pylist() for p in scene_files]

@@ -12,7 +12,7 @@ include pipelines/stream.mk
 
 DEMO_RUN ?= runs/demo
 
-.PHONY: install test demo smoke check-smoke bench bench-ablation bench-kernels bench-eval bench-synth bench-detector bench-round bench-faults bench-review schemas bench-world bench-scale bench-stream bench-temporal bench-removal
+.PHONY: install test demo smoke check-smoke bench bench-unlabeled bench-ablation bench-kernels bench-eval bench-synth bench-detector bench-round bench-faults bench-review schemas bench-world bench-scale bench-stream bench-temporal bench-removal
 
 $(VENV)/bin/python:
 	python3 -m venv $(VENV)
@@ -83,6 +83,13 @@ BENCH_ARGS ?=
 FULL_ROUNDS ?= 2
 bench:
 	$(PYTHON) bench/bench_loop.py --full-rounds $(FULL_ROUNDS) $(BENCH_ARGS)
+
+# The paper's offline setting: 15% of the scenes with one box each, the rest unlabeled, against the
+# same labeled scenes alone (issue 9: coverage >= 60% at accuracy >= 90% per class, AP above). Quick check:
+# make bench-unlabeled BENCH_UNLABELED_ARGS="--train-scenes 20 --val-scenes 4 --labeled-fraction 0.3 --rounds 2 --size micro --pretrain-epochs 1 --train-epochs 1 --out runs/bench-unlabeled-tiny"
+BENCH_UNLABELED_ARGS ?=
+bench-unlabeled:
+	$(PYTHON) bench/bench_unlabeled.py $(BENCH_UNLABELED_ARGS)
 
 # The stream (make stream) against the offline run on the same scenes: peak RSS after 5 and 10
 # batches, Car moderate AP after the last batch vs offline (targets: RSS flat, >= 95% of offline).

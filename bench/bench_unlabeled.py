@@ -1,0 +1,148 @@
+"""The paper's offline setting with unlabeled scenes (`make bench-unlabeled`, issue 9).
+
+    python bench/bench_unlabeled.py [--world street --train-scenes 500 --val-scenes 200 --labeled-fraction 0.15
+                                     --rounds 3 --size small --pretrain-epochs 20 --train-epochs 4 --out runs/bench-unlabeled]
+
+A share of the training scenes (``--labeled-fraction``, about 15%) gets one box each and the rest are
+unlabeled (``sparsify --labeled-fraction``): pretraining learns from the labeled scenes only, and the
+unlabeled ones enter through predict, mine, break-background and compose. The comparison runs the same
+loop on the same labeled scenes alone: a dataset of just those scenes, whose sparse split picks the
+same box in each (sparsify draws it from the scene's own seed). Prints, per class, the pseudo-label
+coverage of the unlabeled scenes' objects (truth boxes with points that a final-bank instance matches)
+and its accuracy (the share of the bank's instances in unlabeled scenes that are correct), against
+the targets (coverage >= 60% at accuracy >= 90%; the paper: 60%, 92/85/88%), and moderate 3D AP R40
+of both runs round by round (target: above the labeled-only run). Everything runs through the
+Makefile into OUT, so a rerun resumes; writes OUT/bench.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from bench.bench_loop import CLASSES, ap_row, make  # noqa: E402
+
+COVERAGE, ACCURACY = 0.60, 0.90
+
+
+def labeled_subset(data: Path, split: Path, out: Path) -> int:
+    """``out``: the scenes of ``data`` that ``split.json`` lists as labeled, with all their boxes (a
+    dataset like ``synth``'s, so the loop's sparsify runs on it); returns the number of scenes."""
+    from ss3dctl.dataset import read_scenes, scene_shards, write_dataset
+    from ss3dctl.shards import StepOutput, list_shards, read_shard
+    from ss3dctl.tables.boxes import boxes_from_arrow, concat_boxes
+
+    labeled = set(json.loads(split.read_text())["labeled"])
+    if (out / "manifest.json").exists():
+        return len(labeled)
+    scenes, boxes = [], []
+    for scene_file, box_file in zip(scene_shards(data), list_shards(data, "boxes")):
+        scenes += [s for s in read_scenes(scene_file) if s.scene_id in labeled]
+        part = boxes_from_arrow(read_shard(box_file, "boxes"))
+        boxes.append(part.take(np.flatnonzero(np.isin(part.scene_id, list(labeled)))))
+    with StepOutput(out, "synth", config={"subset_of": str(data), "split": str(split)}) as step:
+        write_dataset(step, scenes, concat_boxes(boxes))
+        step.finish()
+    return len(scenes)
+
+
+def same_annotations(mixed_sparse: Path, alone_sparse: Path) -> bool:
+    """Both runs annotate the same box in each labeled scene (what makes the comparison fair)."""
+    from ss3dctl.dataset import read_boxes
+
+    keys = lambda b: sorted(zip(b.scene_id.tolist(), b.box_index.tolist()))  # noqa: E731
+    return keys(read_boxes(mixed_sparse)) == keys(read_boxes(alone_sparse))
+
+
+def coverage(run: Path, rounds: int) -> dict:
+    """Per class: coverage and accuracy of the final bank on the unlabeled scenes."""
+    from ss3dctl.bank_accuracy import bank_accuracy
+    from ss3dctl.dataset import read_boxes
+    from ss3dctl.layout import RunLayout
+    from ss3dctl.tables.bank import read_bank_table
+    import pyarrow as pa
+
+    layout = RunLayout(run)
+    sparse = layout.sparse()
+    unlabeled = set(json.loads((sparse / "split.json").read_text())["unlabeled"])
+    bank_dir = layout.held_bank(rounds, sparse)
+    bank = read_bank_table(bank_dir)
+    bank = bank.filter(pa.array(np.isin(np.asarray(bank.column("scene_id").to_pylist(), dtype=object), list(unlabeled))))
+    gt = read_boxes(sparse, "gt_boxes")
+    gt = gt.take(np.flatnonzero(np.isin(gt.scene_id, list(unlabeled))))
+    acc = bank_accuracy(bank, gt)
+    return {"bank": str(bank_dir), "unlabeled_scenes": len(unlabeled),
+            **{c: {"instances": acc[c].get("instances"), "coverage": acc[c].get("recall"), "accuracy": acc[c].get("precision")} for c in CLASSES}}
+
+
+def moderate_by_round(run: Path, rounds: int) -> list[dict]:
+    out = []
+    for t in range(rounds + 1):
+        ap = ap_row(run / f"round-{t:02d}" / "eval.json")
+        out.append({c: ap.get(c, {}).get("3d", {}).get("R40", {}).get("moderate") for c in CLASSES})
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--world", default="street", choices=("kind", "street"))
+    parser.add_argument("--train-scenes", type=int, default=500)
+    parser.add_argument("--val-scenes", type=int, default=200)
+    parser.add_argument("--labeled-fraction", type=float, default=0.15)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--size", default="small")
+    parser.add_argument("--pretrain-epochs", type=int, default=20)
+    parser.add_argument("--train-epochs", type=int, default=4)
+    parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench-unlabeled")
+    args = parser.parse_args()
+
+    start = time.time()
+    out = args.out
+    common = dict(WORLD=args.world, VAL=out / "data" / "val", VAL_SCENES=args.val_scenes, SIZE=args.size,
+                  PRETRAIN_EPOCHS=args.pretrain_epochs, TRAIN_EPOCHS=args.train_epochs, T=args.rounds)
+    seconds = {"with_unlabeled": make("rounds", RUN=out / "mixed", DATA=out / "data" / "train", TRAIN_SCENES=args.train_scenes,
+                                      LABELED_FRACTION=args.labeled_fraction, **common)}
+    n_labeled = labeled_subset(out / "data" / "train", out / "mixed" / "sparse" / "split.json", out / "data" / "labeled")
+    seconds["labeled_only"] = make("rounds", RUN=out / "labeled", DATA=out / "data" / "labeled", TRAIN_SCENES=n_labeled, **common)
+
+    same = same_annotations(out / "mixed" / "sparse", out / "labeled" / "sparse")
+    if not same:
+        print("warning: the two runs annotate different boxes in the labeled scenes; the comparison is not like for like")
+    cov = coverage(out / "mixed", args.rounds)
+    mixed, alone = moderate_by_round(out / "mixed", args.rounds), moderate_by_round(out / "labeled", args.rounds)
+    print(f"\n{n_labeled} labeled scenes (one box each), {cov['unlabeled_scenes']} unlabeled; {args.rounds} rounds; final bank {cov['bank']}")
+    print(f"{'class':12s}| coverage | accuracy | instances | coverage >= {100 * COVERAGE:.0f}% at accuracy >= {100 * ACCURACY:.0f}%")
+    targets = {}
+    for c in CLASSES:
+        k, a = cov[c]["coverage"], cov[c]["accuracy"]
+        ok = None if k is None or a is None else (k >= COVERAGE and a >= ACCURACY)
+        targets[f"{c} coverage/accuracy"] = ok
+        cell = lambda v: "      - " if v is None else f"{100 * v:7.1f}%"  # noqa: E731
+        print(f"{c:12s}| {cell(k)} | {cell(a)} | {cov[c]['instances'] or 0:>9} | {'-' if ok is None else ('met' if ok else 'MISSED')}")
+    print("\nmoderate 3D AP R40: with the unlabeled scenes / the labeled scenes alone")
+    for t, (m, a) in enumerate(zip(mixed, alone)):
+        print(f"  round {t:>2}: " + "  ".join(f"{c[:3]} {m[c] if m[c] is not None else float('nan'):6.2f} / {a[c] if a[c] is not None else float('nan'):6.2f}"
+                                          for c in CLASSES))
+    for c in CLASSES:
+        m, a = mixed[-1][c], alone[-1][c]
+        targets[f"{c} AP above labeled-only"] = None if m is None or a is None else m > a
+    print("\ntargets: " + ", ".join(f"{k} {'-' if v is None else ('met' if v else 'MISSED')}" for k, v in targets.items()))
+    total = time.time() - start
+    print(f"wall time (this call): {total:.0f} s")
+    (out / "bench.json").write_text(json.dumps({"settings": vars(args) | {"out": str(out)}, "labeled_scenes": n_labeled, "same_annotations": same, "coverage": cov,
+                                                "ap_with_unlabeled": mixed, "ap_labeled_only": alone, "targets": targets,
+                                                "seconds": seconds | {"total": total}}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -219,8 +219,8 @@ def main(argv=None) -> int:
     parser.add_argument("--pretrain-epochs", type=int, default=20)
     parser.add_argument("--train-epochs", type=int, default=3)
     parser.add_argument("--final-ap", action="store_true", help="also train round 2 with and without refinement and compare AP")
-    parser.add_argument("--final-ap-flags", default="", help="REFINE_FLAGS of the --final-ap run with refinement (default: the paper's algorithm)")
-    parser.add_argument("--variants", nargs="*", default=["--size-from median", "--motion linear", "--motion linear --size-from median"],
+    parser.add_argument("--final-ap-flags", default="", help="REFINE_FLAGS of the --final-ap run with refinement (default: refine-temporal's defaults)")
+    parser.add_argument("--variants", nargs="*", default=["--motion none", "--motion none --size-from median", "--size-from median"],
                         help="refine-temporal flags of further variants measured on the same mined bank")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench-temporal")
@@ -237,8 +237,8 @@ def main(argv=None) -> int:
     seconds = {"round 0-1 and round 2's mine": make(run / "round-02" / "mined" / "manifest.json", **settings)}
     seconds["refine-temporal"] = make(run / "round-02" / "refined" / "manifest.json", **settings)
     r = run / "round-02"
-    variants = {"(the paper: loop.mk's rule)": r / "refined"}
-    for flags in args.variants:  # the same mined bank refined otherwise (beyond the paper), outside the run folder
+    variants = {"(the loop's rule: refine-temporal's defaults)": r / "refined"}
+    for flags in args.variants:  # the same mined bank refined otherwise (--motion none: the paper's algorithm), outside the run folder
         folder = out / "variants" / "_".join(flags.replace("--", "").split())
         subprocess.run([python, "-m", "ss3dctl", "--quiet", "refine-temporal", str(run / "sparse"), "--bank", str(r / "mined"),
                         "--out", str(folder), "--round", str(t), *flags.split()], check=True, cwd=REPO)

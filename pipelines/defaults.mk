@@ -73,7 +73,7 @@ MINE ?= 1
 # TEMPORAL=1 refines each round's mined bank with the sequences (refine-temporal, the paper's appendix
 # Algorithm "refine"); the refined bank is what break-background, compose and the next round's mine read.
 TEMPORAL ?= 0
-# e.g. REFINE_FLAGS="--motion linear --size-from median" (beyond the paper's size alignment; see refine-temporal --help).
+# e.g. REFINE_FLAGS="--motion none" (the paper's algorithm; the default --motion linear measured better), "--size-from median".
 REFINE_FLAGS ?=
 BREAK_FLAGS ?=
 # What a round trains on: composed (compose's VARIANTS per scene), broken+bank (the broken scenes,

@@ -581,7 +581,7 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
 @click.option("--size-from", type=click.Choice(["confident", "median"]), default=ConfigDefault("ss3dctl.steps.refine_temporal:RefineConfig", "size_from"),
               show_default=True, help="Size of a track without an annotation: its most confident instance's (the paper) or the score-weighted median.")
 @click.option("--motion", type=click.Choice(["none", "linear"]), default=ConfigDefault("ss3dctl.steps.refine_temporal:RefineConfig", "motion"),
-              show_default=True, help="linear: also move centres and headings onto the track's constant-velocity fit (beyond the paper).")
+              show_default=True, help="linear: also move centres and headings onto the track's constant-velocity fit (beyond the paper); none: the paper's algorithm.")
 @quiet_option
 @reports_errors
 @engine_options

@@ -173,7 +173,7 @@ def test_the_pair_is_one_sequence_with_its_track_ids(av2_out, tmp_path):
     with StepOutput(tmp_path / "bank", "mine", round_=1) as step:
         step.write("bank", 0, bank)
         step.finish()
-    summary = refine_temporal(out, tmp_path / "bank", tmp_path / "refined", RefineConfig(round=1))
+    summary = refine_temporal(out, tmp_path / "bank", tmp_path / "refined", RefineConfig(round=1, motion="none"))
     table = read_table(tmp_path / "refined", "refinement")
     track_of = dict(zip(table.column("instance_id").to_pylist(), table.column("track_id").to_pylist()))
     uuid_of = {iid: boxes.track_id[i] for iid, i in zip(ids, rows)}

@@ -100,8 +100,8 @@ def noisy(tmp_path_factory):
     synthesize(root / "data", SynthConfig(scenes=10, seed=3, frames_per_sequence=5, azimuth_fov_deg=180))
     sparsify(root / "data", root / "sparse", SparsifyConfig(per_scene=1, seed=0))
     bank, truth = _noisy_bank(root / "sparse", root / "data", root / "mined")
-    for name, config in {"paper": RefineConfig(round=2), "linear": RefineConfig(round=2, motion="linear"),
-                         "median": RefineConfig(round=2, size_from="median")}.items():
+    for name, config in {"paper": RefineConfig(round=2, motion="none"), "linear": RefineConfig(round=2, motion="linear"),
+                         "median": RefineConfig(round=2, motion="none", size_from="median")}.items():
         refine_temporal(root / "sparse", bank, root / name, config)
     return root, truth
 

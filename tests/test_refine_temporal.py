@@ -152,7 +152,7 @@ def synthetic(tmp_path_factory):
     synthesize(root / "data", SynthConfig(scenes=10, seed=3, frames_per_sequence=5, azimuth_fov_deg=180))
     sparsify(root / "data", root / "sparse", SparsifyConfig(per_scene=1, seed=0))
     bank, known = _mined_bank(root / "sparse", root / "data", root / "mined")
-    summary = refine_temporal(root / "sparse", bank, root / "refined", RefineConfig(round=2))
+    summary = refine_temporal(root / "sparse", bank, root / "refined", RefineConfig(round=2, motion="none"))
     return root, known, summary
 
 
@@ -235,7 +235,7 @@ def test_changed_instances_hold_their_scene_points(synthetic):
 def test_near_face_anchor_on_near_face_errors(synthetic, tmp_path):
     root, _, _ = synthetic
     bank, known = _mined_bank(root / "sparse", root / "data", tmp_path / "mined", seed=1, near_face=True)
-    refine_temporal(root / "sparse", bank, tmp_path / "refined", RefineConfig(round=2, anchor="near_face"))
+    refine_temporal(root / "sparse", bank, tmp_path / "refined", RefineConfig(round=2, anchor="near_face", motion="none"))
     before, after = read_table(bank, "bank"), read_table(tmp_path / "refined", "bank")
     refinement = read_table(tmp_path / "refined", "refinement")
     ids = [i for i, r in zip(refinement.column("instance_id").to_pylist(), refinement.column("reason").to_pylist()) if r == TO_ANNOTATION]
@@ -250,7 +250,7 @@ def test_cli_prints_the_summary(synthetic, tmp_path):
     root, _, summary = synthetic
     out = tmp_path / "refined"
     result = CliRunner().invoke(main, ["-q", "refine-temporal", str(root / "sparse"), "--bank", str(root / "mined"), "--out", str(out),
-                                       "--round", "2"])
+                                       "--round", "2", "--motion", "none"])
     assert result.exit_code == 0, result.output
     assert result.output.startswith(f"round 2: {summary['tracks']} tracks; resized {summary['resized']}")
     assert (out / "summary.json").exists() and (out / "refinement" / "part-00000.parquet").exists()
@@ -259,7 +259,7 @@ def test_cli_prints_the_summary(synthetic, tmp_path):
 def test_rerun_reuses_the_output(synthetic):
     root, _, _ = synthetic
     before = {p: p.read_bytes() for p in (root / "refined").rglob("*.parquet")}
-    summary = refine_temporal(root / "sparse", root / "mined", root / "refined", RefineConfig(round=2))
+    summary = refine_temporal(root / "sparse", root / "mined", root / "refined", RefineConfig(round=2, motion="none"))
     assert summary["shards_written"] == 0 and {p: p.read_bytes() for p in (root / "refined").rglob("*.parquet")} == before
 
 
@@ -281,7 +281,7 @@ def _dataset(tmp_path: Path, synthetic_root: Path, edit, per_shard: int = 32) ->
 def test_sequences_spanning_shards_give_the_same_refinement(synthetic, tmp_path):
     root, _, summary = synthetic
     data = _dataset(tmp_path, root, lambda scenes: None, per_shard=3)  # 5-frame sequences over 3-scene shards
-    split = refine_temporal(data, root / "mined", tmp_path / "refined", RefineConfig(round=2))
+    split = refine_temporal(data, root / "mined", tmp_path / "refined", RefineConfig(round=2, motion="none"))
     assert split["shards"] == 4 and {k: split[k] for k in ("tracks", "resized", "moved", "by_reason")} == \
         {k: summary[k] for k in ("tracks", "resized", "moved", "by_reason")}
     whole = read_table(root / "refined", "refinement")
@@ -341,7 +341,7 @@ def test_bad_scenes_are_one_line_exit_2_nothing_written(synthetic, tmp_path, cas
 def test_bank_of_a_later_round_is_refused(synthetic, tmp_path):
     root, _, _ = synthetic
     with pytest.raises(StepOrderError, match="bank holds instances of round 2"):
-        refine_temporal(root / "sparse", root / "mined", tmp_path / "out", RefineConfig(round=1))
+        refine_temporal(root / "sparse", root / "mined", tmp_path / "out", RefineConfig(round=1, motion="none"))
     assert not (tmp_path / "out").exists()
 
 
@@ -351,5 +351,5 @@ def test_bank_of_other_scenes_is_refused(synthetic, tmp_path):
     bank = read_table(root / "mined", "bank")
     assert "synth-3-000009" in bank.column("scene_id").to_pylist()
     with pytest.raises(InputError, match="bank holds instances of scene 'synth-3-000009'"):
-        refine_temporal(data, root / "mined", tmp_path / "out", RefineConfig(round=2))
+        refine_temporal(data, root / "mined", tmp_path / "out", RefineConfig(round=2, motion="none"))
     assert not (tmp_path / "out").exists()

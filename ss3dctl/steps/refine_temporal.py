@@ -11,12 +11,15 @@ Runs after mining (line 7 of Algorithm 1). For every sequence of the sparse data
    points (:func:`ss3dctl.tracking.fit_box`: by default the centre stays, the bottom stays on the
    ground, and the box then moves only as far as its points need). Annotated boxes are never changed.
 
-Beyond the paper (off by default, so the default is the paper's algorithm): ``size_from="median"``
-gives a track without an annotation the score-weighted median size of its pseudo instances (one
-detection's size error is not every frame's), and ``motion="linear"`` also puts each pseudo
-instance's BEV centre on the track's constant-velocity line (weighted least squares over the world
-centres, through the annotation where there is one) and its heading on the track's axial mean (the
-annotation's), before the same fit to its points (reason ``moved_to_track`` where only that changed).
+Beyond the paper: ``motion="linear"`` (the default) also puts each pseudo instance's BEV centre on
+the track's constant-velocity line (weighted least squares over the world centres, through the
+annotation where there is one) and its heading on the track's axial mean (the annotation's), before
+the same fit to its points (reason ``moved_to_track`` where only that changed); ``motion="none"`` is
+the paper's algorithm. `make bench-temporal` (200 synthetic scenes in sequences of 10, the round-2
+mined bank of a 20-epoch teacher) measured mean 3D IoU of the correct mined instances +0.071 with
+it and +0.024 without (issue 10's target: +0.03), precision 84.5 -> 89.1% and -> 87.1%.
+``size_from="median"`` (off by default) gives a track without an annotation the score-weighted
+median size of its pseudo instances (one detection's size error is not every frame's).
 
 A changed instance's points are collected again from its scene inside the new box (so the bank
 keeps its rule: an instance's points are the scene's points inside its box, in the box frame), and
@@ -74,9 +77,9 @@ class RefineConfig:
     classes: tuple[str, ...] = CLASSES  # classes whose tracks are size-aligned (all are tracked)
     anchor: str = "centre"  # what stays in place when a box is resized (ss3dctl.tracking.ANCHORS)
     margin: float = 1e-3  # m every instance point stays inside its refined box
-    # Beyond the paper (which aligns sizes only; the defaults are the paper's algorithm):
+    # Beyond the paper (which aligns sizes only: size_from="confident", motion="none"):
     size_from: str = "confident"  # SIZE_SOURCES: the size of a track without an annotation
-    motion: str = "none"  # MOTIONS: "linear" also puts each pseudo instance's BEV centre on the track's
+    motion: str = "linear"  # MOTIONS: "linear" also puts each pseudo instance's BEV centre on the track's
     # constant-velocity line (weighted by score, through the annotation where there is one) and its heading
     # on the track's mean, then fits it to its points as a resize does
     motion_min_instances: int = 3  # instances a track without an annotation needs for motion="linear"

@@ -23,6 +23,7 @@ Prints a table; writes ``--out``/bench_temporal.json. Resumable: make skips the 
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import shutil
 import subprocess
@@ -252,6 +253,8 @@ def main(argv=None) -> int:
         if not (temporal / "round-00").exists():  # rounds 0-1 and round 2's predictions, mined and refined banks are shared
             temporal.mkdir(parents=True, exist_ok=True)
             shutil.copy2(run / "run.json", temporal / "run.json")
+            # the copied mined bank names its base bank relatively (../../sparse): the run's sparse split
+            (temporal / "sparse").symlink_to(os.path.relpath(run / "sparse", temporal))
             for part in ("round-00", "round-01", "round-02/pred", "round-02/mined") + (() if args.final_ap_flags else ("round-02/refined",)):
                 shutil.copytree(run / part, temporal / part, copy_function=shutil.copy2)
         make(temporal / "round-02" / "eval.json", **(settings | {"RUN": temporal, "SPARSE": run / "sparse"}), TEMPORAL=1,

@@ -29,7 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bench.bench_loop import CLASSES, ap_row, make  # noqa: E402
+from bench.bench_loop import CLASSES, make  # noqa: E402
+from bench.bench_world import moderate_3d  # noqa: E402
 
 COVERAGE, ACCURACY = 0.60, 0.90
 
@@ -85,11 +86,7 @@ def coverage(run: Path, rounds: int) -> dict:
 
 
 def moderate_by_round(run: Path, rounds: int) -> list[dict]:
-    out = []
-    for t in range(rounds + 1):
-        ap = ap_row(run / f"round-{t:02d}" / "eval.json")
-        out.append({c: ap.get(c, {}).get("3d", {}).get("R40", {}).get("moderate") for c in CLASSES})
-    return out
+    return [moderate_3d(run / f"round-{t:02d}" / "eval.json") for t in range(rounds + 1)]
 
 
 def main() -> int:

@@ -17,6 +17,10 @@ class SchemaError(InputError):
     """A Parquet file is of the wrong table, a newer schema version, or lacks columns."""
 
 
+class StaleBaseError(InputError):
+    """A bank grew from a base bank that has changed since (its recorded content digest no longer matches)."""
+
+
 class ConfigError(SS3DError):
     """A configuration value is invalid."""
 

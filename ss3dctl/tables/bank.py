@@ -252,10 +252,10 @@ def bank_chain(bank_dir: Path) -> list[Path]:
 def chain_digest(chain: list[Path], rehash: bool = True) -> str:
     """The content digest of a bank chain (oldest first): every level's manifest verified (``rehash=False``:
     its listing only, trusting its sha256s, for check-run, which compares files with manifests itself)
-    and each level's recorded base digest checked against the levels below it; a mismatch is an InputError."""
+    and each level's recorded base digest checked against the levels below it; a mismatch is a StaleBaseError."""
     import json
 
-    from ss3dctl.errors import InputError
+    from ss3dctl.errors import StaleBaseError
     from ss3dctl.pipeline import json_digest
     from ss3dctl.shards import verify_folder
 
@@ -265,7 +265,7 @@ def chain_digest(chain: list[Path], rehash: bool = True) -> str:
         if k:
             recorded = json.loads((folder / "bank" / BASE_FILE).read_text()).get("digest")
             if recorded != digest:
-                raise InputError(f"{folder}: its base bank {chain[k - 1]} changed since this bank was made from it (rerun the step that made {folder})")
+                raise StaleBaseError(f"{folder}: its base bank {chain[k - 1]} changed since this bank was made from it (rerun the step that made {folder})")
         digest = json_digest([digest, verified.table_digest("bank", "retired")])
     return digest
 
@@ -273,12 +273,14 @@ def chain_digest(chain: list[Path], rehash: bool = True) -> str:
 def changed_base(bank_dir: Path) -> str | None:
     """check-run's test of ``bank_dir``'s recorded base digests, without rehashing: the problem line, or
     None when they hold (or a manifest is unreadable: check-run reports that on its own)."""
-    from ss3dctl.errors import InputError
+    from ss3dctl.errors import InputError, StaleBaseError
 
     try:
         chain_digest(bank_chain(bank_dir), rehash=False)
-    except InputError as exc:
-        return str(exc) if "changed since" in str(exc) else None
+    except StaleBaseError as exc:
+        return str(exc)
+    except InputError:
+        return None
     return None
 
 

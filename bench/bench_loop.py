@@ -111,22 +111,23 @@ def main() -> int:
     ss3d_extra = {"SPARSE": args.sparse} if args.sparse else {}
     seed_round0(args.pretrained_full, out / "full")
     seed_round0(args.pretrained_sparse, out / "ss3d")
-    rows = []
-    # 1. the detector on full labels: every annotatable box kept, all instances in the bank
+    # SS3D++ runs first, so a bench stopped part-way has its rounds (it resumes the rest).
+    # 1. sparse labels (one box per scene) and SS3D++ on them (round 0 is the sparse baseline)
+    t0 = time.time()
+    make("rounds", RUN=out / "ss3d", **data, **ss3d_extra)
+    ss3d_seconds = time.time() - t0
+    report = json.loads((out / "ss3d" / "report" / "report.json").read_text())
+    # 2. the detector on full labels: every annotatable box kept, all instances in the bank
     t = make("pretrain-round", RUN=out / "full", PER_SCENE=100000, **data, **full_extra)
-    rows.append(("detector, full labels", ap_row(out / "full" / "round-00" / "eval.json"), {"seconds": t}))
+    rows = [("detector, full labels", ap_row(out / "full" / "round-00" / "eval.json"), {"seconds": t})]
     if args.full_rounds > 0:  # the same loop on full labels, nothing mined: its budget and its curve
         t = make("rounds", RUN=out / "full", PER_SCENE=100000, MINE=0, **{**data, "T": args.full_rounds}, **full_extra)
         rows.append((f"full labels, {args.full_rounds} more rounds", ap_row(out / "full" / f"round-{args.full_rounds:02d}" / "eval.json"),
                      {"seconds": t}))
-    # 2. sparse labels (one box per scene) and 3. SS3D++ on them (round 0 is the sparse baseline)
-    t0 = time.time()
-    make("rounds", RUN=out / "ss3d", **data, **ss3d_extra)
-    report = json.loads((out / "ss3d" / "report" / "report.json").read_text())
     rows.append(("detector, sparse labels", ap_row(out / "ss3d" / "round-00" / "eval.json"), {}))
     last = report["rounds"][-1]
     rows.append((f"SS3D++ ({args.rounds} rounds)", last["val_ap"],
-                 {"bank_precision": last["bank"]["all"]["precision"], "bank_size": last["bank"]["all"]["instances"], "seconds": time.time() - t0}))
+                 {"bank_precision": last["bank"]["all"]["precision"], "bank_size": last["bank"]["all"]["instances"], "seconds": ss3d_seconds}))
     if args.ablation:
         upto = args.ablation_rounds or args.rounds
         main_round = report["rounds"][upto]

@@ -26,7 +26,8 @@ from ss3dctl.detector.base import (
 from ss3dctl.detector.fit import TrainConfig, ema_update, gt_sample, pretrain, read_bank, train, training_labels
 from ss3dctl.detector.infer import scene_augment
 from ss3dctl.steps.predict import PredictConfig, predict
-from ss3dctl.detector.pillars import PillarConfig, gaussian_radius
+from ss3dctl.detector.center_targets import gaussian_radius
+from ss3dctl.detector.pillars import PillarConfig
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment
 from ss3dctl.tables.boxes import make_boxes

@@ -6,11 +6,11 @@ Pipeline for a batch of point clouds:
    point's pillar (BEV cell) and the pillar means (one numba pass, ``pillar_ops``); per-point features are
    ``[x, y, z, intensity, offsets to the pillar mean (3), offsets to the pillar centre (2)]``
    (scaled to O(1)); the per-point tensors are padded to a multiple of ``point_bucket`` so their
-   shapes repeat (oneDNN caches kernels per shape). Targets are drawn here too: one Gaussian
-   heatmap per class (CenterPoint radius rule) and, at each object's centre cell, regression targets
-   ``[dx, dy offset in the cell, z, log l, log w, log h, sin 2h, cos 2h]`` plus a 2-bin heading
-   direction class (SECOND's, bins split at pi/4 and 5pi/4): the doubled angle is free of the
-   front/back ambiguity an L1 on (sin h, cos h) averages away.
+   shapes repeat (oneDNN caches kernels per shape). Targets are drawn here too (``center_targets``):
+   one Gaussian heatmap per class (CenterPoint radius rule) and, at each object's centre cell,
+   regression targets ``[dx, dy offset in the cell, z, log l, log w, log h, sin 2h, cos 2h]`` plus a
+   2-bin heading direction class (SECOND's, bins split at pi/4 and 5pi/4): the doubled angle is free
+   of the front/back ambiguity an L1 on (sin h, cos h) averages away.
 2. The model: a per-point MLP, max-pooled per pillar into the fixed-size BEV canvas
    (``pillar_ops.pillar_max``: numba kernels on CPU), a 2D CNN (strided blocks, upsample + concat to the head stride),
    a heatmap head (focal loss on Gaussian targets) and a regression head (L1 at the centres).
@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ss3dctl.detector.base import BaseDetector, Detections, Sample, register_detector
+from ss3dctl.detector.center_targets import DIR_OFFSET, N_DIR, N_REG, encode_targets
 from ss3dctl.detector.pillar_ops import pillar_features, pillar_max
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.tables.common import CLASSES
@@ -50,16 +51,6 @@ SIZES: dict[str, dict] = {
     "tiny": {"pfn": (32,), "blocks": ((2, 32, 2), (2, 64, 2)), "up": 32, "head": 32},
     "small": {"pfn": (32, 64), "blocks": ((4, 64, 2), (4, 128, 2)), "up": 64, "head": 64},
 }
-
-N_REG = 8  # dx, dy (offset in cell), z, log l, log w, log h, sin 2h, cos 2h
-N_DIR = 2  # heading direction bins (logits follow the regression channels)
-DIR_OFFSET = math.pi / 4
-
-
-def direction_bin(heading):
-    """0/1: which half-turn (starting at DIR_OFFSET) a heading lies in."""
-    return np.floor(np.mod(np.asarray(heading) - DIR_OFFSET, 2 * np.pi) / np.pi).astype(np.int64).clip(0, 1)
-
 
 def bf16_supported() -> bool:
     """True when oneDNN is available and the CPU does bf16 natively (AVX512-BF16 or AMX)."""
@@ -211,59 +202,6 @@ class PillarNet(nn.Module):
         return self.hm(y), self.reg(y)
 
 
-# ---------------------------------------------------------------- targets
-
-
-def gaussian_radius(length: float, width: float, min_overlap: float) -> float:
-    """CenterNet / CenterPoint radius (in cells) for a box of ``length x width`` cells."""
-    a1, b1 = 1.0, length + width
-    c1 = width * length * (1 - min_overlap) / (1 + min_overlap)
-    r1 = (b1 + math.sqrt(max(b1 * b1 - 4 * a1 * c1, 0.0))) / 2
-    a2, b2 = 4.0, 2 * (length + width)
-    c2 = (1 - min_overlap) * width * length
-    r2 = (b2 + math.sqrt(max(b2 * b2 - 4 * a2 * c2, 0.0))) / 2
-    a3, b3 = 4 * min_overlap, -2 * min_overlap * (length + width)
-    c3 = (min_overlap - 1) * width * length
-    r3 = (b3 + math.sqrt(max(b3 * b3 - 4 * a3 * c3, 0.0))) / 2
-    return min(r1, r2, r3)
-
-
-def draw_gaussian(heat: np.ndarray, cx: int, cy: int, radius: int) -> None:
-    h, w = heat.shape
-    sigma = (2 * radius + 1) / 6.0
-    ys = np.arange(-radius, radius + 1)
-    g = np.exp(-(ys[:, None] ** 2 + ys[None, :] ** 2) / (2 * sigma * sigma))
-    g[g < np.finfo(np.float32).eps * g.max()] = 0
-    left, right = min(cx, radius), min(w - cx, radius + 1)
-    top, bottom = min(cy, radius), min(h - cy, radius + 1)
-    if left + right <= 0 or top + bottom <= 0:
-        return
-    region = heat[cy - top : cy + bottom, cx - left : cx + right]
-    patch = g[radius - top : radius + bottom, radius - left : radius + right]
-    np.maximum(region, patch, out=region)
-
-
-def _cells_in_box(box: np.ndarray, x0: float, y0: float, cell: float, shape: tuple[int, int]):
-    """(rows, cols) of output cells whose centres lie inside the BEV footprint of ``box``."""
-    h, w = shape
-    c, s = math.cos(box[6]), math.sin(box[6])
-    ex = 0.5 * (abs(box[3] * c) + abs(box[4] * s))
-    ey = 0.5 * (abs(box[3] * s) + abs(box[4] * c))
-    c0 = max(int(math.floor((box[0] - ex - x0) / cell)), 0)
-    c1 = min(int(math.ceil((box[0] + ex - x0) / cell)), w - 1)
-    r0 = max(int(math.floor((box[1] - ey - y0) / cell)), 0)
-    r1 = min(int(math.ceil((box[1] + ey - y0) / cell)), h - 1)
-    if c1 < c0 or r1 < r0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    rr, cc = np.meshgrid(np.arange(r0, r1 + 1), np.arange(c0, c1 + 1), indexing="ij")
-    px = x0 + (cc + 0.5) * cell - box[0]
-    py = y0 + (rr + 0.5) * cell - box[1]
-    lx = px * c + py * s
-    ly = -px * s + py * c
-    inside = (np.abs(lx) <= box[3] / 2 + cell / 2) & (np.abs(ly) <= box[4] / 2 + cell / 2)
-    return rr[inside], cc[inside]
-
-
 # ---------------------------------------------------------------- the detector
 
 
@@ -384,55 +322,19 @@ class PillarDetector(BaseDetector):
         c = self.config
         clouds = [self._crop(s.points, s.scene_id or "sample") for s in samples]
         feats, point_pillar, pillar_rows, n = self._point_tensors(clouds)
-        oy, ox = c.out_grid
-        cell = c.pillar_size * c.head_stride
-        n_cls = len(c.classes)
-        b_size = len(samples)
-        heat = np.zeros((b_size, n_cls, oy, ox), np.float32)
-        negw = np.ones((b_size, 1, oy, ox), np.float32)
-        ind = np.zeros((b_size, c.max_objects), np.int64)
-        mask = np.zeros((b_size, c.max_objects), np.float32)
-        reg = np.zeros((b_size, c.max_objects, N_REG), np.float32)
-        dirs = np.zeros((b_size, c.max_objects), np.int64)
-        x0, y0 = c.x_range[0], c.y_range[0]
-        for b, s in enumerate(samples):
-            boxes = np.asarray(s.boxes, np.float64).reshape(-1, 7)
-            labels = np.asarray(s.labels, np.int64).reshape(-1)
-            k = 0
-            for box, label in zip(boxes, labels):
-                u = (box[0] - x0) / cell
-                v = (box[1] - y0) / cell
-                if label < 0 or label >= n_cls:
-                    if not (np.isfinite(box).all() and box[3] > 0 and box[4] > 0):
-                        continue
-                    rr, cc = _cells_in_box(box, x0, y0, cell, (oy, ox))
-                    negw[b, 0, rr, cc] = 0.0
-                    continue
-                if not (0 <= u < ox and 0 <= v < oy) or not (c.z_range[0] - 1 <= box[2] <= c.z_range[1] + 1):
-                    continue
-                if k >= c.max_objects or box[3] <= 0 or box[4] <= 0 or box[5] <= 0:
-                    continue
-                ci, ri = int(u), int(v)
-                radius = gaussian_radius(box[3] / cell, box[4] / cell, c.gaussian_overlap)
-                draw_gaussian(heat[b, label], ci, ri, max(c.min_radius, int(radius)))
-                ind[b, k] = ri * ox + ci
-                mask[b, k] = 1.0
-                reg[b, k] = (u - ci, v - ri, box[2], math.log(box[3]), math.log(box[4]), math.log(box[5]), math.sin(2 * box[6]), math.cos(2 * box[6]))
-                dirs[b, k] = int(direction_bin(box[6]))
-                k += 1
-            # A centre cell is exactly 1 (drawn peaks are 1 at their centre).
+        t = encode_targets([s.boxes for s in samples], [s.labels for s in samples], c)
         return PillarBatch(
             feats=feats,
             point_pillar=point_pillar,
             pillar_rows=pillar_rows,
-            batch_size=b_size,
+            batch_size=len(samples),
             n_points=n,
-            heatmap=torch.from_numpy(heat),
-            neg_weight=torch.from_numpy(negw),
-            ind=torch.from_numpy(ind),
-            mask=torch.from_numpy(mask),
-            reg=torch.from_numpy(reg),
-            dir=torch.from_numpy(dirs),
+            heatmap=torch.from_numpy(t.heatmap),
+            neg_weight=torch.from_numpy(t.neg_weight),
+            ind=torch.from_numpy(t.ind),
+            mask=torch.from_numpy(t.mask),
+            reg=torch.from_numpy(t.reg),
+            dir=torch.from_numpy(t.dir),
         )
 
     # ------------------------------------------------------------ training
@@ -478,7 +380,6 @@ class PillarDetector(BaseDetector):
                       scene_ids: Sequence[str] | None = None) -> list[list[Detections]]:
         """One forward pass, decoded once per ``(score_thresh, nms, max_dets)`` in ``passes``
         (predict's plain and no-NMS outputs differ only after the network)."""
-        c = self.config
         if len(points) == 0:
             return [[] for _ in passes]
         samples = [

@@ -97,3 +97,27 @@ def bev_panels_png(path: Path, panels: Sequence[tuple[str, np.ndarray, Sequence[
         draw_bev(ax, points, layers, **ranges)
         ax.set_title(title)
     return save_png(fig, path)
+
+
+def mining_histograms_png(report: dict, path: Path, classes: Sequence[str]) -> Path:
+    """mine's histograms behind lambda_u and lambda_v per class (``report``: mine's per-class
+    report), with the chosen breakpoint marked."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, len(classes), figsize=(4 * len(classes), 6), dpi=100, squeeze=False)
+    for col, c in enumerate(classes):
+        for row, (key, lam, title) in enumerate((("dlf", "lambda_u", "classification loss"), ("dcs", "lambda_v", "1 - paired IoU"))):
+            ax = axes[row][col]
+            hist = report[c][key]["histogram"]
+            if hist["counts"]:
+                edges = np.asarray(hist["edges"])
+                ax.bar(edges[:-1], hist["counts"], width=np.diff(edges), align="edge", color="#9ecae1", edgecolor="#3182bd")
+                if np.isfinite(report[c][key][lam]):
+                    capped = " (capped)" if report[c][key].get("capped") else ""
+                    ax.axvline(report[c][key][lam], color="blue", linestyle="--", label=f"{lam} = {report[c][key][lam]:.3f}{capped}")
+                    if report[c][key].get("capped") and np.isfinite(report[c][key]["breakpoint"]):
+                        ax.axvline(report[c][key]["breakpoint"], color="grey", linestyle=":", label=f"breakpoint {report[c][key]['breakpoint']:.3f}")
+                    ax.legend(fontsize=7)
+            else:
+                ax.text(0.5, 0.5, "too few candidates", ha="center", va="center", transform=ax.transAxes)
+            ax.set_title(f"{c}: {title}", fontsize=9)
+    return save_png(fig, path)

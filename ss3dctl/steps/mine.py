@@ -210,31 +210,6 @@ def suppress_overlaps(cand: Candidates, selected: np.ndarray, overlap_iou: float
     return out
 
 
-def plot_histograms(report: dict, path: Path) -> None:
-    """The histograms behind lambda_u and lambda_v per class, with the chosen breakpoint marked."""
-    from ss3dctl.viz import _pyplot, save_png
-
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, len(CLASSES), figsize=(4 * len(CLASSES), 6), dpi=100, squeeze=False)
-    for col, c in enumerate(CLASSES):
-        for row, (key, lam, title) in enumerate((("dlf", "lambda_u", "classification loss"), ("dcs", "lambda_v", "1 - paired IoU"))):
-            ax = axes[row][col]
-            hist = report[c][key]["histogram"]
-            if hist["counts"]:
-                edges = np.asarray(hist["edges"])
-                ax.bar(edges[:-1], hist["counts"], width=np.diff(edges), align="edge", color="#9ecae1", edgecolor="#3182bd")
-                if np.isfinite(report[c][key][lam]):
-                    capped = " (capped)" if report[c][key].get("capped") else ""
-                    ax.axvline(report[c][key][lam], color="blue", linestyle="--", label=f"{lam} = {report[c][key][lam]:.3f}{capped}")
-                    if report[c][key].get("capped") and np.isfinite(report[c][key]["breakpoint"]):
-                        ax.axvline(report[c][key]["breakpoint"], color="grey", linestyle=":", label=f"breakpoint {report[c][key]['breakpoint']:.3f}")
-                    ax.legend(fontsize=7)
-            else:
-                ax.text(0.5, 0.5, "too few candidates", ha="center", va="center", transform=ax.transAxes)
-            ax.set_title(f"{c}: {title}", fontsize=9)
-    save_png(fig, path)
-
-
 # ---------------------------------------------------------------- the step: map -> reduce -> map
 
 
@@ -396,7 +371,9 @@ class MineStep(PipelineStep):
         guards = round_guards(cand.label, apply_thresholds(cand, report, self.config), lambda_u,
                               [read_guard_data(p.with_suffix(".guard.npz")) for p in files], report, self.config.guards)
         atomic_write_json(self.outs[0] / "thresholds.json", {"round": self.config.round, "classes": report, "guards": guards})
-        plot_histograms(report, self.outs[0] / "histograms.png")
+        from ss3dctl.viz import mining_histograms_png
+
+        mining_histograms_png(report, self.outs[0] / "histograms.png", CLASSES)
         return report
 
     # phase 2

@@ -199,3 +199,32 @@ def test_revise_instances_reasons():
     # a class withheld by the weak-teacher guard is not revised
     retire, table = revise_instances(bank, cand, supported, fails, 3, 0.5, skip_classes=("Car",))
     assert not retire.any() and table.num_rows == 0
+
+
+def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_data_dir):
+    """check-run on a run folder whose sparse bank was remade after round 2 mined from it: exit 2 and
+    one problem line naming round 2's bank; before the remake the run is sound."""
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+    from ss3dctl.layout import RunLayout
+
+    run = tmp_path / "run"
+    layout = RunLayout(run)
+    sparsify(toy_data_dir, run / "sparse", SparsifyConfig(seed=0))
+    (run / "run.json").write_text(json.dumps({"sparse": str(run / "sparse"), "val": str(toy_data_dir), "rounds": 2}))
+    init_density(run / "sparse", predictions(run / "sparse", tmp_path / "pred1", 1), layout.d0, round_=1)
+    plain = predictions(run / "sparse", tmp_path / "plain2", 2)
+    mined = layout.round(2).folder / "mined"
+    mine(run / "sparse", run / "sparse", plain, plain, layout.d0, mined, config(2))
+
+    def check():
+        r = CliRunner().invoke(main, ["--quiet", "check-run", str(run)])
+        assert "Traceback" not in r.output
+        return r.exit_code, [line for line in r.stderr.splitlines() if line.startswith("problem: ")]
+
+    assert check() == (0, [])
+    sparsify(toy_data_dir, run / "sparse", SparsifyConfig(seed=1))  # the base remade, its manifest consistent
+    code, lines = check()
+    assert code == 2 and len(lines) == 1, lines
+    assert str(mined) in lines[0] and "changed since" in lines[0]

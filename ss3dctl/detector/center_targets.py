@@ -11,8 +11,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # the config only; importing pillars here would be circular
+    from ss3dctl.detector.pillars import PillarConfig
 
 N_REG = 8  # dx, dy (offset in cell), z, log l, log w, log h, sin 2h, cos 2h
 N_DIR = 2  # heading direction bins (logits follow the regression channels)
@@ -22,7 +26,6 @@ DIR_OFFSET = math.pi / 4
 def direction_bin(heading):
     """0/1: which half-turn (starting at DIR_OFFSET) a heading lies in."""
     return np.floor(np.mod(np.asarray(heading) - DIR_OFFSET, 2 * np.pi) / np.pi).astype(np.int64).clip(0, 1)
-
 
 
 def gaussian_radius(length: float, width: float, min_overlap: float) -> float:
@@ -87,7 +90,7 @@ class CenterTargets:
     dir: np.ndarray  # (B, K) int64 direction bin
 
 
-def encode_targets(boxes_per_sample, labels_per_sample, c) -> CenterTargets:
+def encode_targets(boxes_per_sample, labels_per_sample, c: "PillarConfig") -> CenterTargets:
     """Targets for each sample's ``boxes`` (N, 7) and ``labels`` (N,) under a PillarConfig ``c``."""
     b_size = len(boxes_per_sample)
     oy, ox = c.out_grid
@@ -118,6 +121,7 @@ def encode_targets(boxes_per_sample, labels_per_sample, c) -> CenterTargets:
             if k >= c.max_objects or box[3] <= 0 or box[4] <= 0 or box[5] <= 0:
                 continue
             ci, ri = int(u), int(v)
+            # drawn peaks are exactly 1 at their centre cell
             radius = gaussian_radius(box[3] / cell, box[4] / cell, c.gaussian_overlap)
             draw_gaussian(heat[b, label], ci, ri, max(c.min_radius, int(radius)))
             ind[b, k] = ri * ox + ci
@@ -125,5 +129,4 @@ def encode_targets(boxes_per_sample, labels_per_sample, c) -> CenterTargets:
             reg[b, k] = (u - ci, v - ri, box[2], math.log(box[3]), math.log(box[4]), math.log(box[5]), math.sin(2 * box[6]), math.cos(2 * box[6]))
             dirs[b, k] = int(direction_bin(box[6]))
             k += 1
-    # A centre cell is exactly 1 (drawn peaks are 1 at their centre).
     return CenterTargets(heat, negw, ind, mask, reg, dirs)

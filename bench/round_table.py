@@ -2,7 +2,8 @@
 
 One row per round: moderate 3D AP R40 per class, bank precision / recall per class, instances retired
 that round per class, break-background's removal recall of the missing-annotated objects' points,
-seconds of the round's steps. The targets are checked on the same numbers; nothing here runs a step.
+the share of all unannotated objects' points still trained as background (a denominator that does
+not shrink as the bank grows, ``report.removal_stats``), seconds of the round's steps. The targets are checked on the same numbers; nothing here runs a step.
 """
 
 from __future__ import annotations
@@ -54,7 +55,7 @@ def round_rows(report: dict) -> list[dict]:
     for r in report["rounds"]:
         bank = r.get("bank") or {}
         retired = r.get("retired") or {}
-        removal = (r.get("removal") or {}).get("missing_points_removed")
+        removal = r.get("removal") or {}
         steps = (r.get("seconds") or {}).get("steps") or {}
         rows.append({
             "round": int(r["round"]),
@@ -62,7 +63,8 @@ def round_rows(report: dict) -> list[dict]:
             "precision": {c: (bank.get(c) or {}).get("precision") for c in CLASSES},
             "recall": {c: (bank.get(c) or {}).get("recall") for c in CLASSES},
             "retired": {c: (retired.get(c) or {}).get("retired") for c in CLASSES},
-            "removal": removal,
+            "removal": removal.get("missing_points_removed"),
+            "as_background": removal.get("unannotated_points_as_background"),
             "seconds": sum(float(v) for v in steps.values()) if steps else None,
         })
     return rows
@@ -71,8 +73,9 @@ def round_rows(report: dict) -> list[dict]:
 def format_rounds(rows: list[dict]) -> str:
     head = (f"{'round':>5} | " + " ".join(f"{SHORT[c]:>6}" for c in CLASSES) + " | bank P " + " ".join(f"{SHORT[c]:>5}" for c in CLASSES)
             + " | bank R " + " ".join(f"{SHORT[c]:>5}" for c in CLASSES) + " | retired " + " ".join(f"{SHORT[c]:>4}" for c in CLASSES)
-            + " | removal | s")
-    lines = ["moderate 3D AP R40, bank precision / recall (share), instances retired, removal recall, seconds per round", head, "-" * len(head)]
+            + " | removal | as bg | s")
+    lines = ["moderate 3D AP R40, bank precision / recall (share), instances retired, removal recall,"
+             " unannotated objects' points left as background, seconds per round", head, "-" * len(head)]
     for r in rows:
         pct = lambda v: _cell(None if v is None else 100 * v, "{:5.1f}", 5)  # noqa: E731
         lines.append(
@@ -81,6 +84,7 @@ def format_rounds(rows: list[dict]) -> str:
             + " |        " + " ".join(pct(r["recall"][c]) for c in CLASSES)
             + " |         " + " ".join(_cell(r["retired"][c], "{:4d}", 4) for c in CLASSES)
             + f" | {_cell(None if r['removal'] is None else 100 * r['removal'], '{:6.2f}', 6)}%"
+            + f" | {_cell(None if r.get('as_background') is None else 100 * r['as_background'], '{:5.2f}', 5)}%"
             + f" | {_cell(r['seconds'], '{:.0f}', 1)}")
     return "\n".join(lines)
 

@@ -11,7 +11,9 @@ Per round t:
   were wrong against the truth (the same breakdown);
 - removal by break-background: the share of the points of missing-annotated objects (ground-truth
   boxes no bank instance matches) that the broken scenes no longer hold (the paper reports 98%),
-  and the share of background points (outside every ground-truth box) removed;
+  and the share of background points (outside every ground-truth box) removed; and, over a set that
+  does not shrink as the bank grows, the share of the unannotated objects' points still trained as
+  background (neither under a bank box nor removed);
 - the seconds each step of each round took: a step folder's ``manifest.json`` (or ``summary.json``)
   ``seconds``, training's ``train_summary.json``; else the gap between its file times and those of
   the artifact made before it (marked as estimated), else n/a.
@@ -35,7 +37,7 @@ import numpy as np
 from ss3dctl.bank_accuracy import KINDS, instance_kinds, retired_errors
 from ss3dctl.errors import InputError
 from ss3dctl.layout import PRED_PASSES, RunLayout, read_json
-from ss3dctl.tables.common import CLASSES
+from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE
 
 IOU_THRESH = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
 
@@ -86,7 +88,13 @@ def mined_errors(bank_table, gt, round_: int) -> dict:
 
 
 def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
-    """Share of missing-annotated objects' points and of background points break-background removed."""
+    """Share of missing-annotated objects' points and of background points break-background removed.
+
+    ``missing_points_removed`` is over the objects missing from this round's bank, a set that shrinks
+    as the bank grows, towards the objects the teacher finds least well; so it can fall while no
+    object is treated worse. ``unannotated_points_as_background`` has a fixed denominator, the points
+    of every class object without an annotation: the share of them left in the scene without a bank
+    box (neither mined nor removed), i.e. what trains as background."""
     from ss3dctl.dataset import iter_scenes
     from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
     from ss3dctl.geometry.iou import bev_iou
@@ -96,7 +104,8 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
     bank_boxes = boxes_from_table(bank_table)
     bank_scenes = np.asarray(bank_table.column("scene_id").to_pylist(), dtype=object)
     real = np.array([l != "DontCare" for l in gt.label]) & np.isfinite(gt.boxes).all(axis=1)
-    missing_before = missing_after = bg_before = bg_after = 0
+    annotated = np.asarray(bank_table.column("source").to_pylist(), dtype=object) == SOURCE_SPARSE
+    missing_before = missing_after = bg_before = bg_after = unannotated_before = 0
     for scene in iter_scenes(sparse):
         if scene.scene_id not in broken_scenes:
             raise InputError(f"{broken}: broken scene set lacks scene '{scene.scene_id}'")
@@ -104,11 +113,17 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
         boxes = gt.boxes[rows]
         after_points = broken_scenes[scene.scene_id]
         in_bank = np.zeros(len(rows), dtype=bool)
+        is_annotated = np.zeros(len(rows), dtype=bool)
         bi = np.nonzero(bank_scenes == scene.scene_id)[0]
         if len(bi) and len(rows):
-            in_bank = bev_iou(boxes, bank_boxes[bi]).max(axis=1) >= 0.5
+            overlap = bev_iou(boxes, bank_boxes[bi]) >= 0.5
+            in_bank = overlap.any(axis=1)
+            is_annotated = overlap[:, annotated[bi]].any(axis=1)
         is_class = np.isin(gt.label[rows], list(CLASSES))
         missing = boxes[is_class & ~in_bank]
+        unannotated = boxes[is_class & ~is_annotated]
+        if len(unannotated):
+            unannotated_before += int(count_points_in_boxes(scene.points[:, :3], unannotated).sum())
         if len(missing):
             missing_before += int(count_points_in_boxes(scene.points[:, :3], missing).sum())
             missing_after += int(count_points_in_boxes(after_points[:, :3], missing).sum())
@@ -121,6 +136,8 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
         "missing_points_removed": (1.0 - missing_after / missing_before) if missing_before else None,
         "background_points": bg_before,
         "background_points_removed": (1.0 - bg_after / bg_before) if bg_before else None,
+        "unannotated_points": unannotated_before,
+        "unannotated_points_as_background": (missing_after / unannotated_before) if unannotated_before else None,
     }
 
 
@@ -244,7 +261,8 @@ def format_rounds(report: dict) -> str:
             return "  -  "
         return f"{100 * v:5.1f}" if pct else f"{v:5.1f}"
 
-    head = "round | Car/Ped/Cyc mod 3D AP R40 | bank P (Car/Ped/Cyc)  | bank R (Car/Ped/Cyc)  | bank n | missing pts removed | bg pts removed"
+    head = ("round | Car/Ped/Cyc mod 3D AP R40 | bank P (Car/Ped/Cyc)  | bank R (Car/Ped/Cyc)  | bank n | missing pts removed | bg pts removed"
+            " | unannotated pts as bg")
     lines = [head, "-" * len(head)]
     for r in report["rounds"]:
         ap = r.get("val_ap", {})
@@ -254,7 +272,8 @@ def format_rounds(report: dict) -> str:
         rc = "/".join(f(bank.get(c, {}).get("recall")) for c in CLASSES) if bank else "-"
         n = bank.get("all", {}).get("instances", "-") if bank else "-"
         rem = r.get("removal", {})
-        lines.append(f"{r['round']:5d} | {aps:25s} | {p:21s} | {rc:21s} | {str(n):6s} | {f(rem.get('missing_points_removed')):>19s} | {f(rem.get('background_points_removed')):>14s}")
+        lines.append(f"{r['round']:5d} | {aps:25s} | {p:21s} | {rc:21s} | {str(n):6s} | {f(rem.get('missing_points_removed')):>19s} | {f(rem.get('background_points_removed')):>14s}"
+                     f" | {f(rem.get('unannotated_points_as_background')):>21s}")
     mined = [r for r in report["rounds"] if r.get("mined")]
     if mined:
         lines += ["", "mined in the round: correct / misplaced / other class / background"]

@@ -322,3 +322,48 @@ def test_missing_teacher_checkpoint_is_one_clear_line(tmp_path, sparse_dir):
     assert result.exit_code == 2
     assert "missing.pt: no such teacher checkpoint" in result.output
     assert not (tmp_path / "b").exists()
+
+
+def test_removal_share_over_unannotated_objects_keeps_its_denominator(tmp_path, sparse_dir):
+    """missing_points_removed is over the objects no bank box holds, a set that shrinks as the bank
+    grows; unannotated_points_as_background is over every unannotated class object, so mining an
+    object (a bank box on it) lowers it while its denominator stays."""
+    import pyarrow as pa
+
+    from ss3dctl.report import removal_stats
+    from ss3dctl.tables.bank import bank_to_table
+    from ss3dctl.tables.common import boxes_from_table, conform
+
+    pred = truth_predictions(sparse_dir, tmp_path, "nonms", round_=1, score=0.2, drop_every=3)  # the teacher misses a third
+    break_background(sparse_dir, pred, sparse_dir, tmp_path / "broken", BackgroundConfig(round=1))
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    annotations = read_bank_table(sparse_dir)
+    before = {s.scene_id: s.points for s in iter_scenes(sparse_dir)}
+    after = {s.scene_id: s.points for s in iter_scenes(tmp_path / "broken")}
+    # Brute force: the class objects no annotation holds, their points before and after.
+    ann_scenes, ann_boxes = np.asarray(annotations.column("scene_id").to_pylist()), boxes_from_table(annotations)
+    unannotated, total, left = [], 0, 0
+    for j in range(len(gt)):
+        if gt.label[j] not in ("Car", "Pedestrian", "Cyclist"):
+            continue
+        sid, box = gt.scene_id[j], gt.boxes[j : j + 1]
+        ann = ann_scenes == sid
+        if ann.any() and bev_iou(box, ann_boxes[ann]).max() >= 0.5:
+            continue
+        unannotated.append(j)
+        total += int(count_points_in_boxes(before[sid][:, :3], box).sum())
+        left += int(count_points_in_boxes(after[sid][:, :3], box).sum())
+    assert total > 0 and left > 0  # the missed third keeps its points
+    first = removal_stats(sparse_dir, tmp_path / "broken", annotations, gt)
+    assert first["unannotated_points"] == total == first["missing_points"]
+    assert first["unannotated_points_as_background"] == pytest.approx(left / total)
+    assert first["unannotated_points_as_background"] == pytest.approx(1.0 - first["missing_points_removed"])
+    # Mine the objects the teacher missed: they leave the missing set, the denominator stays.
+    missed = [j for j in unannotated if int(count_points_in_boxes(after[gt.scene_id[j]][:, :3], gt.boxes[j : j + 1]).sum()) > 0]
+    mined = bank_to_table([f"m{k}" for k in range(len(missed))], [gt.scene_id[j] for j in missed], [gt.label[j] for j in missed],
+                          gt.boxes[missed], "pseudo", round_added=2, score=0.9, num_points=10, difficulty=-1,
+                          points=[np.zeros((10, 4), np.float32)] * len(missed))
+    grown = pa.concat_tables([conform(annotations, "bank"), conform(mined, "bank").cast(conform(annotations, "bank").schema)])
+    second = removal_stats(sparse_dir, tmp_path / "broken", grown, gt)
+    assert second["unannotated_points"] == total and second["missing_points"] < first["missing_points"]
+    assert second["unannotated_points_as_background"] == pytest.approx(0.0)

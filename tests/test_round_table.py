@@ -32,7 +32,7 @@ def report(aps, removal=0.99, precision=0.97, recall=0.9):
     for t, row in enumerate(aps[1:], start=1):
         rounds.append({"round": t, "val_ap": ap(*row), "bank": bank(precision, recall),
                        "retired": {c: {"retired": t - 1} for c in ("Car", "Pedestrian", "Cyclist")},
-                       "removal": {"missing_points_removed": removal}, "seconds": {"steps": {"mine": 2.0, "train": 8.0}}})
+                       "removal": {"missing_points_removed": removal, "unannotated_points_as_background": 0.031}, "seconds": {"steps": {"mine": 2.0, "train": 8.0}}})
     return {"rounds": rounds}
 
 
@@ -48,6 +48,7 @@ def test_rows_read_the_report(rt):
     assert rows[0]["precision"]["Car"] is None and rows[1]["seconds"] == 10.0 and rows[2]["removal"] == 0.99
     text = rt.format_rounds(rows)
     assert len(text.splitlines()) == 3 + 3 and "99.00%" in text
+    assert rows[2]["as_background"] == 0.031 and rows[0]["as_background"] is None and " 3.10%" in text.splitlines()[-1]
 
 
 def test_a_fall_counts_only_from_round_2_on(rt):

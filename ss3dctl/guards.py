@@ -30,7 +30,10 @@ and the prior was fitted from at least ``min_prior`` instances, else that class 
 thresholds it does not even reproduce those (a same-class plain prediction with 3D IoU >=
 ``match_iou`` and classification loss below lambda_u), its new boxes are not to be trusted. Per
 class, when that recall is below ``min_teacher_recall`` the round mines nothing of the class (the
-bank carries over) and the decision with its numbers is recorded.
+bank carries over) and the decision with its numbers is recorded. That recall moves with lambda_u
+as well as with the teacher: on make bench's T = 10 run, Cyclist's lambda_u tightening from score
+0.79 to 0.89 took it from 65% to 35% while the recall at score >= 0.5 stayed at 81-86%. With
+``teacher_score`` set, the recall is taken at that fixed score instead (loss below -ln(score)).
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ class GuardConfig:
     match_iou: float = 0.5  # an annotated box is reproduced by a same-class prediction at this 3D IoU
     min_teacher_recall: tuple[tuple[str, float], ...] = DEFAULT_MIN_RECALL
     min_annotated: int = 5  # fewer annotated boxes of a class: too few to judge, the class mines
+    teacher_score: float | None = None  # None: reproduced at the round's lambda_u; a score: at this fixed score, whatever lambda_u is
 
 
 # ---------------------------------------------------------------- features
@@ -201,7 +205,8 @@ def count_reasons(reasons, labels, mask: np.ndarray | None = None) -> dict:
 
 def teacher_decision(labels, losses: np.ndarray, lambda_u: dict[str, float], config: GuardConfig) -> dict:
     """Per class: whether the round mines it, from the recall of the annotated boxes (``labels``,
-    ``losses`` from :func:`reproduction_loss`) at the class's loss threshold ``lambda_u[c]``."""
+    ``losses`` from :func:`reproduction_loss`) at the class's loss threshold ``lambda_u[c]``, or at
+    ``-ln(config.teacher_score)`` where that is set."""
     labels = np.asarray(labels, dtype=object)
     losses = np.asarray(losses, np.float64)
     need = dict(config.min_teacher_recall)
@@ -209,10 +214,11 @@ def teacher_decision(labels, losses: np.ndarray, lambda_u: dict[str, float], con
     for c in CLASSES:
         m = labels == c
         n = int(m.sum())
-        hit = int((losses[m] < lambda_u[c]).sum())
+        threshold = float(lambda_u[c]) if config.teacher_score is None else float(-np.log(config.teacher_score))
+        hit = int((losses[m] < threshold).sum())
         recall = hit / n if n else None
         entry = {"enabled": config.use_teacher_guard, "annotated": n, "reproduced": hit, "recall": recall,
-                 "loss_threshold": float(lambda_u[c]), "min_recall": float(need.get(c, 0.0)), "mine": True}
+                 "loss_threshold": threshold, "min_recall": float(need.get(c, 0.0)), "mine": True}
         if not config.use_teacher_guard:
             entry["reason"] = "guard off"
         elif n < config.min_annotated:

@@ -186,6 +186,19 @@ def test_teacher_decision_both_ways_and_switch():
     assert all(off[c]["mine"] for c in off) and off["Pedestrian"]["recall"] == pytest.approx(0.2)
 
 
+def test_teacher_decision_at_a_fixed_score_ignores_the_rounds_threshold():
+    labels = ["Car"] * 10 + ["Pedestrian"] * 10
+    losses = np.r_[np.full(8, 0.1), np.full(2, 2.0), np.full(2, 0.1), np.full(8, np.inf)]
+    tight = {"Car": 0.05, "Pedestrian": 0.05, "Cyclist": 0.05}  # a lambda_u that no box's loss is below
+    assert teacher_decision(labels, losses, tight, GuardConfig())["Car"]["recall"] == 0.0
+    fixed = teacher_decision(labels, losses, tight, GuardConfig(teacher_score=0.5))  # loss < ln 2
+    assert fixed["Car"]["recall"] == pytest.approx(0.8) and fixed["Car"]["mine"]
+    assert fixed["Car"]["loss_threshold"] == pytest.approx(np.log(2.0))
+    assert not fixed["Pedestrian"]["mine"] and fixed["Pedestrian"]["recall"] == pytest.approx(0.2)
+    low = teacher_decision(labels, losses, tight, GuardConfig(teacher_score=0.1))  # loss < ln 10 = 2.30: the 2.0s count
+    assert low["Car"]["recall"] == pytest.approx(1.0)
+
+
 # ---------------------------------------------------------------- through mine and its CLI
 
 
@@ -257,6 +270,16 @@ def test_mine_weak_teacher_mines_nothing_and_says_why(tmp_path, dense_sparse):
     plain_ok, _ = _teacher(dense_sparse, tmp_path / "ok", annotated_score=0.95)
     ok = mine(dense_sparse, dense_sparse, plain_ok, plain_ok, tmp_path / "ok" / "d0.json", tmp_path / "okm", config)
     assert all(ok["guards"]["teacher"][c]["mine"] for c in judged) and ok["selected_total"] == free["selected_total"]
+    # at a fixed score below the annotated boxes' 0.3 (the CLI's --teacher-guard-score), the weak teacher's recall is 1: it mines
+    from ss3dctl.cli import main
+
+    result = CliRunner().invoke(main, ["mine", str(dense_sparse), "--bank", str(dense_sparse), "--plain", str(plain), "--aug", str(plain),
+                                       "--d0", str(tmp_path / "d0.json"), "--out", str(tmp_path / "fixed"), "--round", "2", "--rounds", "10",
+                                       "--no-dcs", "--no-dcf", "--quiet", "--teacher-guard-score", "0.25"])
+    assert result.exit_code == 0, result.output
+    fixed = json.loads((tmp_path / "fixed" / "summary.json").read_text())
+    assert all(fixed["guards"]["teacher"][c]["mine"] and fixed["guards"]["teacher"][c]["recall"] == 1.0 for c in judged)
+    assert fixed["selected_total"] == free["selected_total"]
 
 
 def test_mine_cli_clutter_guard_rejects_a_pole_box_and_switches_off(tmp_path, dense_sparse):

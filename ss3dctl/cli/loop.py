@@ -41,7 +41,7 @@ _GUARDS = "ss3dctl.guards:GuardConfig"  # mine's clutter and weak-teacher guards
 
 def guard_options(fn):
     """mine's guards (issue 9), passed on as ``guards`` (a GuardConfig): --no-clutter-guard, --clutter-z,
-    --no-teacher-guard and one --min-teacher-recall-CLASS per class."""
+    --no-teacher-guard, --teacher-guard-score and one --min-teacher-recall-CLASS per class."""
     names = {c: f"min_teacher_recall_{c.lower()}" for c in _CLASS_NAMES}
 
     @functools.wraps(fn)
@@ -50,7 +50,8 @@ def guard_options(fn):
 
         recall = tuple((c, float(kwargs.pop(n))) for c, n in names.items())
         kwargs["guards"] = GuardConfig(use_clutter_guard=not kwargs.pop("no_clutter_guard"), clutter_z=kwargs.pop("clutter_z"),
-                                       use_teacher_guard=not kwargs.pop("no_teacher_guard"), min_teacher_recall=recall)
+                                       use_teacher_guard=not kwargs.pop("no_teacher_guard"), min_teacher_recall=recall,
+                                       teacher_score=kwargs.pop("teacher_guard_score"))
         return fn(*args, **kwargs)
 
     for c in reversed(_CLASS_NAMES):
@@ -61,6 +62,9 @@ def guard_options(fn):
         click.option("--clutter-z", type=click.FloatRange(min=0, min_open=True), default=ConfigDefault(_GUARDS, "clutter_z"), show_default=True,
                      help="Clutter guard: reject a candidate with a robust z-score above this on any feature."),
         click.option("--no-teacher-guard", is_flag=True, help="Switch off the weak-teacher guard (every class mines)."),
+        click.option("--teacher-guard-score", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault(_GUARDS, "teacher_score"),
+                     help="Weak-teacher guard: count an annotated box reproduced by a prediction scoring at least this "
+                          "(a fixed operating point) instead of at the round's DLF threshold."),
     ]
     for option in reversed(options):
         wrapper = option(wrapper)

@@ -3,7 +3,8 @@
 One row per round: moderate 3D AP R40 per class, bank precision / recall per class, instances retired
 that round per class, break-background's removal recall of the missing-annotated objects' points,
 the share of all unannotated objects' points still trained as background (a denominator that does
-not shrink as the bank grows, ``report.removal_stats``), seconds of the round's steps. The targets are checked on the same numbers; nothing here runs a step.
+not shrink as the bank grows, ``report.removal_stats``), seconds of the round's steps. The targets
+are checked on the same numbers; nothing here runs a step.
 """
 
 from __future__ import annotations

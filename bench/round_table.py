@@ -85,7 +85,7 @@ def format_rounds(rows: list[dict]) -> str:
             + " |        " + " ".join(pct(r["recall"][c]) for c in CLASSES)
             + " |         " + " ".join(_cell(r["retired"][c], "{:4d}", 4) for c in CLASSES)
             + f" | {_cell(None if r['removal'] is None else 100 * r['removal'], '{:6.2f}', 6)}%"
-            + f" | {_cell(None if r.get('as_background') is None else 100 * r['as_background'], '{:5.2f}', 5)}%"
+            + f" | {_cell(None if r['as_background'] is None else 100 * r['as_background'], '{:5.2f}', 5)}%"
             + f" | {_cell(r['seconds'], '{:.0f}', 1)}")
     return "\n".join(lines)
 

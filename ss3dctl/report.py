@@ -120,13 +120,14 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
             in_bank = overlap.any(axis=1)
             is_annotated = overlap[:, annotated[bi]].any(axis=1)
         is_class = np.isin(gt.label[rows], list(CLASSES))
-        missing = boxes[is_class & ~in_bank]
-        unannotated = boxes[is_class & ~is_annotated]
-        if len(unannotated):
-            unannotated_before += int(count_points_in_boxes(scene.points[:, :3], unannotated).sum())
-        if len(missing):
-            missing_before += int(count_points_in_boxes(scene.points[:, :3], missing).sum())
-            missing_after += int(count_points_in_boxes(after_points[:, :3], missing).sum())
+        unannotated = is_class & ~is_annotated
+        missing = is_class & ~in_bank  # within unannotated: an annotation is a bank box
+        if unannotated.any():
+            counts = count_points_in_boxes(scene.points[:, :3], boxes[unannotated])  # each box's points, counted once
+            unannotated_before += int(counts.sum())
+            missing_before += int(counts[~in_bank[unannotated]].sum())
+        if missing.any():
+            missing_after += int(count_points_in_boxes(after_points[:, :3], boxes[missing]).sum())
         outside_before = points_in_boxes(scene.points[:, :3], boxes) < 0 if len(boxes) else np.ones(len(scene.points), bool)
         outside_after = points_in_boxes(after_points[:, :3], boxes) < 0 if len(boxes) else np.ones(len(after_points), bool)
         bg_before += int(outside_before.sum())

@@ -342,7 +342,7 @@ def test_removal_share_over_unannotated_objects_keeps_its_denominator(tmp_path, 
     after = {s.scene_id: s.points for s in iter_scenes(tmp_path / "broken")}
     # Brute force: the class objects no annotation holds, their points before and after.
     ann_scenes, ann_boxes = np.asarray(annotations.column("scene_id").to_pylist()), boxes_from_table(annotations)
-    unannotated, total, left = [], 0, 0
+    missed, total, left = [], 0, 0
     for j in range(len(gt)):
         if gt.label[j] not in ("Car", "Pedestrian", "Cyclist"):
             continue
@@ -350,20 +350,22 @@ def test_removal_share_over_unannotated_objects_keeps_its_denominator(tmp_path, 
         ann = ann_scenes == sid
         if ann.any() and bev_iou(box, ann_boxes[ann]).max() >= 0.5:
             continue
-        unannotated.append(j)
+        kept = int(count_points_in_boxes(after[sid][:, :3], box).sum())
         total += int(count_points_in_boxes(before[sid][:, :3], box).sum())
-        left += int(count_points_in_boxes(after[sid][:, :3], box).sum())
+        left += kept
+        if kept:
+            missed.append(j)
     assert total > 0 and left > 0  # the missed third keeps its points
     first = removal_stats(sparse_dir, tmp_path / "broken", annotations, gt)
     assert first["unannotated_points"] == total == first["missing_points"]
     assert first["unannotated_points_as_background"] == pytest.approx(left / total)
     assert first["unannotated_points_as_background"] == pytest.approx(1.0 - first["missing_points_removed"])
     # Mine the objects the teacher missed: they leave the missing set, the denominator stays.
-    missed = [j for j in unannotated if int(count_points_in_boxes(after[gt.scene_id[j]][:, :3], gt.boxes[j : j + 1]).sum()) > 0]
     mined = bank_to_table([f"m{k}" for k in range(len(missed))], [gt.scene_id[j] for j in missed], [gt.label[j] for j in missed],
                           gt.boxes[missed], "pseudo", round_added=2, score=0.9, num_points=10, difficulty=-1,
                           points=[np.zeros((10, 4), np.float32)] * len(missed))
-    grown = pa.concat_tables([conform(annotations, "bank"), conform(mined, "bank").cast(conform(annotations, "bank").schema)])
+    annotated = conform(annotations, "bank")
+    grown = pa.concat_tables([annotated, conform(mined, "bank").cast(annotated.schema)])
     second = removal_stats(sparse_dir, tmp_path / "broken", grown, gt)
     assert second["unannotated_points"] == total and second["missing_points"] < first["missing_points"]
     assert second["unannotated_points_as_background"] == pytest.approx(0.0)

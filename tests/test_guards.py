@@ -335,3 +335,16 @@ def test_report_shows_the_guards_of_a_round():
     assert len(lines) == 3 and lines[2].startswith("    2 |")
     assert "Car 0 | 90% -> yes" in lines[2] and "Ped 5 | 20% -> NO (11)" in lines[2] and "Cyc 7 | - -> yes" in lines[2]
     assert format_guards({"rounds": [{"round": 1}]}) == []
+
+
+@pytest.mark.parametrize("score", ["0", "1.5"])
+def test_mine_cli_refuses_a_teacher_guard_score_outside_0_1_and_writes_nothing(tmp_path, score):
+    from ss3dctl.cli import main
+
+    out = tmp_path / "mined"
+    result = CliRunner().invoke(main, ["mine", str(tmp_path / "sparse"), "--bank", str(tmp_path / "sparse"), "--plain", str(tmp_path / "p"),
+                                       "--aug", str(tmp_path / "p"), "--d0", str(tmp_path / "d0.json"), "--out", str(out),
+                                       "--round", "2", "--rounds", "10", "--teacher-guard-score", score])
+    assert result.exit_code == 2
+    assert "--teacher-guard-score" in result.output and "Traceback" not in result.output
+    assert not out.exists()

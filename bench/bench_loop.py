@@ -141,6 +141,7 @@ def main() -> int:
                      ("SS3D++ without clutter guard", {"MINE_FLAGS": "--no-clutter-guard"}, True),
                      ("SS3D++ without teacher guard", {"MINE_FLAGS": "--no-teacher-guard"}, True),
                      ("SS3D++, teacher guard at score 0.5", {"MINE_FLAGS": "--teacher-guard-score 0.5"}, True),
+                     ("SS3D++, retire after 2 unsupported rounds", {"MINE_FLAGS": "--retire-after 2"}, True),
                      ("CMIM only (no RBMM)", {"BREAK_FLAGS": "--keep-points"}, False)]
         for name, extra, shares_round1 in ablations:
             tag = "-".join(f"{k}{v}" for k, v in extra.items()).replace("--", "").replace(" ", "").lower()

@@ -65,7 +65,8 @@ D_MIN_FLAGS = --d-min-car $(D_MIN_CAR) --d-min-pedestrian $(D_MIN_PEDESTRIAN) --
 # retires those no same-class candidate at 3D IoU >= REVISE_IOU supports at the round's thresholds.
 REVISE_IOU ?= 0.5
 # Ablations: MINE_FLAGS=--no-dlf (or --no-dcs, --no-dcf) switches one criterion off;
-# MINE_FLAGS=--no-revise keeps every mined instance (no bank self-correction);
+# MINE_FLAGS=--no-revise keeps every mined instance (no bank self-correction), --retire-after 2
+# retires only what two rounds running do not support;
 # MINE=0 mines nothing, so the bank stays the sparse annotations ("RBMM only");
 # BREAK_FLAGS=--keep-points deletes no background ("CMIM only").
 MINE_FLAGS ?=

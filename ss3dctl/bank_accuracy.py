@@ -127,3 +127,40 @@ def retired_errors(bank_dir, gt, round_: int) -> dict:
         wrong = n - kinds[c]["correct"]
         out[c] = {"retired": n, **kinds[c], "wrong": wrong, "wrong_share": (wrong / n) if n else None, "by_reason": by_reason}
     return out
+
+
+RETURNS = ("next_round", "later", "never")
+
+
+def retired_returns(bank_dir, gt, revise_iou: float = 0.5) -> dict:
+    """Of the instances each round retired (the bank chain of ``bank_dir``, e.g. the last round's mine
+    output), how many a later round mined again at the same place: a box of its class added after
+    the retirement at 3D IoU >= ``revise_iou`` with it, in the next round (``next_round``), in a
+    later one (``later``), or not by the bank's last round (``never``). ``{round: {when: {class:
+    kinds}}}``, kinds against the truth (:func:`instance_kinds`). Evaluation only: what a rule that
+    retires only after two unsupported rounds (``mine --retire-after 2``) would have kept."""
+    import pyarrow.compute as pc
+
+    from ss3dctl.geometry.iou import iou3d
+    from ss3dctl.tables.bank import BANK, resolve_bank
+    from ss3dctl.tables.common import boxes_from_table
+
+    resolved = resolve_bank(bank_dir)
+    history = resolved.table(columns=[c for c in BANK.names if c != "points"], history=True)
+    boxes = boxes_from_table(history).astype(np.float64)
+    scenes = np.asarray(history.column("scene_id").to_pylist(), dtype=object)
+    labels = np.asarray(history.column("label").to_pylist(), dtype=object)
+    added = history.column("round_added").to_numpy()
+    row_of = {iid: i for i, iid in enumerate(history.column("instance_id").to_pylist())}
+    gone = resolved.retirements()
+    out = {}
+    for r in sorted(set(gone.column("retired_round").to_pylist())):
+        when = {k: [] for k in RETURNS}
+        for iid in gone.filter(pc.equal(gone.column("retired_round"), r)).column("instance_id").to_pylist():
+            i = row_of[iid]
+            later = np.nonzero((scenes == scenes[i]) & (labels == labels[i]) & (added > r))[0]
+            hit = iou3d(boxes[i : i + 1], boxes[later])[0] >= revise_iou if len(later) else np.zeros(0, dtype=bool)
+            key = "next_round" if (hit & (added[later] == r + 1)).any() else "later" if hit.any() else "never"
+            when[key].append(i)
+        out[r] = {k: instance_kinds(history.take(pa.array(rows, pa.int64())), gt) for k, rows in when.items()}
+    return out

@@ -12,6 +12,11 @@ break-background no longer restores it, compose and GT-sampling no longer paste 
 blocks candidates. Annotated instances are never retired. A class the weak-teacher guard withholds
 this round is not revised either (a teacher not trusted to mine is not trusted to retire).
 
+With ``retire_after`` N > 1 (``mine --retire-after``) an unsupported instance is retired only when N
+teachers running have not supported it; until then it stays active, on probation (the
+``probation`` table, :mod:`ss3dctl.tables.probation`), and a round that supports it again clears it.
+On the street world most retired instances were correct and the next round mined them again.
+
 Reasons (:data:`ss3dctl.tables.retired.RETIRE_REASONS`): ``no_prediction`` (no same-class
 candidate at ``revise_iou``), else the criteria the best-matching candidate fails at the round's
 thresholds (``dlf``, ``dcs``, ``dcf``, joined by ``+``), or ``guard`` when it passes all three
@@ -50,28 +55,46 @@ def criterion_failures(labels, cls_loss, consistency, num_points, report: dict, 
 
 
 def revise_instances(bank: pa.Table, cand, supported: np.ndarray, fails: dict[str, np.ndarray], round_: int, revise_iou: float,
-                     skip_classes=()) -> tuple[np.ndarray, pa.Table]:
+                     skip_classes=(), probation_before: dict[str, dict] | None = None,
+                     retire_after: int = 1) -> tuple[np.ndarray, pa.Table, pa.Table]:
     """Which rows of ``bank`` (active instances of some scenes; no points needed) the round retires,
-    and their ``retired`` rows. ``cand``: the round's candidates of those scenes (``mine.Candidates``);
-    ``supported[j]``: candidate ``j`` passes every criterion and guard at the round's thresholds."""
+    their ``retired`` rows, and the ``probation`` rows of the instances kept unsupported.
+    ``cand``: the round's candidates of those scenes (``mine.Candidates``); ``supported[j]``:
+    candidate ``j`` passes every criterion and guard at the round's thresholds. An unsupported
+    instance is retired once ``retire_after`` rounds running have not supported it
+    (``probation_before``: the previous round's probation rows by instance id); before that it is
+    kept on probation. An instance of a skipped class keeps its probation row as it was (a round
+    that does not revise a class neither counts against its instances nor clears them)."""
     from ss3dctl.geometry.iou import iou3d
     from ss3dctl.tables.common import boxes_from_table
+    from ss3dctl.tables.probation import probation_to_table
     from ss3dctl.tables.retired import retired_to_table
 
+    probation_before = probation_before or {}
     n = bank.num_rows
     retire = np.zeros(n, dtype=bool)
     rows: dict[str, list] = {k: [] for k in ("instance_id", "scene_id", "label", "source", "round_added", "reason", "match_iou",
                                                "score", "cls_loss", "consistency", "num_points")}
+    kept: dict[str, list] = {k: [] for k in ("instance_id", "scene_id", "label", "round", "strikes", "reason", "match_iou")}
+
+    def done():
+        return retire, retired_to_table(**_args(rows, round_)), probation_to_table(*(kept[k] for k in kept))
+
     if n == 0:
-        return retire, retired_to_table(**_args(rows, round_))
+        return done()
     labels = np.asarray(bank.column("label").to_pylist(), dtype=object)
     scenes = np.asarray(bank.column("scene_id").to_pylist(), dtype=object)
     sources = np.asarray(bank.column("source").to_pylist(), dtype=object)
-    mined = (sources != SOURCE_SPARSE) & ~np.isin(labels, list(skip_classes))
-    if not mined.any():
-        return retire, retired_to_table(**_args(rows, round_))
-    boxes = boxes_from_table(bank).astype(np.float64)
     ids = bank.column("instance_id").to_pylist()
+    skipped = np.isin(labels, list(skip_classes))
+    for j in np.nonzero(skipped)[0]:  # carried as it was
+        if ids[j] in probation_before:
+            for key in kept:
+                kept[key].append(probation_before[ids[j]][key])
+    mined = (sources != SOURCE_SPARSE) & ~skipped
+    if not mined.any():
+        return done()
+    boxes = boxes_from_table(bank).astype(np.float64)
     added = bank.column("round_added").to_numpy()
     c_scene = np.asarray(cand.scene_id, dtype=object)
     c_label = np.asarray(cand.label, dtype=object)
@@ -87,22 +110,51 @@ def revise_instances(bank: pa.Table, cand, supported: np.ndarray, fails: dict[st
             match = iou[a] >= revise_iou
             if (match & supported[ci]).any():
                 continue
-            retire[j] = True
             best = int(np.argmax(iou[a])) if len(ci) else -1
             if not match.any():
                 reason, k = "no_prediction", None
             else:
                 k = ci[best]
                 reason = "+".join(c for c in CRITERIA if fails[c][k]) or "guard"
+            match_iou = float(min(iou[a, best], 1.0)) if best >= 0 else 0.0
+            strikes = probation_before.get(ids[j], {}).get("strikes", 0) + 1
+            if strikes < retire_after:
+                for key, value in (("instance_id", ids[j]), ("scene_id", sid), ("label", labels[j]), ("round", round_),
+                                   ("strikes", strikes), ("reason", reason), ("match_iou", match_iou)):
+                    kept[key].append(value)
+                continue
+            retire[j] = True
             for key, value in (("instance_id", ids[j]), ("scene_id", sid), ("label", labels[j]), ("source", sources[j]),
                                ("round_added", int(added[j])), ("reason", reason),
-                               ("match_iou", float(min(iou[a, best], 1.0)) if best >= 0 else 0.0),
+                               ("match_iou", match_iou),
                                ("score", None if k is None else float(cand.score[k])),
                                ("cls_loss", None if k is None else float(cand.cls_loss[k])),
                                ("consistency", None if k is None else float(min(cand.consistency[k], 1.0))),
                                ("num_points", None if k is None else int(cand.num_points[k]))):
                 rows[key].append(value)
-    return retire, retired_to_table(**_args(rows, round_))
+    return done()
+
+
+def read_probation(bank_dir, resolved) -> dict[str, dict]:
+    """The probation rows (by instance id) the bank folder ``bank_dir`` (the previous round's mine)
+    wrote; each must name an active mined instance of its resolved bank ``resolved``."""
+    from pathlib import Path
+
+    from ss3dctl.errors import InputError
+    from ss3dctl.shards import list_shards, read_shard
+
+    files = list_shards(Path(bank_dir), "probation", required=False)
+    if not files:
+        return {}
+    active = set(resolved.table(columns=["instance_id"]).column("instance_id").to_pylist())
+    rows: dict[str, dict] = {}
+    for path in files:
+        for row in read_shard(path, "probation").to_pylist():
+            if row["instance_id"] not in active or row["instance_id"] in rows:
+                raise InputError(f"{path}: probation names instance '{row['instance_id']}', "
+                                 + ("which the bank does not hold active" if row["instance_id"] not in active else "twice"))
+            rows[row["instance_id"]] = row
+    return rows
 
 
 def _args(rows: dict, round_: int) -> dict:

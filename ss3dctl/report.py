@@ -179,6 +179,8 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
             entry["thresholds"] = {c: {k: v for k, v in classes[c].items() if k != "histogram"} for c in CLASSES if c in classes}
         if (r.mined / "summary.json").exists() and "guards" in (mine_summary := read_json(r.mined / "summary.json")):
             entry["guards"] = mine_summary["guards"]  # what the clutter and weak-teacher guards stopped (ss3dctl.guards)
+            if mine_summary.get("retire_after", 1) > 1:  # unsupported but kept: mine --retire-after
+                entry["on_probation"] = mine_summary["on_probation"]
         rounds.append(entry)
     seconds = step_seconds(layout)
     for entry in rounds:
@@ -287,7 +289,8 @@ def format_rounds(report: dict) -> str:
         for r in retired:
             cells = "   ".join(f"{c[:3]} {r['retired'][c]['retired']}/{r['retired'][c]['wrong']} ({f(r['retired'][c]['wrong_share'])}%)"
                                for c in CLASSES)
-            lines.append(f"{r['round']:5d} | {cells}")
+            waiting = r.get("on_probation")
+            lines.append(f"{r['round']:5d} | {cells}" + (" | on probation " + " ".join(f"{c[:3]} {waiting[c]}" for c in CLASSES) if waiting else ""))
     refined = [r for r in report["rounds"] if r.get("bank_before_refinement")]
     if refined:
         lines += ["", "bank P (Car/Ped/Cyc) as mined -> after refine-temporal (TEMPORAL=1)"]

@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from helpers import predictions_table, write_predictions
+from helpers import predictions_table, write_manifest, write_predictions
 from ss3dctl.dataset import read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import GlobalAugment
@@ -142,6 +142,48 @@ def test_no_revise_keeps_everything(tmp_path, round2):
     assert read_table(tmp_path / "kept", "bank").num_rows == 0  # the shifted box overlaps the planted one: blocked
 
 
+def test_retire_after_two_rounds_keeps_it_on_probation_first(tmp_path, round2):
+    """--retire-after 2: round 3's teacher does not support the planted Car, which stays active (it
+    still blocks the shifted box) with one strike; round 4's does not either and retires it; an
+    instance supported again in round 4 leaves probation."""
+    summary, bank = round3(tmp_path, round2, "mined3", retire_after=2)
+    planted = round2["planted"]
+    assert not bank.retired_ids and summary["retired"]["Car"] == 0 and summary["on_probation"] == {"Car": 1, "Pedestrian": 0, "Cyclist": 0}
+    assert planted in bank.table().column("instance_id").to_pylist()
+    assert read_table(tmp_path / "mined3", "bank").num_rows == 0  # the shifted box is still blocked
+    (row,) = read_table(tmp_path / "mined3", "probation").to_pylist()
+    assert row["instance_id"] == planted and row["strikes"] == 1 and row["round"] == 3 and row["reason"] == "no_prediction"
+
+    def round4(name, extra):
+        plain = predictions(round2["sparse"], tmp_path / f"plain4-{name}", 4, extra=extra, drop_annotated=True)
+        s = mine(round2["sparse"], tmp_path / "mined3", plain, plain, round2["d0"], tmp_path / name, config(4, retire_after=2))
+        return s, resolve_bank(tmp_path / name)
+
+    summary, bank = round4("again", [("toy-0000", "Car", SHIFTED)])  # unsupported a second time: retired
+    assert bank.retired_ids == {planted} and summary["retired"]["Car"] == 1 and read_table(tmp_path / "again", "probation").num_rows == 0
+    (gone,) = bank.retirements().to_pylist()
+    assert gone["retired_round"] == 4 and gone["retire_reason"] == "no_prediction" and gone["round_added"] == 2
+    new = read_table(tmp_path / "again", "bank").to_pylist()
+    assert len(new) == 1 and abs(new[0]["x"] - SHIFTED[0]) < 1e-3  # no longer blocked
+    summary, bank = round4("back", [("toy-0000", "Car", PLANTED)])  # supported again: off probation, kept
+    assert not bank.retired_ids and read_table(tmp_path / "back", "probation").num_rows == 0
+    assert planted in bank.table().column("instance_id").to_pylist()
+
+
+def test_a_probation_row_naming_an_instance_not_in_the_bank_is_refused(tmp_path, round2):
+    from ss3dctl.shards import write_parquet
+    from ss3dctl.tables.probation import probation_to_table
+
+    round3(tmp_path, round2, "mined3", retire_after=2)
+    path = tmp_path / "mined3" / "probation" / "part-00000.parquet"
+    write_parquet(path, probation_to_table(["toy-0000/p99/r2"], ["toy-0000"], ["Car"], [3], [1], ["dcs"], [0.4]), "probation", "mine", 3)
+    write_manifest(tmp_path / "mined3", "mine", 3)
+    plain = predictions(round2["sparse"], tmp_path / "plain4", 4, drop_annotated=True)
+    with pytest.raises(InputError, match="probation names instance 'toy-0000/p99/r2', which the bank does not hold active"):
+        mine(round2["sparse"], tmp_path / "mined3", plain, plain, round2["d0"], tmp_path / "mined4", config(4, retire_after=2))
+    assert not (tmp_path / "mined4" / "manifest.json").exists()
+
+
 def test_break_background_compose_and_training_skip_retired(tmp_path, round2):
     from ss3dctl.detector.fit import read_bank
 
@@ -190,15 +232,29 @@ def test_revise_instances_reasons():
     fails = criterion_failures(cand.label, cand.cls_loss, cand.consistency, cand.num_points, report, MineConfig(round=3, total_rounds=10))
     assert fails["dlf"].tolist() == [False, True] and not fails["dcs"].any() and not fails["dcf"].any()
     supported = ~(fails["dlf"] | fails["dcs"] | fails["dcf"])
-    retire, table = revise_instances(bank, cand, supported, fails, 3, 0.5)
+    retire, table, probation = revise_instances(bank, cand, supported, fails, 3, 0.5)
     assert retire.tolist() == [False, False, True, True]  # m1 supported; m2's match fails DLF; m3 has no match
+    assert probation.num_rows == 0
     rows = {r["instance_id"]: r for r in table.to_pylist()}
     assert rows["m2"]["retire_reason"] == "dlf" and rows["m2"]["match_iou"] == pytest.approx(1.0)
     assert rows["m2"]["cls_loss"] == pytest.approx(1.2)
     assert rows["m3"]["retire_reason"] == "no_prediction" and rows["m3"]["cls_loss"] is None
     # a class withheld by the weak-teacher guard is not revised
-    retire, table = revise_instances(bank, cand, supported, fails, 3, 0.5, skip_classes=("Car",))
+    retire, table, _ = revise_instances(bank, cand, supported, fails, 3, 0.5, skip_classes=("Car",))
     assert not retire.any() and table.num_rows == 0
+    # retire after 3 rounds: m2 and m3 wait on probation (m3 already had one strike), nothing retired
+    before = {"m3": {"instance_id": "m3", "scene_id": "s0", "label": "Car", "round": 2, "strikes": 1, "reason": "dcs", "match_iou": 0.6}}
+    retire, table, probation = revise_instances(bank, cand, supported, fails, 3, 0.5, probation_before=before, retire_after=3)
+    assert not retire.any() and table.num_rows == 0
+    rows = {r["instance_id"]: r for r in probation.to_pylist()}
+    assert set(rows) == {"m2", "m3"} and rows["m2"]["strikes"] == 1 and rows["m3"]["strikes"] == 2
+    assert rows["m2"]["reason"] == "dlf" and rows["m3"]["reason"] == "no_prediction" and rows["m3"]["round"] == 3
+    # the third strike retires m3; a withheld class keeps its probation rows as they were
+    retire, table, probation = revise_instances(bank, cand, supported, fails, 4, 0.5, probation_before=rows, retire_after=3)
+    assert retire.tolist() == [False, False, False, True] and table.column("instance_id").to_pylist() == ["m3"]
+    assert probation.to_pylist() == [{**rows["m2"], "round": 4, "strikes": 2}]
+    _, table, probation = revise_instances(bank, cand, supported, fails, 4, 0.5, skip_classes=("Car",), probation_before=rows, retire_after=3)
+    assert table.num_rows == 0 and sorted(probation.to_pylist(), key=str) == sorted(rows.values(), key=str)
 
 
 def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_data_dir):
@@ -228,3 +284,79 @@ def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_d
     code, lines = check()
     assert code == 2 and len(lines) == 1, lines
     assert str(mined) in lines[0] and "changed since" in lines[0]
+
+
+@pytest.mark.parametrize("value", ["0", "-1"])
+def test_mine_cli_refuses_retire_after_below_1_and_writes_nothing(tmp_path, value):
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    out = tmp_path / "mined"
+    result = CliRunner().invoke(main, ["mine", str(tmp_path / "sparse"), "--bank", str(tmp_path / "sparse"), "--plain", str(tmp_path / "p"),
+                                       "--aug", str(tmp_path / "p"), "--d0", str(tmp_path / "d0.json"), "--out", str(out),
+                                       "--round", "2", "--rounds", "10", "--retire-after", value])
+    assert result.exit_code == 2 and "--retire-after" in result.output and "Traceback" not in result.output
+    assert not out.exists()
+
+
+def test_mine_cli_retire_after_reaches_the_step(tmp_path, round2):
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    plain = predictions(round2["sparse"], tmp_path / "plain3", 3, extra=[("toy-0000", "Car", SHIFTED)], drop_annotated=True)
+    out = tmp_path / "mined3"
+    result = CliRunner().invoke(main, ["--quiet", "mine", str(round2["sparse"]), "--bank", str(round2["mined"]), "--plain", str(plain),
+                                       "--aug", str(plain), "--d0", str(round2["d0"]), "--out", str(out), "--round", "3", "--rounds", "10",
+                                       "--no-dlf", "--no-dcf", "--no-clutter-guard", "--no-teacher-guard", "--retire-after", "2"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["retire_after"] == 2 and summary["on_probation"]["Car"] == 1 and summary["retired"]["Car"] == 0
+    assert read_table(out, "probation").column("instance_id").to_pylist() == [round2["planted"]]
+
+
+def test_report_text_shows_what_waits_on_probation():
+    from ss3dctl.report import format_rounds
+
+    retired = {c: {"retired": n, "wrong": 0, "wrong_share": 0.0 if n else None} for c, n in zip(CLASSES, (3, 0, 1))}
+    rows = [{"round": 3, "retired": retired}, {"round": 4, "retired": retired, "on_probation": {"Car": 7, "Pedestrian": 0, "Cyclist": 2}}]
+    lines = [line for line in format_rounds({"rounds": rows}).splitlines() if line.startswith(("    3 |", "    4 |")) and "Car 3/0" in line]
+    assert len(lines) == 2 and "probation" not in lines[0]
+    assert lines[1].endswith("| on probation Car 7 Ped 0 Cyc 2")
+
+
+def test_retired_returns_finds_a_retired_instance_mined_again(tmp_path, round2, capsys):
+    """Round 3 retires the planted Car and mines the shifted box; round 4's teacher predicts the planted
+    Car again (not the shifted one): the shifted box is retired, the planted Car mined again at its
+    place, so round 3's retirement came back the next round and round 4's did not."""
+    import importlib.util
+    from pathlib import Path
+
+    from ss3dctl.bank_accuracy import retired_returns
+    from ss3dctl.layout import RunLayout
+
+    run = tmp_path / "run"
+    layout = RunLayout(run)
+    sparse = round2["sparse"]
+    plain3 = predictions(sparse, tmp_path / "plain3", 3, extra=[("toy-0000", "Car", SHIFTED)], drop_annotated=True)
+    mine(sparse, round2["mined"], plain3, plain3, round2["d0"], layout.round(3).folder / "mined", config(3))
+    plain4 = predictions(sparse, tmp_path / "plain4", 4, extra=[("toy-0000", "Car", PLANTED)], drop_annotated=True)
+    summary = mine(sparse, layout.round(3).folder / "mined", plain4, plain4, round2["d0"], layout.round(4).folder / "mined", config(4))
+    assert summary["retired"]["Car"] == 1
+    out = retired_returns(layout.round(4).folder / "mined", read_boxes(sparse, "gt_boxes"))
+    assert sorted(out) == [3, 4]
+    total = lambda when: sum(n for kinds in when.values() for n in kinds.values())  # noqa: E731
+    assert out[3]["next_round"]["Car"]["background"] == 1 and total(out[3]["next_round"]) == 1  # the planted Car, wrong, back
+    assert total(out[3]["later"]) == 0 and total(out[3]["never"]) == 0
+    assert out[4]["never"]["Car"]["background"] == 1 and total(out[4]["never"]) == 1 and total(out[4]["next_round"]) == 0
+    # the bench script reads the run's newest mine output and the sparse split's hidden truth
+    (run / "sparse").symlink_to(sparse.resolve())
+    spec = importlib.util.spec_from_file_location("retired_returns", Path(__file__).resolve().parents[1] / "bench" / "retired_returns.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    returns_main = script.main
+    assert returns_main([str(run)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[1].split()[:5] == ["3", "|", "1", "|", "1"] and lines[3].startswith("  all |       1 |       1     1 100.0%")
+    assert returns_main([str(tmp_path / "nowhere")]) == 2

@@ -122,13 +122,15 @@ def init_density_cmd(predictions, dataset, out, min_score, round_, force, worker
               help="Re-check every mined bank instance with this teacher and retire those it no longer supports.")
 @click.option("--revise-iou", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault(_MINE, "revise_iou"), show_default=True,
               help="3D IoU at which a same-class candidate supports a bank instance.")
+@click.option("--retire-after", type=click.IntRange(min=1), default=ConfigDefault(_MINE, "retire_after"), show_default=True,
+              help="Retire a mined instance once this many rounds running have not supported it (until then: on probation).")
 @d_min_options
 @guard_options
 @quiet_option
 @reports_errors
 @engine_options
 def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss, teacher,
-         down_fraction, revise, revise_iou, d_min, guards, executor, force):
+         down_fraction, revise, revise_iou, retire_after, d_min, guards, executor, force):
     """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
     from ss3dctl.tables.predictions import teacher_model_id
     from ss3dctl.guards import guard_lines
@@ -136,7 +138,7 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
 
     config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score,
                         max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss, teacher_id=teacher_model_id(teacher), revise=revise,
-                        revise_iou=revise_iou)
+                        revise_iou=revise_iou, retire_after=retire_after)
     config = dataclasses.replace(config, d_min=d_min, down_fraction=down_fraction, guards=guards)  # DCF; the guards (ss3dctl.guards)
     summary = run(dataset, bank, plain, aug, d0_path, out, config, executor=executor, force=force)
     if not finished(summary):

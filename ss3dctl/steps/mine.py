@@ -23,8 +23,10 @@ augmented twin at IoU >= 0.5. A strong teacher's breakpoints lie below them, so 
 Selected instances join the bank with their points in the box frame, the round, the score and each
 criterion's value. Before that the round's teacher re-checks every mined bank instance with the same
 criteria (``revise``, :mod:`ss3dctl.bank_revision`); those it no longer supports are retired, so they
-no longer block candidates. The bank is append-only: ``OUT/bank`` holds only this round's instances
-(shards aligned with the scenes), ``OUT/retired`` this round's retirements, and ``OUT/bank/_base.json``
+no longer block candidates (``retire_after`` > 1: only once that many rounds running have not
+supported them; ``OUT/probation`` holds those still waiting). The bank is append-only: ``OUT/bank``
+holds only this round's instances (shards aligned with the scenes), ``OUT/retired`` this round's
+retirements, and ``OUT/bank/_base.json``
 names the bank of round t-1 it grew from (:func:`ss3dctl.tables.bank.resolve_bank` reads the chain).
 """
 
@@ -69,6 +71,7 @@ class MineConfig:
     guards: GuardConfig = GuardConfig()  # clutter guard and weak-teacher guard (ss3dctl.guards)
     revise: bool = True  # re-check every mined bank instance with this round's teacher, retire the unsupported (ss3dctl.bank_revision)
     revise_iou: float = 0.5  # 3D IoU at which a same-class candidate supports a bank instance
+    retire_after: int = 1  # retire an instance once this many rounds running have not supported it (before: on probation)
 
 
 @dataclass
@@ -279,6 +282,7 @@ class MineStep(PipelineStep):
         from ss3dctl.tables.predictions import scan_predictions
         from ss3dctl.shards import list_shards, verify_folder
         from ss3dctl.steps.break_background import scene_ids_by_shard
+        from ss3dctl.bank_revision import read_probation
         from ss3dctl.tables.bank import resolve_bank
 
         config = self.config
@@ -311,7 +315,8 @@ class MineStep(PipelineStep):
         self.plain_files = aligned_shards(self.plain, "predictions", self.scene_files)
         self.aug_files = aligned_shards(self.aug, "predictions", self.scene_files)
         self.bank_digest = bank.digest
-        self.global_digest = json_digest([self.bank_digest, self.inputs[2].table_digest("predictions"),
+        self.probation_before = read_probation(self.bank, bank) if config.revise and config.retire_after > 1 else {}
+        self.global_digest = json_digest([self.bank_digest, self.inputs[1].table_digest("probation"), self.inputs[2].table_digest("predictions"),
                                           self.inputs[3].table_digest("predictions"), self.inputs[0].table_digest("boxes"),
                                           self.inputs[0].table_digest("scenes"), sorted(self.input_files.values())])
 
@@ -321,8 +326,8 @@ class MineStep(PipelineStep):
         return {**asdict(self.config), "inputs": self.global_digest}
 
     def tasks(self) -> list[Task]:
-        return [Task(i, ((0, f"bank/{shard_name(i)}"), (0, f"retired/{shard_name(i)}")), inputs=(str(p),))
-                for i, p in enumerate(self.scene_files)]
+        tables = ("bank", "retired") + (("probation",) if self.config.revise and self.config.retire_after > 1 else ())
+        return [Task(i, tuple((0, f"{t}/{shard_name(i)}") for t in tables), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
 
     def candidate_tasks(self) -> list[Task]:
         return [Task(i, ((0, f"{CANDIDATES}/{shard_name(i)}"),), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
@@ -393,7 +398,7 @@ class MineStep(PipelineStep):
         passed &= keep
         scene_ids = set(read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
         previous = self._previous_bank(task.index, scene_ids)
-        retire, retired = self._revise(previous, cand, passed)
+        retire, retired, probation = self._revise(previous, cand, passed)
         # The overlap rule, against what stays known: the annotations and the bank instances kept.
         known = [read_shard(p, "boxes") for p in self.box_files[task.index]] + [previous.filter(pa.array(~retire))]
         new = ~overlaps_known(cand, known, config.overlap_iou)
@@ -418,11 +423,15 @@ class MineStep(PipelineStep):
         # rounds' shards (bank/_base.json), and its retirements go to the retired table.
         write_parquet(self.outs[0] / task.outputs[0][1], conform(new_table, "bank"), "bank", self.name, self.round)
         write_parquet(self.outs[0] / task.outputs[1][1], retired, "retired", self.name, self.round)
+        if len(task.outputs) > 2:
+            write_parquet(self.outs[0] / task.outputs[2][1], probation, "probation", self.name, self.round)
         labels = [cand.label[i] for i in rows]
         gone = retired.column("label").to_pylist()
+        waiting = probation.column("label").to_pylist()
         return {**phase1, "dropped": {**phase1["dropped"], "overlaps_known": overlapping},
                 "selected": {c: labels.count(c) for c in CLASSES}, "overlaps_selected": int(passed.sum() - selected.sum()), "guards": guarded,
                 "retired": {c: gone.count(c) for c in CLASSES}, "retired_by_reason": count_retired(retired)["by_reason"],
+                "on_probation": {c: waiting.count(c) for c in CLASSES},
                 "bank_before": previous.num_rows, "bank_after": previous.num_rows - len(gone) + len(rows)}
 
     def _revise(self, previous, cand: Candidates, supported: np.ndarray):
@@ -434,7 +443,8 @@ class MineStep(PipelineStep):
         skip = tuple(CLASSES) if not config.revise else tuple(
             c for c in CLASSES if not self.report.get(c, {}).get("teacher_guard", {}).get("mine", True))
         fails = criterion_failures(cand.label, cand.cls_loss, cand.consistency, cand.num_points, self.report, config)
-        return revise_instances(previous, cand, supported, fails, config.round, config.revise_iou, skip_classes=skip)
+        return revise_instances(previous, cand, supported, fails, config.round, config.revise_iou, skip_classes=skip,
+                                probation_before=self.probation_before, retire_after=config.retire_after)
 
     def finalize(self, counts: list[dict]) -> dict:
         from ss3dctl.guards import guard_summary
@@ -454,6 +464,8 @@ class MineStep(PipelineStep):
             "revise": self.config.revise,
             "retired": {c: sum(n["retired"][c] for n in counts) for c in CLASSES},
             "retired_by_reason": merge_counts([n["retired_by_reason"] for n in counts]),
+            "retire_after": self.config.retire_after,
+            "on_probation": {c: sum(n["on_probation"][c] for n in counts) for c in CLASSES},
             "selected_total": sum(sum(c["selected"].values()) for c in counts),
             "dropped": dropped,
             "bank_before": self.bank_before,

@@ -30,6 +30,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench import round_table  # noqa: E402
+from ss3dctl.layout import RunLayout  # noqa: E402
+from ss3dctl.report import step_seconds  # noqa: E402
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 LEVELS = ("easy", "moderate", "hard")
@@ -174,9 +176,13 @@ def main() -> int:
     print(f"SS3D++: {steps['ss3d']} optimizer steps in all (pretraining and {args.rounds} rounds)")
     # The targets compare with the best the full-label reference reached (its own budget or SS3D++'s).
     best_full = {c: max((ap[c] for _, ap in full_curve if ap[c] is not None), default=None) for c in CLASSES}
-    targets = round_table.check_targets(per_round, best_full, moderate(ap_row(out / "ss3d" / "round-00" / "eval.json")), total / 60.0)
-    print("\nissue 9 targets (wall time: this call; a resumed bench counts only what it ran):\n" + round_table.format_targets(targets))
-    (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "seconds": total, "rows": [
+    # A resumed bench's call is short: the time target takes the steps' own records when they add up to more.
+    recorded = round_table.recorded_seconds(step_seconds(RunLayout(out / "ss3d")), step_seconds(RunLayout(out / "full")))
+    print(f"both runs' steps by their own records: {recorded:.0f} s")
+    targets = round_table.check_targets(per_round, best_full, moderate(ap_row(out / "ss3d" / "round-00" / "eval.json")),
+                                        max(total, recorded) / 60.0)
+    print("\nissue 9 targets (time: this call or the steps' records, the longer):\n" + round_table.format_targets(targets))
+    (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "seconds": total, "recorded_seconds": recorded, "rows": [
         {"name": n, "ap": ap, **extra} for n, ap, extra in rows], "per_round": per_round, "full_curve": full_curve,
         "optimizer_steps": steps, "targets": [{"target": n, "met": ok, "numbers": v} for n, ok, v in targets]}, indent=2))
     return 0

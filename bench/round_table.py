@@ -46,6 +46,15 @@ def run_steps(run: Path, rounds: int) -> int | None:
     return None if any(s is None for s in steps) else sum(steps)
 
 
+def recorded_seconds(*runs: dict[int, dict]) -> float:
+    """The seconds that steps recorded themselves, over runs given as ``report.step_seconds`` dicts
+    (both of the bench's runs). Steps timed only by file times are left out: their gap would count
+    any pause between two calls of a resumed bench. Unlike one call's wall time, it counts the rounds
+    a resumed bench reused."""
+    return sum(float(v) for run in runs for r in run.values() for name, v in r["steps"].items()
+               if v is not None and name not in r.get("estimated", ()))
+
+
 def _cell(v, fmt="{:6.2f}", width=6) -> str:
     return " " * (width - 1) + "-" if v is None else fmt.format(v)
 

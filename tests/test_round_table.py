@@ -90,3 +90,11 @@ def test_optimizer_steps_of_a_run(rt, tmp_path):
         (model / "train_config.json").write_text(json.dumps({"train_config": {"batch_size": batch}}))
     assert rt.run_steps(tmp_path, 1) == 20 * 3 + 4 * 6
     assert rt.run_steps(tmp_path, 2) is None  # round 2 was not trained
+
+
+def test_recorded_seconds_counts_reused_rounds_but_not_file_time_gaps(rt):
+    ss3d = {0: {"steps": {"pretrain": 2000.0, "eval": 5.0}, "estimated": ["eval"]},
+            1: {"steps": {"train": 900.0, "init-density": 3000.0, "predict-val": None}, "estimated": ["init-density"]}}
+    full = {0: {"steps": {"pretrain": 1500.0}, "estimated": []}}
+    assert rt.recorded_seconds(ss3d, full) == 2000.0 + 900.0 + 1500.0  # a pause before init-density is not a step's time
+    assert rt.recorded_seconds() == 0.0

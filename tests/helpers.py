@@ -41,3 +41,18 @@ def write_manifest(folder: Path, step: str = "synth", round_: int = -1) -> Path:
     path = folder / "manifest.json"
     atomic_write_json(path, {"step": step, "round": round_, "files": files})
     return path
+
+
+def assert_mine_option_refused(tmp_path: Path, option: str, value: str) -> None:
+    """``ss3dctl mine`` with ``option value`` out of its range: a usage error naming the option (exit 2),
+    no traceback, and no output folder (the inputs need not exist: click refuses first)."""
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    out = tmp_path / "mined"
+    result = CliRunner().invoke(main, ["mine", str(tmp_path / "sparse"), "--bank", str(tmp_path / "sparse"), "--plain", str(tmp_path / "p"),
+                                       "--aug", str(tmp_path / "p"), "--d0", str(tmp_path / "d0.json"), "--out", str(out),
+                                       "--round", "2", "--rounds", "10", option, value])
+    assert result.exit_code == 2 and option in result.output and "Traceback" not in result.output, result.output
+    assert not out.exists()

@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from helpers import predictions_table, write_manifest, write_predictions
+from helpers import assert_mine_option_refused, predictions_table, write_manifest, write_predictions
 from ss3dctl.dataset import read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import GlobalAugment
@@ -288,16 +288,7 @@ def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_d
 
 @pytest.mark.parametrize("value", ["0", "-1"])
 def test_mine_cli_refuses_retire_after_below_1_and_writes_nothing(tmp_path, value):
-    from click.testing import CliRunner
-
-    from ss3dctl.cli import main
-
-    out = tmp_path / "mined"
-    result = CliRunner().invoke(main, ["mine", str(tmp_path / "sparse"), "--bank", str(tmp_path / "sparse"), "--plain", str(tmp_path / "p"),
-                                       "--aug", str(tmp_path / "p"), "--d0", str(tmp_path / "d0.json"), "--out", str(out),
-                                       "--round", "2", "--rounds", "10", "--retire-after", value])
-    assert result.exit_code == 2 and "--retire-after" in result.output and "Traceback" not in result.output
-    assert not out.exists()
+    assert_mine_option_refused(tmp_path, "--retire-after", value)
 
 
 def test_mine_cli_retire_after_reaches_the_step(tmp_path, round2):

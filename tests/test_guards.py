@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from helpers import predictions_table, write_predictions
+from helpers import assert_mine_option_refused, predictions_table, write_predictions
 from ss3dctl.guards import FEATURES, GuardConfig, clutter_reject, fit_priors, reproduction_loss, shard_guard_data, teacher_decision
 from ss3dctl.tables.scenes import Scene
 
@@ -339,12 +339,4 @@ def test_report_shows_the_guards_of_a_round():
 
 @pytest.mark.parametrize("score", ["0", "1.5"])
 def test_mine_cli_refuses_a_teacher_guard_score_outside_0_1_and_writes_nothing(tmp_path, score):
-    from ss3dctl.cli import main
-
-    out = tmp_path / "mined"
-    result = CliRunner().invoke(main, ["mine", str(tmp_path / "sparse"), "--bank", str(tmp_path / "sparse"), "--plain", str(tmp_path / "p"),
-                                       "--aug", str(tmp_path / "p"), "--d0", str(tmp_path / "d0.json"), "--out", str(out),
-                                       "--round", "2", "--rounds", "10", "--teacher-guard-score", score])
-    assert result.exit_code == 2
-    assert "--teacher-guard-score" in result.output and "Traceback" not in result.output
-    assert not out.exists()
+    assert_mine_option_refused(tmp_path, "--teacher-guard-score", score)

@@ -177,7 +177,8 @@ def main() -> int:
     # The targets compare with the best the full-label reference reached (its own budget or SS3D++'s).
     best_full = {c: max((ap[c] for _, ap in full_curve if ap[c] is not None), default=None) for c in CLASSES}
     # A resumed bench's call is short: the time target takes the steps' own records when they add up to more.
-    recorded = round_table.recorded_seconds(step_seconds(RunLayout(out / "ss3d")), step_seconds(RunLayout(out / "full")))
+    ss3d_seconds_by_round = {r["round"]: r.get("seconds") or {} for r in report["rounds"]}  # the report's report.step_seconds
+    recorded = round_table.recorded_seconds(ss3d_seconds_by_round, step_seconds(RunLayout(out / "full")))
     print(f"both runs' steps by their own records: {recorded:.0f} s")
     targets = round_table.check_targets(per_round, best_full, moderate(ap_row(out / "ss3d" / "round-00" / "eval.json")),
                                         max(total, recorded) / 60.0)

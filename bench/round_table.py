@@ -51,7 +51,7 @@ def recorded_seconds(*runs: dict[int, dict]) -> float:
     (both of the bench's runs). Steps timed only by file times are left out: their gap would count
     any pause between two calls of a resumed bench. Unlike one call's wall time, it counts the rounds
     a resumed bench reused."""
-    return sum(float(v) for run in runs for r in run.values() for name, v in r["steps"].items()
+    return sum(float(v) for run in runs for r in run.values() for name, v in r.get("steps", {}).items()
                if v is not None and name not in r.get("estimated", ()))
 
 

@@ -78,7 +78,7 @@ def revise_instances(bank: pa.Table, cand, supported: np.ndarray, fails: dict[st
     kept: dict[str, list] = {k: [] for k in ("instance_id", "scene_id", "label", "round", "strikes", "reason", "match_iou")}
 
     def done():
-        return retire, retired_to_table(**_args(rows, round_)), probation_to_table(*(kept[k] for k in kept))
+        return retire, retired_to_table(**_args(rows, round_)), probation_to_table(kept)
 
     if n == 0:
         return done()

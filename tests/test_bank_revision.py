@@ -176,7 +176,8 @@ def test_a_probation_row_naming_an_instance_not_in_the_bank_is_refused(tmp_path,
 
     round3(tmp_path, round2, "mined3", retire_after=2)
     path = tmp_path / "mined3" / "probation" / "part-00000.parquet"
-    write_parquet(path, probation_to_table(["toy-0000/p99/r2"], ["toy-0000"], ["Car"], [3], [1], ["dcs"], [0.4]), "probation", "mine", 3)
+    write_parquet(path, probation_to_table({"instance_id": ["toy-0000/p99/r2"], "scene_id": ["toy-0000"], "label": ["Car"], "round": [3], "strikes": [1],
+                                           "reason": ["dcs"], "match_iou": [0.4]}), "probation", "mine", 3)
     write_manifest(tmp_path / "mined3", "mine", 3)
     plain = predictions(round2["sparse"], tmp_path / "plain4", 4, drop_annotated=True)
     with pytest.raises(InputError, match="probation names instance 'toy-0000/p99/r2', which the bank does not hold active"):

@@ -26,8 +26,8 @@ criteria (``revise``, :mod:`ss3dctl.bank_revision`); those it no longer supports
 no longer block candidates (``retire_after`` > 1: only once that many rounds running have not
 supported them; ``OUT/probation`` holds those still waiting). The bank is append-only: ``OUT/bank``
 holds only this round's instances (shards aligned with the scenes), ``OUT/retired`` this round's
-retirements, and ``OUT/bank/_base.json``
-names the bank of round t-1 it grew from (:func:`ss3dctl.tables.bank.resolve_bank` reads the chain).
+retirements, and ``OUT/bank/_base.json`` names the bank of round t-1 it grew from
+(:func:`ss3dctl.tables.bank.resolve_bank` reads the chain).
 """
 
 from __future__ import annotations
@@ -72,6 +72,11 @@ class MineConfig:
     revise: bool = True  # re-check every mined bank instance with this round's teacher, retire the unsupported (ss3dctl.bank_revision)
     revise_iou: float = 0.5  # 3D IoU at which a same-class candidate supports a bank instance
     retire_after: int = 1  # retire an instance once this many rounds running have not supported it (before: on probation)
+
+    @property
+    def keeps_probation(self) -> bool:
+        """Whether this round reads and writes the ``probation`` table (revision on, ``retire_after`` > 1)."""
+        return self.revise and self.retire_after > 1
 
 
 @dataclass
@@ -315,7 +320,7 @@ class MineStep(PipelineStep):
         self.plain_files = aligned_shards(self.plain, "predictions", self.scene_files)
         self.aug_files = aligned_shards(self.aug, "predictions", self.scene_files)
         self.bank_digest = bank.digest
-        self.probation_before = read_probation(self.bank, bank) if config.revise and config.retire_after > 1 else {}
+        self.probation_before = read_probation(self.bank, bank) if config.keeps_probation else {}
         self.global_digest = json_digest([self.bank_digest, self.inputs[1].table_digest("probation"), self.inputs[2].table_digest("predictions"),
                                           self.inputs[3].table_digest("predictions"), self.inputs[0].table_digest("boxes"),
                                           self.inputs[0].table_digest("scenes"), sorted(self.input_files.values())])
@@ -326,7 +331,7 @@ class MineStep(PipelineStep):
         return {**asdict(self.config), "inputs": self.global_digest}
 
     def tasks(self) -> list[Task]:
-        tables = ("bank", "retired") + (("probation",) if self.config.revise and self.config.retire_after > 1 else ())
+        tables = ("bank", "retired") + (("probation",) if self.config.keeps_probation else ())
         return [Task(i, tuple((0, f"{t}/{shard_name(i)}") for t in tables), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
 
     def candidate_tasks(self) -> list[Task]:

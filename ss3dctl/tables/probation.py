@@ -8,7 +8,6 @@ instance on probation is active: restored as foreground, pasted, and it blocks c
 
 from __future__ import annotations
 
-import numpy as np
 import pyarrow as pa
 
 from ss3dctl.tables.common import CLASSES, IOU, NON_NEGATIVE, Range, TableRules
@@ -36,14 +35,6 @@ RULES = TableRules(
 KEY = RULES.key
 
 
-def probation_to_table(instance_id, scene_id, label, rounds, strikes, reason, match_iou) -> pa.Table:
-    """A ``probation`` table from per-row lists (``rounds``: the ``round`` column)."""
-    return pa.table({
-        "instance_id": pa.array(list(instance_id), pa.string()),
-        "scene_id": pa.array(list(scene_id), pa.string()),
-        "label": pa.array(list(label), pa.string()),
-        "round": pa.array(np.asarray(rounds, np.int32).reshape(-1), pa.int32()),
-        "strikes": pa.array(np.asarray(strikes, np.int32).reshape(-1), pa.int32()),
-        "reason": pa.array(list(reason), pa.string()),
-        "match_iou": pa.array(np.asarray(match_iou, np.float32).reshape(-1), pa.float32()),
-    }, schema=PROBATION)
+def probation_to_table(columns: dict[str, list]) -> pa.Table:
+    """A ``probation`` table from ``{column: per-row values}`` (every column of :data:`PROBATION`)."""
+    return pa.Table.from_pydict({name: list(columns[name]) for name in PROBATION.names}, schema=PROBATION)

@@ -24,13 +24,14 @@ install: $(VENV)/bin/python
 test:
 	$(PYTHON) -m pytest -q
 
-# The main job on the embedded synthetic example: 200 training and 50 validation scenes, the sparse
+# The main job on the embedded synthetic example: 200 training and 300 validation scenes, the sparse
 # split, 20 pretraining epochs and 2 rounds of SS3D++ with the small detector, ending in the round
 # table. (With 100 scenes and 10 epochs the teacher was too weak to mine from: Car 15 moderate AP,
-# and round 2 fell; with 200 and 20 every round gains.)
+# and round 2 fell. 50 validation scenes hold 109 / 33 / 16 moderate Car / Ped / Cyc boxes and ranked two round-2
+# detectors the other way round from 300 scenes: too few to tell a round's gain from noise.)
 demo:
 	$(MAKE) --no-print-directory rounds RUN=$(DEMO_RUN) DATA=$(DEMO_RUN)/data/train VAL=$(DEMO_RUN)/data/val \
-	  TRAIN_SCENES=200 VAL_SCENES=50 T=2 SIZE=small PRETRAIN_EPOCHS=20 TRAIN_EPOCHS=3
+	  TRAIN_SCENES=200 VAL_SCENES=300 T=2 SIZE=small PRETRAIN_EPOCHS=20 TRAIN_EPOCHS=3
 	$(SS3DCTL) view $(DEMO_RUN)/sparse --out $(DEMO_RUN)/report/sparse-scene.png --table boxes --table gt_boxes
 
 # The whole loop on 10 synthetic scenes, 2 rounds, the smallest detector; then check every artifact.

@@ -43,6 +43,12 @@ TRAIN_LR ?= 1.5e-3
 # A round trains ~1000 steps here (the paper's runs are far longer): with alpha = 0.999 the teacher
 # would still be 37% the pretrained weights after round 1, so the default window is ~100 steps.
 EMA ?= 0.99
+# Which of a round's two detectors eval scores on VAL: the EMA teacher, the one the round hands on
+# (the next round mines with it), or the student. The teacher is the steadier one: two seeds of the
+# demo's round 2 gave students 1.6 / 8.8 / 0.7 Car / Ped / Cyc AP apart on 300 validation scenes, teachers
+# 0.5 / 1.3 / 0.8 (README, "Which detector a round is scored by"). make does not track this setting: after
+# changing it, delete RUN/round-*/eval.json to rescore a run.
+EVAL_MODEL ?= teacher
 
 # Curation thresholds.
 SCORE_THRESH ?= 0.1

@@ -13,8 +13,10 @@
 #     break-background                  -> RUN/round-t/broken         (line 9, Algorithm 3)
 #     compose (TRAIN_SOURCE composed, both) -> RUN/round-t/composed   (line 11)
 #     train (student + EMA teacher)     -> RUN/round-t/model          (lines 10-14; TRAIN_SOURCE says on what)
-#     eval on VAL                       -> RUN/round-t/eval.json
+#     eval on VAL (EVAL_MODEL: teacher) -> RUN/round-t/eval.json
 #   report                              -> RUN/report
+
+$(if $(filter student teacher,$(EVAL_MODEL)),,$(error EVAL_MODEL must be student or teacher, not '$(EVAL_MODEL)'))
 
 # eval --json and init-density --out refuse to replace a file unless --force: make remakes those
 # targets only when they are out of date, so here replacing is what is wanted.
@@ -53,7 +55,7 @@ $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
 
 $(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/student.pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_MODEL).pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
 	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $(RUN)/round-00/val-pred --json $@ --force
 
 # The rules of round t ($(1)), made for t = 1..T.
@@ -115,7 +117,7 @@ $$(R$(1))/model/student.pt: $$(addsuffix /manifest.json,$$(TD$(1)) $$(TB$(1)))
 	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/student.pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/$(EVAL_MODEL).pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
 	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $$(R$(1))/val-pred --json $$@ --force
 
 $$(R$(1))/model/teacher.pt: $$(R$(1))/model/student.pt

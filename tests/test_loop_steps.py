@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -369,3 +370,45 @@ def test_removal_share_over_unannotated_objects_keeps_its_denominator(tmp_path, 
     second = removal_stats(sparse_dir, tmp_path / "broken", grown, gt)
     assert second["unannotated_points"] == total and second["missing_points"] < first["missing_points"]
     assert second["unannotated_points_as_background"] == pytest.approx(0.0)
+
+
+def test_fuse_with_twins_averages_two_views():
+    from ss3dctl.steps.mine import fuse_with_twins
+
+    boxes = np.array([[10.0, 2.0, -1.0, 4.0, 1.8, 1.5, 3.1], [5.0, 0.0, -1.0, 0.8, 0.6, 1.7, 0.2]])
+    twins = np.array([[10.4, 2.2, -0.8, 4.2, 1.6, 1.5, -3.1], [5.0, 0.0, -1.0, 0.8, 0.6, 1.7, 0.2 + np.pi]])
+    fused = fuse_with_twins(boxes, twins)
+    assert np.allclose(fused[:, :6], (boxes[:, :6] + twins[:, :6]) / 2)
+    # 3.1 and -3.1 are 0.083 apart across -pi/pi: half-way is pi (written -pi), not 0
+    assert np.isclose(abs(fused[0, 6]), np.pi) and -np.pi <= fused[0, 6] < np.pi
+    assert np.isclose(fused[1, 6], 0.2)  # a twin facing the other way does not turn the box
+
+
+def test_mine_fuse_twin_mines_the_mean_of_the_pair(tmp_path, sparse_dir):
+    """Plain boxes 0.1 m ahead of the truth, augmented ones 0.1 m behind it: --fuse-twin mines the truth."""
+    augment = {"flip_x": False, "flip_y": True, "scale": 1.05, "rotation": 0.4}
+    aug_map = GlobalAugment(**augment)
+    gt = read_boxes(sparse_dir, "gt_boxes")
+    rows = np.nonzero(np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
+    truth = gt.boxes[rows].astype(np.float64)
+    ahead, behind = truth.copy(), truth.copy()
+    ahead[:, 0] += 0.1
+    behind[:, 0] -= 0.1
+    scores = np.full(len(rows), 0.95)
+    plain = write_predictions(tmp_path / "plain", [predictions_table(gt.scene_id[rows], gt.label[rows], ahead, scores, round_=2)], round_=2)
+    aug = write_predictions(tmp_path / "aug", [predictions_table(gt.scene_id[rows], gt.label[rows], aug_map.apply_boxes(behind), scores,
+                                                                 frame="augmented", augment=augment, round_=2)], round_=2)
+    init_density(sparse_dir, truth_predictions(sparse_dir, tmp_path, "pred1", round_=1), tmp_path / "d0.json", round_=1)
+    config = MineConfig(round=2, total_rounds=10, use_dlf=False, use_dcs=False, use_dcf=False)
+    found = {}
+    for fuse in (False, True):
+        out = tmp_path / f"mined-{fuse}"
+        mine(sparse_dir, sparse_dir, plain, aug, tmp_path / "d0.json", out, dataclasses.replace(config, fuse_twin=fuse))
+        new = [r for r in read_bank_table(out).to_pylist() if r["round_added"] == 2]
+        assert new
+        found[fuse] = np.array([[r[k] for k in ("x", "y", "z", "dx", "dy", "dz", "heading")] for r in new])
+        for r, box in zip(new, found[fuse]):
+            same = rows[gt.scene_id[rows] == r["scene_id"]]
+            offset = np.abs(gt.boxes[same, 0] - box[0]).min()
+            assert np.isclose(offset, 0.0 if fuse else 0.1, atol=1e-4), (fuse, offset)
+    assert len(found[True]) == len(found[False])

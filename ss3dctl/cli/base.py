@@ -77,6 +77,9 @@ class ConfigDefault:
     def __str__(self) -> str:  # what --help shows
         return str(self())
 
+    def __bool__(self) -> bool:  # --help of an on/off flag pair names the side that is truthy
+        return bool(self())
+
 
 def quiet_option(fn):
     def set_quiet(ctx, param, value):

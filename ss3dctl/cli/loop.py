@@ -124,13 +124,15 @@ def init_density_cmd(predictions, dataset, out, min_score, round_, force, worker
               help="3D IoU at which a same-class candidate supports a bank instance.")
 @click.option("--retire-after", type=click.IntRange(min=1), default=ConfigDefault(_MINE, "retire_after"), show_default=True,
               help="Retire a mined instance once this many rounds running have not supported it (until then: on probation).")
+@click.option("--fuse-twin/--no-fuse-twin", default=ConfigDefault(_MINE, "fuse_twin"), show_default=True,
+              help="Mine the mean of each candidate's box and its augmented twin mapped back (DCS's pair) instead of the plain box.")
 @d_min_options
 @guard_options
 @quiet_option
 @reports_errors
 @engine_options
 def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, no_dcs, no_dcf, min_score, max_cls_loss, max_reg_loss, teacher,
-         down_fraction, revise, revise_iou, retire_after, d_min, guards, executor, force):
+         down_fraction, revise, revise_iou, retire_after, fuse_twin, d_min, guards, executor, force):
     """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
     from ss3dctl.tables.predictions import teacher_model_id
     from ss3dctl.guards import guard_lines
@@ -138,7 +140,7 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
 
     config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score,
                         max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss, teacher_id=teacher_model_id(teacher), revise=revise,
-                        revise_iou=revise_iou, retire_after=retire_after)
+                        revise_iou=revise_iou, retire_after=retire_after, fuse_twin=fuse_twin)
     config = dataclasses.replace(config, d_min=d_min, down_fraction=down_fraction, guards=guards)  # DCF; the guards (ss3dctl.guards)
     summary = run(dataset, bank, plain, aug, d0_path, out, config, executor=executor, force=force)
     if not finished(summary):

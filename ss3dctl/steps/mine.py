@@ -72,6 +72,7 @@ class MineConfig:
     revise: bool = True  # re-check every mined bank instance with this round's teacher, retire the unsupported (ss3dctl.bank_revision)
     revise_iou: float = 0.5  # 3D IoU at which a same-class candidate supports a bank instance
     retire_after: int = 1  # retire an instance once this many rounds running have not supported it (before: on probation)
+    fuse_twin: bool = False  # a candidate's box is the mean of the plain box and its back-mapped augmented twin
 
     @property
     def keeps_probation(self) -> bool:
@@ -102,19 +103,46 @@ def read_d0(path: Path) -> dict[str, float]:
         raise InputError(f"{path}: not an init-density file (needs d0 per class)") from None
 
 
-def paired_consistency(boxes: np.ndarray, labels: np.ndarray, augment: dict | None, aug_pred) -> np.ndarray:
-    """Best 3D IoU between A(r) and a same-class prediction on A(P); 0 where nothing pairs."""
+def paired_twins(boxes: np.ndarray, labels: np.ndarray, augment: dict | None, aug_pred) -> tuple[np.ndarray, np.ndarray]:
+    """For candidates ``boxes (N, 7)``: the best 3D IoU between A(r) and a same-class prediction on
+    A(P) ``(N,)`` (0 where nothing pairs), and that twin mapped back to P's frame, A^-1(r~) ``(N, 7)``
+    (the candidate itself where nothing pairs)."""
     from ss3dctl.geometry.augment import GlobalAugment
     from ss3dctl.geometry.iou import iou3d
 
     out = np.zeros(len(boxes), np.float64)
+    twins = np.array(boxes, np.float64)[:, :7].reshape(-1, 7)
     if aug_pred is None or len(aug_pred) == 0 or augment is None or len(boxes) == 0:
-        return out
-    mapped = GlobalAugment.from_dict(augment).apply_boxes(boxes)
-    iou = iou3d(mapped, aug_pred.boxes)
+        return out, twins
+    transform = GlobalAugment.from_dict(augment)
+    iou = iou3d(transform.apply_boxes(boxes), aug_pred.boxes)
     same = labels[:, None] == aug_pred.labels[None, :]
     iou = np.where(same, iou, 0.0)
-    return iou.max(axis=1)
+    out = iou.max(axis=1)
+    paired = out > 0
+    if paired.any():
+        twins[paired] = transform.invert_boxes(aug_pred.boxes[iou[paired].argmax(axis=1)])[:, :7]
+    return out, twins
+
+
+def paired_consistency(boxes: np.ndarray, labels: np.ndarray, augment: dict | None, aug_pred) -> np.ndarray:
+    """Best 3D IoU between A(r) and a same-class prediction on A(P); 0 where nothing pairs."""
+    return paired_twins(boxes, labels, augment, aug_pred)[0]
+
+
+def fuse_with_twins(boxes: np.ndarray, twins: np.ndarray) -> np.ndarray:
+    """The mean of each box ``(N, 7)`` and its back-mapped augmented twin ``(N, 7)``: centre and size
+    averaged, heading half-way (the twin's heading taken modulo pi, so a flipped twin does not turn
+    the box). Two views of one object by the same teacher err partly independently, so the mean
+    localizes better (measured in the README's twin-fusion paragraph)."""
+    from ss3dctl.geometry.boxes import wrap_angle
+
+    boxes = np.asarray(boxes, np.float64)
+    fused = boxes[:, :7].copy()
+    fused[:, :6] = (boxes[:, :6] + twins[:, :6]) / 2
+    turn = (twins[:, 6] - boxes[:, 6] + np.pi / 2) % np.pi - np.pi / 2
+    fused[:, 6] = wrap_angle(boxes[:, 6] + turn / 2)
+    return fused
 
 
 def shard_candidates(scenes, plain: dict, aug: dict, config: MineConfig) -> tuple[Candidates, dict]:
@@ -139,7 +167,9 @@ def shard_candidates(scenes, plain: dict, aug: dict, config: MineConfig) -> tupl
             continue
         boxes = p.boxes[rows]
         a = aug.get(scene.scene_id)
-        consistency = paired_consistency(boxes, p.labels[rows], a.augment if a is not None else None, a)
+        consistency, twins = paired_twins(boxes, p.labels[rows], a.augment if a is not None else None, a)
+        if config.fuse_twin:
+            boxes = fuse_with_twins(boxes, twins).astype(p.boxes.dtype)
         owner = points_in_boxes(scene.points[:, :3], boxes)
         for j, r in enumerate(rows):
             local = points_to_box_frame(scene.points[owner == j], boxes[j]).astype(np.float32)

@@ -142,6 +142,15 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
     }
 
 
+def scored_model(val_pred: Path) -> str | None:
+    """Which checkpoint made a round's validation predictions (the loop's ``EVAL_MODEL``): the file
+    stem its predictions' model id carries, e.g. ``teacher``; None when it made no box."""
+    from ss3dctl.tables.predictions import scan_predictions
+
+    model = scan_predictions(val_pred)[1]
+    return None if model is None else model.split(":")[0]
+
+
 def build_report(run: Path, sparse: Path | None = None) -> dict:
     from ss3dctl.eval.entry import ground_truth_table
     from ss3dctl.tables.boxes import boxes_from_arrow
@@ -158,6 +167,8 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
         entry: dict = {"round": t}
         if r.eval_json.exists():
             entry["val_ap"] = read_json(r.eval_json)
+            if (r.val_pred / "manifest.json").exists():
+                entry["scored_model"] = scored_model(r.val_pred)
         # With MINE=0 no round mines, and every round's bank is the sparse one; with TEMPORAL=1 it is
         # the refined one (layout.held_bank), and the bank as mined is measured beside it.
         bank_dir = layout.held_bank(t, sparse)
@@ -277,6 +288,9 @@ def format_rounds(report: dict) -> str:
         rem = r.get("removal", {})
         lines.append(f"{r['round']:5d} | {aps:25s} | {p:21s} | {rc:21s} | {str(n):6s} | {f(rem.get('missing_points_removed')):>19s} | {f(rem.get('background_points_removed')):>14s}"
                      f" | {f(rem.get('unannotated_points_as_background')):>21s}")
+    scored = [r for r in report["rounds"] if r.get("scored_model")]
+    if scored:  # a run can mix them: EVAL_MODEL changed between rounds
+        lines.append("val AP scored by: " + "  ".join(f"{r['round']} {r['scored_model']}" for r in scored))
     mined = [r for r in report["rounds"] if r.get("mined")]
     if mined:
         lines += ["", "mined in the round: correct / misplaced / other class / background"]

@@ -412,3 +412,15 @@ def test_mine_fuse_twin_mines_the_mean_of_the_pair(tmp_path, sparse_dir):
             offset = np.abs(gt.boxes[same, 0] - box[0]).min()
             assert np.isclose(offset, 0.0 if fuse else 0.1, atol=1e-4), (fuse, offset)
     assert len(found[True]) == len(found[False])
+
+
+def test_report_names_the_detector_that_made_the_val_predictions(tmp_path):
+    from ss3dctl.report import format_rounds, scored_model
+
+    box = np.array([[10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]])
+    folder = write_predictions(tmp_path / "val-pred", [predictions_table(["s0"], ["Car"], box, np.array([0.9]), model_id="teacher:0123456789abcdef")])
+    assert scored_model(folder) == "teacher"
+    empty = write_predictions(tmp_path / "none", [predictions_table([], [], np.zeros((0, 7)), np.zeros(0), model_id="student:0")])
+    assert scored_model(empty) is None
+    text = format_rounds({"rounds": [{"round": 0, "scored_model": "student"}, {"round": 1, "scored_model": "teacher"}, {"round": 2}]})
+    assert "val AP scored by: 0 student  1 teacher" in text.splitlines()

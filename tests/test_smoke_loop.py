@@ -36,6 +36,8 @@ def test_make_smoke_runs_the_loop(tmp_path):
     for entry in report["rounds"][1:]:
         assert "val_ap" in entry and "bank" in entry and "removal" in entry
         assert set(entry["val_ap"]) == {"Car", "Pedestrian", "Cyclist"}
+    assert [r["scored_model"] for r in report["rounds"]] == ["teacher"] * 3  # EVAL_MODEL's default
+    assert "val AP scored by: 0 teacher  1 teacher  2 teacher" in proc.stdout
     sizes = [r["bank"]["all"]["instances"] for r in report["rounds"][1:]]
     assert sizes == sorted(sizes) and sizes[0] > 0
     for png in ("ap_rounds.png", "bank_quality.png", "stages.png"):

@@ -9,7 +9,8 @@ new and is dropped. Three criteria, each switchable for ablations, select among 
   set per class at the histogram breakpoint of the candidates' losses;
 - DCS, dynamic consistency-guided suppression: the candidate mapped through the scene's global
   augmentation A, A(r), is paired with the best-overlapping same-class prediction on A(P_i), r~;
-  the regression loss 1 - IoU3D(A(r), r~) must be below lambda_v, set per class the same way;
+  the regression loss 1 - IoU3D(A(r), r~) must be below lambda_v, set per class the same way
+  (``fuse_twin``: the candidate's box becomes the mean of r and A^-1(r~));
 - DCF, density-aware curriculum filtering: the candidate must hold at least
   lambda_k(t) = max(d_min, d0 - (d0 - d_min) t / T_down) points, T_down = ``down_fraction`` (4/5)
   of the rounds, d_min per class; lambda_k never rises (ss3dctl.curriculum.density_threshold).
@@ -125,16 +126,11 @@ def paired_twins(boxes: np.ndarray, labels: np.ndarray, augment: dict | None, au
     return out, twins
 
 
-def paired_consistency(boxes: np.ndarray, labels: np.ndarray, augment: dict | None, aug_pred) -> np.ndarray:
-    """Best 3D IoU between A(r) and a same-class prediction on A(P); 0 where nothing pairs."""
-    return paired_twins(boxes, labels, augment, aug_pred)[0]
-
-
 def fuse_with_twins(boxes: np.ndarray, twins: np.ndarray) -> np.ndarray:
     """The mean of each box ``(N, 7)`` and its back-mapped augmented twin ``(N, 7)``: centre and size
     averaged, heading half-way (the twin's heading taken modulo pi, so a flipped twin does not turn
     the box). Two views of one object by the same teacher err partly independently, so the mean
-    localizes better (measured in the README's twin-fusion paragraph)."""
+    localizes a little better (README, Measured: the ``--fuse-twin`` bullet)."""
     from ss3dctl.geometry.boxes import wrap_angle
 
     boxes = np.asarray(boxes, np.float64)

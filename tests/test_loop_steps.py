@@ -373,7 +373,7 @@ def test_removal_share_over_unannotated_objects_keeps_its_denominator(tmp_path, 
 
 
 def test_fuse_with_twins_averages_two_views():
-    from ss3dctl.steps.mine import fuse_with_twins
+    from ss3dctl.twins import fuse_with_twins
 
     boxes = np.array([[10.0, 2.0, -1.0, 4.0, 1.8, 1.5, 3.1], [5.0, 0.0, -1.0, 0.8, 0.6, 1.7, 0.2]])
     twins = np.array([[10.4, 2.2, -0.8, 4.2, 1.6, 1.5, -3.1], [5.0, 0.0, -1.0, 0.8, 0.6, 1.7, 0.2 + np.pi]])

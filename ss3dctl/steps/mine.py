@@ -52,6 +52,7 @@ from ss3dctl.tables.common import boxes_from_table
 from ss3dctl.curriculum import DEFAULT_D_MIN, DOWN_FRACTION, check_density_config  # the DCF defaults live there
 from ss3dctl.guards import GuardConfig  # the clutter and weak-teacher guards (issue 9)
 from ss3dctl.bank_revision import count_retired, merge_counts, overlaps_known  # the bank's self-correction (issue 9)
+from ss3dctl.twins import fuse_with_twins, paired_twins  # DCS's pairing with the augmented prediction
 
 
 @dataclass(frozen=True)
@@ -102,43 +103,6 @@ def read_d0(path: Path) -> dict[str, float]:
         return {c: float(d0[c]) for c in CLASSES}
     except (ValueError, KeyError, TypeError):
         raise InputError(f"{path}: not an init-density file (needs d0 per class)") from None
-
-
-def paired_twins(boxes: np.ndarray, labels: np.ndarray, augment: dict | None, aug_pred) -> tuple[np.ndarray, np.ndarray]:
-    """For candidates ``boxes (N, 7)``: the best 3D IoU between A(r) and a same-class prediction on
-    A(P) ``(N,)`` (0 where nothing pairs), and that twin mapped back to P's frame, A^-1(r~) ``(N, 7)``
-    (the candidate itself where nothing pairs)."""
-    from ss3dctl.geometry.augment import GlobalAugment
-    from ss3dctl.geometry.iou import iou3d
-
-    out = np.zeros(len(boxes), np.float64)
-    twins = np.array(boxes, np.float64)[:, :7].reshape(-1, 7)
-    if aug_pred is None or len(aug_pred) == 0 or augment is None or len(boxes) == 0:
-        return out, twins
-    transform = GlobalAugment.from_dict(augment)
-    iou = iou3d(transform.apply_boxes(boxes), aug_pred.boxes)
-    same = labels[:, None] == aug_pred.labels[None, :]
-    iou = np.where(same, iou, 0.0)
-    out = iou.max(axis=1)
-    paired = out > 0
-    if paired.any():
-        twins[paired] = transform.invert_boxes(aug_pred.boxes[iou[paired].argmax(axis=1)])[:, :7]
-    return out, twins
-
-
-def fuse_with_twins(boxes: np.ndarray, twins: np.ndarray) -> np.ndarray:
-    """The mean of each box ``(N, 7)`` and its back-mapped augmented twin ``(N, 7)``: centre and size
-    averaged, heading half-way (the twin's heading taken modulo pi, so a flipped twin does not turn
-    the box). Two views of one object by the same teacher err partly independently, so the mean
-    localizes a little better (README, Measured: the ``--fuse-twin`` bullet)."""
-    from ss3dctl.geometry.boxes import wrap_angle
-
-    boxes = np.asarray(boxes, np.float64)
-    fused = boxes[:, :7].copy()
-    fused[:, :6] = (boxes[:, :6] + twins[:, :6]) / 2
-    turn = (twins[:, 6] - boxes[:, 6] + np.pi / 2) % np.pi - np.pi / 2
-    fused[:, 6] = wrap_angle(boxes[:, 6] + turn / 2)
-    return fused
 
 
 def shard_candidates(scenes, plain: dict, aug: dict, config: MineConfig) -> tuple[Candidates, dict]:
@@ -244,10 +208,6 @@ def suppress_overlaps(cand: Candidates, selected: np.ndarray, overlap_iou: float
     return out
 
 
-# ---------------------------------------------------------------- the step: map -> reduce -> map
-
-
-
 def apply_thresholds(cand: Candidates, report: dict, config: MineConfig) -> np.ndarray:
     """The candidates passing every enabled criterion at the step-wide thresholds of ``report``."""
     labels = np.asarray(cand.label, dtype=object)
@@ -289,6 +249,9 @@ def _candidates_of(table, with_points: bool = True) -> Candidates:
         cand.boxes = list(boxes_from_table(table))
         cand.points = points_from_arrow(table.column("points"))
     return cand
+
+
+# ---------------------------------------------------------------- the step: map -> reduce -> map
 
 
 class MineStep(PipelineStep):

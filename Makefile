@@ -78,12 +78,14 @@ bench-removal:
 	$(PYTHON) bench/bench_removal.py $(BENCH_REMOVAL_ARGS)
 
 # Issue 9's bench: T=10 on 500/200 street-world scenes; prints the per-round table and the targets
-# (bench/round_table.py), and the full-label reference continued FULL_ROUNDS rounds (its AP curve;
-# FULL_ROUNDS=10 gives it SS3D++'s optimizer steps). E.g. make bench BENCH_ARGS="--world kind --rounds 3"
+# (bench/round_table.py), and the full-label reference continued as many rounds as SS3D++ runs, so it
+# trains the same optimizer steps (FULL_ROUNDS=N: N rounds, its AP curve; after 2 it had not plateaued).
+# E.g. make bench BENCH_ARGS="--world kind --rounds 3"
 BENCH_ARGS ?=
-FULL_ROUNDS ?= 2
+FULL_ROUNDS ?=
+FULL_ROUNDS_ARG = $(if $(FULL_ROUNDS),--full-rounds $(FULL_ROUNDS))
 bench:
-	$(PYTHON) bench/bench_loop.py --full-rounds $(FULL_ROUNDS) $(BENCH_ARGS)
+	$(PYTHON) bench/bench_loop.py $(FULL_ROUNDS_ARG) $(BENCH_ARGS)
 
 # The paper's offline setting: 15% of the scenes with one box each, the rest unlabeled, against the
 # same labeled scenes alone (issue 9: coverage >= 60% at accuracy >= 90% per class, AP above). Quick check:
@@ -125,4 +127,4 @@ bench-scale:
 # round 3 (round 2 mines from the sparse bank), so 3 is the least that measures its row; 10 = T.
 ABLATION_ROUNDS ?= 3
 bench-ablation:
-	$(PYTHON) bench/bench_loop.py --ablation --ablation-rounds $(ABLATION_ROUNDS) --full-rounds $(FULL_ROUNDS) $(BENCH_ARGS)
+	$(PYTHON) bench/bench_loop.py --ablation --ablation-rounds $(ABLATION_ROUNDS) $(FULL_ROUNDS_ARG) $(BENCH_ARGS)

@@ -12,7 +12,9 @@ precision / recall per class, retirements, removal recall, seconds) with issue 9
 full-label reference's AP by round with both detectors' optimizer steps. The reference is pretrained
 like round 0, then continued ``--full-rounds`` rounds of the same loop with every box annotated and
 nothing mined (MINE=0): ``--full-rounds`` = ``--rounds`` gives it SS3D++'s own budget of optimizer
-steps; fewer rounds print its curve, to show whether it has plateaued. Writes runs/bench/bench.json.
+steps, and is the default (at 2 rounds the reference had not plateaued: from round 2 to 10 its moderate
+Car AP rose 3.9 and Pedestrian 4.9, README); fewer rounds print its curve, to show whether it has
+plateaued. Writes runs/bench/bench.json.
 """
 
 from __future__ import annotations
@@ -79,14 +81,14 @@ def print_table(rows: list[tuple[str, dict, dict]]) -> str:
     return "\n".join(lines)
 
 
-def main() -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train-scenes", type=int, default=500)
     parser.add_argument("--val-scenes", type=int, default=200)
     parser.add_argument("--world", default="street", choices=("kind", "street"))
     parser.add_argument("--rounds", type=int, default=10)
-    parser.add_argument("--full-rounds", type=int, default=2,
-                        help="rounds the full-label reference continues (MINE=0); = --rounds: the same optimizer steps as SS3D++")
+    parser.add_argument("--full-rounds", type=int, default=None,
+                        help="rounds the full-label reference continues (MINE=0); default --rounds: the same optimizer steps as SS3D++")
     parser.add_argument("--size", default="small")
     parser.add_argument("--pretrain-epochs", type=int, default=20)
     parser.add_argument("--train-epochs", type=int, default=4)
@@ -102,7 +104,14 @@ def main() -> int:
     parser.add_argument("--full-sparse", type=Path, help="existing all-boxes split of --data (sparsify --per-scene 1000000)")
     parser.add_argument("--pretrained-sparse", type=Path, help="run folder of a detector pretrained on --sparse")
     parser.add_argument("--pretrained-full", type=Path, help="run folder of a detector pretrained on --full-sparse")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.full_rounds is None:  # the reference's default budget: SS3D++'s optimizer steps
+        args = argparse.Namespace(**{**vars(args), "full_rounds": args.rounds})
+    return args
+
+
+def main() -> int:
+    args = parse_args()
 
     bench_start = time.time()
     out = args.out

@@ -98,3 +98,14 @@ def test_recorded_seconds_counts_reused_rounds_but_not_file_time_gaps(rt):
     full = {0: {"steps": {"pretrain": 1500.0}, "estimated": []}}
     assert rt.recorded_seconds(ss3d, full) == 2000.0 + 900.0 + 1500.0  # a pause before init-density is not a step's time
     assert rt.recorded_seconds() == 0.0
+
+
+def test_the_full_label_reference_trains_ss3d_budget_by_default():
+    """`make bench`'s reference continues as many rounds as SS3D++ runs (the same optimizer steps),
+    unless --full-rounds says otherwise (at 2 rounds it had not plateaued)."""
+    spec = importlib.util.spec_from_file_location("bench_loop", REPO / "bench" / "bench_loop.py")
+    bench_loop = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_loop)
+    assert bench_loop.parse_args([]).full_rounds == 10
+    assert bench_loop.parse_args(["--rounds", "3"]).full_rounds == 3
+    assert bench_loop.parse_args(["--rounds", "3", "--full-rounds", "0"]).full_rounds == 0

@@ -162,3 +162,13 @@ def test_report_measures_the_refined_bank_and_the_bank_as_mined(tmp_path):
     shutil.rmtree(layout.round(2).refined)  # TEMPORAL=0: the mined bank, and nothing before refinement
     r2 = next(r for r in build_report(layout.root)["rounds"] if r["round"] == 2)
     assert r2["bank"]["Car"]["precision"] == 0.5 and "bank_before_refinement" not in r2
+
+    # A round stopped before its mine (only its predictions so far) has no bank yet: it is not shown as the sparse one.
+    (layout.round(3).folder / "pred").mkdir(parents=True)
+    r3 = next(r for r in build_report(layout.root)["rounds"] if r["round"] == 3)
+    assert "bank" not in r3 and "mined" not in r3
+    # A finished round that mined nothing (MINE=0) holds the sparse bank.
+    shutil.rmtree(layout.round(2).mined)
+    layout.round(2).eval_json.write_text("{}")
+    r2 = next(r for r in build_report(layout.root)["rounds"] if r["round"] == 2)
+    assert r2["bank"]["Car"]["instances"] == 1 and r2["bank"]["Car"]["precision"] == 1.0 and "mined" not in r2

@@ -187,13 +187,16 @@ class RunLayout:
     def held_bank(self, t: int, sparse: Path | None) -> Path | None:
         """The bank of round ``t`` as the run folder holds it (for report and check-run, which do not
         know the loop's settings): the refined bank where refine-temporal wrote one (``TEMPORAL=1``),
-        else the mined one, else (round 1, ``MINE=0``) the sparse one; None for round 0."""
+        else the mined one, else (round 1, or a finished round of ``MINE=0``) the sparse one; None for
+        round 0, and for a round >= 2 stopped (or still running) before its mine, whose bank is not made yet."""
         if t < 1:
             return None
         r = self.round(t)
         for folder in (r.refined, r.mined):
             if (folder / "bank").is_dir():
                 return folder
+        if t >= 2 and not r.eval_json.exists():
+            return None
         return Path(sparse) if sparse is not None else None
 
     def meta(self) -> dict:

@@ -174,8 +174,6 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
         bank_dir = layout.held_bank(t, sparse)
         if bank_dir is not None and not has_table(bank_dir, "bank"):
             bank_dir = sparse
-        if t >= 2 and bank_dir == sparse and not r.eval_json.exists():
-            bank_dir = None  # a round stopped (or still running) before its mine: its bank is not made yet, not the sparse one
         if bank_dir is not None:
             bank = read_bank_table(bank_dir)  # the resolved, active bank (tables.bank)
             entry["bank"] = bank_quality(bank, gt)

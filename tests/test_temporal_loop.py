@@ -121,6 +121,13 @@ def test_report_and_check_run_read_the_refined_bank(tmp_path):
     result = check_run(layout.root)
     assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)]  # round 2: the refined bank's size, not the mined one's (2)
     assert result["problems"] == []
+    (layout.round(4).folder / "pred").mkdir(parents=True)  # a round stopped before its mine: no bank yet, not the sparse one
+    assert layout.held_bank(4, sparse) is None
+    result = check_run(layout.root)
+    assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)] and result["problems"] == []
+    import shutil
+
+    shutil.rmtree(layout.round(4).folder)
     _bank_folder(layout.round(3).refined, "refine-temporal", ["a", "d"], round_=3)  # drops b, c of round 2
     problems = check_run(layout.root)["problems"]
     assert any(str(layout.round(3).refined) in line and "does not keep every instance" in line for line in problems), problems

@@ -86,6 +86,27 @@ def _enter_t(tmin, tmax):
     return tmax
 
 
+@njit(cache=True, inline="always")
+def _cylinder_t(ou, ov, ow, du, dv, dw, radius, half):
+    """Entry parameter of a ray into the cylinder u^2 + v^2 <= radius^2, |w| <= half (its axis along w)."""
+    qa = du * du + dv * dv
+    qb = ou * du + ov * dv
+    qc = ou * ou + ov * ov - radius * radius
+    if qa < _EPS:  # parallel to the axis: inside the circle for every t, or never
+        if qc > 0.0:
+            return np.inf
+        tmin, tmax = -np.inf, np.inf
+    else:
+        disc = qb * qb - qa * qc
+        if disc < 0.0:
+            return np.inf
+        s = np.sqrt(disc)
+        tmin = (-qb - s) / qa
+        tmax = (-qb + s) / qa
+    tmin, tmax = _slab(ow, dw, half, tmin, tmax)
+    return _enter_t(tmin, tmax)
+
+
 @njit(cache=True)
 def _intersect(kind, ox, oy, oz, dx, dy, dz, a, b, c):
     """Ray (local origin o, local direction d) against a primitive in its own frame; inf on a miss."""
@@ -96,41 +117,11 @@ def _intersect(kind, ox, oy, oz, dx, dy, dz, a, b, c):
         tmin, tmax = _slab(oz, dz, c, tmin, tmax)
         return _enter_t(tmin, tmax)
     if kind == VCYL:
-        # Infinite cylinder in xy, intersected with the slab |z| <= c.
-        qa = dx * dx + dy * dy
-        qb = ox * dx + oy * dy
-        qc = ox * ox + oy * oy - a * a
-        if qa < _EPS:
-            if qc > 0.0:
-                return np.inf
-            tmin, tmax = -np.inf, np.inf
-        else:
-            disc = qb * qb - qa * qc
-            if disc < 0.0:
-                return np.inf
-            s = np.sqrt(disc)
-            tmin = (-qb - s) / qa
-            tmax = (-qb + s) / qa
-        tmin, tmax = _slab(oz, dz, c, tmin, tmax)
-        return _enter_t(tmin, tmax)
+        # Circle of radius a in xy, intersected with the slab |z| <= c.
+        return _cylinder_t(ox, oy, oz, dx, dy, dz, a, c)
     if kind == HCYL:
         # Axis along local y: circle in xz, slab |y| <= b.
-        qa = dx * dx + dz * dz
-        qb = ox * dx + oz * dz
-        qc = ox * ox + oz * oz - a * a
-        if qa < _EPS:
-            if qc > 0.0:
-                return np.inf
-            tmin, tmax = -np.inf, np.inf
-        else:
-            disc = qb * qb - qa * qc
-            if disc < 0.0:
-                return np.inf
-            s = np.sqrt(disc)
-            tmin = (-qb - s) / qa
-            tmax = (-qb + s) / qa
-        tmin, tmax = _slab(oy, dy, b, tmin, tmax)
-        return _enter_t(tmin, tmax)
+        return _cylinder_t(ox, oz, oy, dx, dz, dy, a, b)
     # Ellipsoid: scale to the unit sphere.
     sx = ox / a
     sy = oy / b

@@ -85,6 +85,14 @@ def coverage(run: Path, rounds: int) -> dict:
             **{c: {"instances": acc[c].get("instances"), "coverage": acc[c].get("recall"), "accuracy": acc[c].get("precision")} for c in CLASSES}}
 
 
+def coverage_verdict(coverage: float | None, accuracy: float | None) -> bool | None:
+    """The coverage/accuracy target for one class: None only when the unlabeled scenes hold none of its
+    objects. A bank with no instance of the class has no accuracy, but its coverage of 0 misses."""
+    if coverage is None:
+        return None
+    return coverage >= COVERAGE and accuracy is not None and accuracy >= ACCURACY
+
+
 def moderate_by_round(run: Path, rounds: int) -> list[dict]:
     return [moderate_3d(run / f"round-{t:02d}" / "eval.json") for t in range(rounds + 1)]
 
@@ -121,7 +129,7 @@ def main() -> int:
     targets = {}
     for c in CLASSES:
         k, a = cov[c]["coverage"], cov[c]["accuracy"]
-        ok = None if k is None or a is None else (k >= COVERAGE and a >= ACCURACY)
+        ok = coverage_verdict(k, a)
         targets[f"{c} coverage/accuracy"] = ok
         cell = lambda v: "      - " if v is None else f"{100 * v:7.1f}%"  # noqa: E731
         print(f"{c:12s}| {cell(k)} | {cell(a)} | {cov[c]['instances'] or 0:>9} | {'-' if ok is None else ('met' if ok else 'MISSED')}")

@@ -33,3 +33,12 @@ def test_the_labeled_scenes_alone_keep_their_annotations(tmp_path, toy_data_dir)
     assert bu.same_annotations(tmp_path / "mixed", tmp_path / "alone")
     sparsify(tmp_path / "labeled-data", tmp_path / "other", SparsifyConfig(seed=4))  # another draw: other boxes
     assert not bu.same_annotations(tmp_path / "mixed", tmp_path / "other")
+
+
+def test_a_class_with_no_mined_instance_misses_the_coverage_target():
+    bu = load()
+    assert bu.coverage_verdict(0.0, None) is False  # nothing mined: no accuracy, but 0% coverage is a miss
+    assert bu.coverage_verdict(None, None) is None  # no object of the class in the unlabeled scenes
+    assert bu.coverage_verdict(0.61, 0.91) is True
+    assert bu.coverage_verdict(0.61, 0.89) is False
+    assert bu.coverage_verdict(0.59, 0.99) is False

@@ -3,6 +3,7 @@ break-background, compose and the next round's mine read (make -n; the layout of
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -125,8 +126,6 @@ def test_report_and_check_run_read_the_refined_bank(tmp_path):
     assert layout.held_bank(4, sparse) is None
     result = check_run(layout.root)
     assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)] and result["problems"] == []
-    import shutil
-
     shutil.rmtree(layout.round(4).folder)
     _bank_folder(layout.round(3).refined, "refine-temporal", ["a", "d"], round_=3)  # drops b, c of round 2
     problems = check_run(layout.root)["problems"]
@@ -164,8 +163,6 @@ def test_report_measures_the_refined_bank_and_the_bank_as_mined(tmp_path):
     r2 = next(r for r in report["rounds"] if r["round"] == 2)
     assert r2["bank"]["Car"]["precision"] == 1.0 and r2["bank_before_refinement"]["Car"]["precision"] == 0.5
     assert "after refine-temporal" in format_rounds(report)
-    import shutil
-
     shutil.rmtree(layout.round(2).refined)  # TEMPORAL=0: the mined bank, and nothing before refinement
     r2 = next(r for r in build_report(layout.root)["rounds"] if r["round"] == 2)
     assert r2["bank"]["Car"]["precision"] == 0.5 and "bank_before_refinement" not in r2

@@ -29,7 +29,7 @@ import argparse
 import json
 import subprocess
 import sys
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -145,24 +145,22 @@ def oracle_run(root: Path, scenes: int, seed: int, round_: int) -> Path:
 
 
 def mine_config(run: Path, t: int):
-    """The MineConfig the run's mine of round t used (its _step.json), else the defaults for the run's T."""
-    from ss3dctl.guards import GuardConfig
+    """The MineConfig the run's mine of round t used (the ``config`` its ``summary.json`` records), else
+    the defaults for the run's T with the round's teacher (round t-1's ``teacher.pt``) where it exists."""
     from ss3dctl.layout import RunLayout
+    from ss3dctl.configs import config_from_dict
     from ss3dctl.steps.mine import MineConfig
+    from ss3dctl.tables.predictions import teacher_model_id
 
     layout = RunLayout(run)
-    stamp = layout.round(t).mined / "_step.json"
-    total = int(layout.meta().get("rounds", 10))
-    if not stamp.exists():
-        return MineConfig(round=t, total_rounds=total)
-    saved = json.loads(stamp.read_text()).get("config", {})
-    names = {f.name for f in fields(MineConfig)}
-    kwargs = {k: (tuple(map(tuple, v)) if k == "d_min" else v) for k, v in saved.items() if k in names and k != "guards"}
-    config = MineConfig(**kwargs)
-    if isinstance(saved.get("guards"), dict):
-        g = {k: (tuple(map(tuple, v)) if isinstance(v, list) else v) for k, v in saved["guards"].items()}
-        config = replace(config, guards=GuardConfig(**{k: v for k, v in g.items() if k in {f.name for f in fields(GuardConfig)}}))
-    return config
+    summary = layout.round(t).mined / "summary.json"
+    if summary.exists():
+        record = json.loads(summary.read_text()).get("config")
+        if isinstance(record, dict):
+            return config_from_dict(MineConfig, record, f"{summary}: config")
+    teacher = layout.round(t - 1).teacher
+    return MineConfig(round=t, total_rounds=int(layout.meta().get("rounds", 10)),
+                      teacher_id=teacher_model_id(teacher) if teacher.exists() else None)
 
 
 def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = None, variants=tuple(VARIANTS)) -> dict:

@@ -340,3 +340,20 @@ def test_report_shows_the_guards_of_a_round():
 @pytest.mark.parametrize("score", ["0", "1.5"])
 def test_mine_cli_refuses_a_teacher_guard_score_outside_0_1_and_writes_nothing(tmp_path, score):
     assert_mine_option_refused(tmp_path, "--teacher-guard-score", score)
+
+
+def test_bench_guards_replays_a_round_with_the_settings_its_mine_recorded(tmp_path, dense_sparse):
+    """mine's summary.json records its config; bench_guards' replay reads it back (the step stamp holds
+    only the step and round, so before this the replay of a real run raised a TypeError)."""
+    from bench.bench_guards import mine_config
+    from ss3dctl.steps.mine import MineConfig, mine
+
+    plain, _ = _teacher(dense_sparse, tmp_path, annotated_score=0.95)
+    config = MineConfig(round=2, total_rounds=7, use_dcs=False, down_fraction=0.5, d_min=(("Car", 12.0), ("Pedestrian", 4.0), ("Cyclist", 6.0)),
+                        guards=GuardConfig(clutter_z=3.0, teacher_score=0.25, min_teacher_recall=(("Car", 0.4), ("Pedestrian", 0.6), ("Cyclist", 0.5))))
+    run = tmp_path / "run"
+    mine(dense_sparse, dense_sparse, plain, plain, tmp_path / "d0.json", run / "round-02" / "mined", config)
+    assert mine_config(run, 2) == config
+    # a round whose mine has not run: the defaults for the run's T (no teacher checkpoint: no teacher id)
+    (run / "run.json").write_text(json.dumps({"rounds": 7}))
+    assert mine_config(run, 3) == MineConfig(round=3, total_rounds=7)

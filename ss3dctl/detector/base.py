@@ -31,6 +31,7 @@ from typing import Any, ClassVar, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 import torch
 
+from ss3dctl.configs import config_from_dict, config_to_dict  # noqa: F401  (re-exported: the detector's configs use them)
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.tables.predictions import model_id_of
 from ss3dctl.tables.common import SCHEMA_VERSION
@@ -111,46 +112,6 @@ def resolve_device(name: str) -> str:
     if name == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda: torch sees no CUDA device on this machine (use --device cpu or auto)")
     return name
-
-
-# ---------------------------------------------------------------- config <-> dict
-
-
-def config_to_dict(config) -> dict:
-    """A frozen dataclass config -> JSON-able dict (tuples become lists, nested dataclasses dicts)."""
-    if not dataclasses.is_dataclass(config):
-        raise TypeError(f"not a dataclass config: {type(config).__name__}")
-    return json.loads(json.dumps(dataclasses.asdict(config)))
-
-
-def _coerce(value, annotation_default):
-    # Lists read back from JSON become tuples when the default is a tuple (keeps configs hashable).
-    if isinstance(annotation_default, tuple) and isinstance(value, list):
-        return tuple(_coerce(v, annotation_default[0] if annotation_default else None) if isinstance(v, list) else v for v in value)
-    return value
-
-
-def config_from_dict(cls, data: Mapping, where: str = "config"):
-    """Build dataclass ``cls`` from a dict; unknown keys -> ConfigError (one line)."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(f"{where}: unknown {cls.__name__} key(s) {', '.join(unknown)}")
-    kwargs = {}
-    for name, value in data.items():
-        f = fields[name]
-        default = f.default if f.default is not dataclasses.MISSING else None
-        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
-            value = config_from_dict(type(default), value, f"{where}.{name}")
-        else:
-            value = _coerce(value, default)
-        kwargs[name] = value
-    try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from None
 
 
 # ---------------------------------------------------------------- protocol

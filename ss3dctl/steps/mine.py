@@ -441,6 +441,7 @@ class MineStep(PipelineStep):
                                 probation_before=self.probation_before, retire_after=config.retire_after)
 
     def finalize(self, counts: list[dict]) -> dict:
+        from ss3dctl.configs import config_to_dict
         from ss3dctl.guards import guard_summary
         from ss3dctl.tables.bank import write_base
 
@@ -467,6 +468,7 @@ class MineStep(PipelineStep):
             "thresholds": {c: {"lambda_u": report[c]["dlf"]["lambda_u"], "lambda_v": report[c]["dcs"]["lambda_v"],
                                "lambda_k": report[c]["dcf"]["lambda_k"]} for c in CLASSES},
             "guards": guard_summary(report, [c["guards"] for c in counts]),  # ss3dctl.guards
+            "config": config_to_dict(self.config),  # what a replay of this round needs (bench/bench_guards.py)
         }
 
 

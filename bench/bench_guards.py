@@ -6,10 +6,13 @@
 
 For each mining round t of RUN it re-runs ``mine`` on the round's own inputs (the plain and augmented
 predictions of round t, the bank the run held after round t-1, d0) with the settings the run's mine
-used, four ways: both guards on, clutter guard off, teacher guard off, both off. Each is written to
+used (mine's ``summary.json`` records them), five ways: both guards on, clutter guard off, teacher guard off,
+both off, and the teacher guard at a fixed score of 0.5 (``mine --teacher-guard-score``). Each is written to
 RUN/bench-guards/round-TT/<variant> (the run's own folders are not touched). Prints per class what the
 round newly mined (correct / misplaced / other class / background against the hidden truth, as
-``ss3dctl report``), the bank's precision after the round, and what the guards rejected.
+``ss3dctl report``), the bank's precision after the round, and what the guards rejected; where the run's
+sparse split has unlabeled scenes (``sparsify --labeled-fraction``), also the bank's coverage and accuracy
+on them, as ``make bench-unlabeled`` scores its final bank.
 
 ``--oracle DIR`` isolates the guards from the detector: a street world (``--scenes``), one box per
 scene, and a "teacher" whose plain and augmented passes are every class truth box plus, at score
@@ -36,7 +39,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
-VARIANTS = {"guards on": (True, True), "no clutter guard": (False, True), "no teacher guard": (True, False), "guards off": (False, False)}
+# Each variant: the GuardConfig fields it sets over the run's own (the rest, clutter_z and the recalls, stay the run's).
+VARIANTS = {"guards on": {"use_clutter_guard": True, "use_teacher_guard": True},
+            "no clutter guard": {"use_clutter_guard": False, "use_teacher_guard": True},
+            "no teacher guard": {"use_clutter_guard": True, "use_teacher_guard": False},
+            "guards off": {"use_clutter_guard": False, "use_teacher_guard": False},
+            "teacher guard at 0.5": {"use_clutter_guard": True, "use_teacher_guard": True, "teacher_score": 0.5}}
 
 
 def cli(*args) -> None:
@@ -164,6 +172,8 @@ def mine_config(run: Path, t: int):
 
 
 def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = None, variants=tuple(VARIANTS)) -> dict:
+    from bench.bench_unlabeled import unlabeled_coverage
+    from ss3dctl.bank_accuracy import retired_errors
     from ss3dctl.eval.entry import ground_truth_table
     from ss3dctl.layout import RunLayout
     from ss3dctl.report import bank_quality, mined_errors
@@ -178,18 +188,21 @@ def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = Non
     r = layout.round(t)
     bank = layout.held_bank(t - 1, sparse)  # round 1's is the sparse one
     gt = boxes_from_arrow(ground_truth_table(sparse))
+    split = sparse / "split.json"
+    has_unlabeled = split.exists() and bool(json.loads(split.read_text()).get("unlabeled"))
     base = mine_config(run, t)
     if clutter_z is not None:
         base = replace(base, guards=replace(base.guards, clutter_z=clutter_z))
     out = {}
     for name in variants:
-        clutter, teacher = VARIANTS[name]
-        config = replace(base, guards=replace(base.guards, use_clutter_guard=clutter, use_teacher_guard=teacher))
+        config = replace(base, guards=replace(base.guards, **VARIANTS[name]))
         folder = run / "bench-guards" / f"z{base.guards.clutter_z:g}" / r.folder.name / name.replace(" ", "-")
         summary = mine(sparse, bank, r.pred("plain"), r.pred("aug"), layout.d0, folder, config)
         table = read_bank_table(folder)  # resolved (base chain followed, retired out)
         out[name] = {"mined": mined_errors(table, gt, t), "bank": bank_quality(table, gt), "guards": summary["guards"],
-                     "selected": summary["selected"]}
+                     "selected": summary["selected"], "retired": retired_errors(folder, gt, t)}
+        if has_unlabeled:
+            out[name]["unlabeled"] = unlabeled_coverage(sparse, folder)
     return out
 
 
@@ -207,6 +220,15 @@ def print_round(t: int, result: dict) -> None:
             p = r["bank"][c]["precision"]
             cells += f"| {kinds:17s} P {'  -  ' if p is None else f'{100 * p:5.1f}'}  "
         print(f"{name:18s}{cells}")
+    print("retired by the round's revision: n / wrong (not correct against the truth)")
+    for name, r in result.items():
+        print(f"  {name:18s}" + "   ".join(f"{c[:3]} {r['retired'][c]['retired']} / {r['retired'][c]['wrong']}" for c in CLASSES))
+    if any("unlabeled" in r for r in result.values()):
+        print("the bank on the unlabeled scenes: coverage / accuracy (instances)")
+        for name, r in result.items():
+            u = r["unlabeled"]
+            pct = lambda v: "  -  " if v is None else f"{100 * v:5.1f}"  # noqa: E731
+            print(f"  {name:18s}" + "   ".join(f"{c[:3]} {pct(u[c]['coverage'])} / {pct(u[c]['accuracy'])} ({u[c]['instances'] or 0})" for c in CLASSES))
     if "guards on" not in result:
         return
     on = result["guards on"]["guards"]

@@ -66,16 +66,22 @@ def same_annotations(mixed_sparse: Path, alone_sparse: Path) -> bool:
 
 def coverage(run: Path, rounds: int) -> dict:
     """Per class: coverage and accuracy of the final bank on the unlabeled scenes."""
+    from ss3dctl.layout import RunLayout
+
+    layout = RunLayout(run)
+    return unlabeled_coverage(layout.sparse(), layout.held_bank(rounds, layout.sparse()))
+
+
+def unlabeled_coverage(sparse: Path, bank_dir: Path) -> dict:
+    """Per class: coverage and accuracy of the bank of ``bank_dir`` on the unlabeled scenes of ``sparse``
+    (its ``split.json``): the share of their truth boxes with points that a bank instance matches, and
+    the share of the bank's instances there that are correct."""
     from ss3dctl.bank_accuracy import bank_accuracy
     from ss3dctl.dataset import read_boxes
-    from ss3dctl.layout import RunLayout
     from ss3dctl.tables.bank import read_bank_table
     import pyarrow as pa
 
-    layout = RunLayout(run)
-    sparse = layout.sparse()
-    unlabeled = set(json.loads((sparse / "split.json").read_text())["unlabeled"])
-    bank_dir = layout.held_bank(rounds, sparse)
+    unlabeled = set(json.loads((Path(sparse) / "split.json").read_text())["unlabeled"])
     bank = read_bank_table(bank_dir)
     bank = bank.filter(pa.array(np.isin(np.asarray(bank.column("scene_id").to_pylist(), dtype=object), list(unlabeled))))
     gt = read_boxes(sparse, "gt_boxes")

@@ -357,3 +357,31 @@ def test_bench_guards_replays_a_round_with_the_settings_its_mine_recorded(tmp_pa
     # a round whose mine has not run: the defaults for the run's T (no teacher checkpoint: no teacher id)
     (run / "run.json").write_text(json.dumps({"rounds": 7}))
     assert mine_config(run, 3) == MineConfig(round=3, total_rounds=7)
+
+
+def test_bench_guards_measure_scores_each_variant_of_a_round(tmp_path, dense_sparse):
+    import shutil
+
+    from bench.bench_guards import measure
+    from ss3dctl.configs import config_to_dict
+    from ss3dctl.steps.mine import MineConfig
+
+    run = tmp_path / "run"
+    pred = run / "round-02" / "pred"
+    plain, _ = _teacher(dense_sparse, pred, annotated_score=0.3)  # a weak teacher: the guard at lambda_u withholds
+    shutil.copytree(plain, pred / "aug")
+    (run / "round-00").mkdir(parents=True)
+    shutil.copy(pred / "d0.json", run / "round-00" / "d0.json")
+    (run / "run.json").write_text(json.dumps({"sparse": str(dense_sparse), "rounds": 10}))
+    # the settings the replay takes from the round's summary.json (the aug pass is the plain one: no DCS)
+    (run / "round-02" / "mined").mkdir()
+    (run / "round-02" / "mined" / "summary.json").write_text(json.dumps(
+        {"config": config_to_dict(MineConfig(round=2, total_rounds=10, use_dcs=False, use_dcf=False))}))
+    result = measure(run, 2, variants=("guards on", "no teacher guard"))
+    on, off = result["guards on"], result["no teacher guard"]
+    for r in (on, off):  # what the round added, scored against the truth, sums to what it selected
+        assert all(sum(r["mined"][c].values()) == r["selected"][c] for c in r["selected"])
+        assert "unlabeled" not in r  # every scene of this split is labeled
+    withheld = [c for c, t in on["guards"]["teacher"].items() if not t["mine"]]
+    assert withheld and all(on["selected"][c] == 0 for c in withheld) and sum(off["selected"][c] for c in withheld) > 0
+    assert (run / "bench-guards" / "z4" / "round-02" / "no-teacher-guard" / "summary.json").exists()

@@ -210,7 +210,7 @@ def print_round(t: int, result: dict) -> None:
     from ss3dctl.report import MINED_KINDS
 
     print(f"\nround {t}: newly mined correct / misplaced / other class / background; bank precision after the round")
-    head = f"{'variant':18s}" + "".join(f"| {c:28s}" for c in CLASSES)
+    head = f"{'variant':21s}" + "".join(f"| {c:28s}" for c in CLASSES)
     print(head)
     print("-" * len(head))
     for name, r in result.items():
@@ -219,21 +219,23 @@ def print_round(t: int, result: dict) -> None:
             kinds = "/".join(str(r["mined"][c][k]) for k in MINED_KINDS)
             p = r["bank"][c]["precision"]
             cells += f"| {kinds:17s} P {'  -  ' if p is None else f'{100 * p:5.1f}'}  "
-        print(f"{name:18s}{cells}")
+        print(f"{name:21s}{cells}")
     print("retired by the round's revision: n / wrong (not correct against the truth)")
     for name, r in result.items():
-        print(f"  {name:18s}" + "   ".join(f"{c[:3]} {r['retired'][c]['retired']} / {r['retired'][c]['wrong']}" for c in CLASSES))
+        print(f"  {name:21s}" + "   ".join(f"{c[:3]} {r['retired'][c]['retired']} / {r['retired'][c]['wrong']}" for c in CLASSES))
     if any("unlabeled" in r for r in result.values()):
         print("the bank on the unlabeled scenes: coverage / accuracy (instances)")
         for name, r in result.items():
             u = r["unlabeled"]
             pct = lambda v: "  -  " if v is None else f"{100 * v:5.1f}"  # noqa: E731
-            print(f"  {name:18s}" + "   ".join(f"{c[:3]} {pct(u[c]['coverage'])} / {pct(u[c]['accuracy'])} ({u[c]['instances'] or 0})" for c in CLASSES))
-    if "guards on" not in result:
-        return
-    on = result["guards on"]["guards"]
-    print("clutter guard rejected (guards on): " + "; ".join(f"{c}: {on['clutter_rejected'][c] or 0}" for c in CLASSES))
-    print("weak-teacher guard: " + "; ".join(f"{c}: {t['reason']}{'' if t['mine'] else ' -> mines nothing'}" for c, t in on["teacher"].items()))
+            print(f"  {name:21s}" + "   ".join(f"{c[:3]} {pct(u[c]['coverage'])} / {pct(u[c]['accuracy'])} ({u[c]['instances'] or 0})" for c in CLASSES))
+    if "guards on" in result:
+        on = result["guards on"]["guards"]
+        print("clutter guard rejected (guards on): " + "; ".join(f"{c}: {on['clutter_rejected'][c] or 0}" for c in CLASSES))
+    for name in ("guards on", "teacher guard at 0.5"):
+        if name in result:
+            print(f"weak-teacher guard ({name}): " + "; ".join(f"{c}: {t['reason']}{'' if t['mine'] else ' -> mines nothing'}"
+                                                         for c, t in result[name]["guards"]["teacher"].items()))
 
 
 def main() -> None:

@@ -385,3 +385,23 @@ def test_bench_guards_measure_scores_each_variant_of_a_round(tmp_path, dense_spa
     withheld = [c for c, t in on["guards"]["teacher"].items() if not t["mine"]]
     assert withheld and all(on["selected"][c] == 0 for c in withheld) and sum(off["selected"][c] for c in withheld) > 0
     assert (run / "bench-guards" / "z4" / "round-02" / "no-teacher-guard" / "summary.json").exists()
+
+
+def test_bank_accuracy_by_value_counts_the_rounds_instances_at_each_cut(tmp_path, dense_sparse):
+    from bench.bank_accuracy import accuracy_by_value
+    from ss3dctl.dataset import iter_scenes
+    from ss3dctl.steps.mine import MineConfig, mine
+
+    scene = next(iter_scenes(dense_sparse))
+    pole = _box(60.0, -30.0, (0.2, 0.2, 2.8))  # a "Pedestrian" on no object: background
+    plain, _ = _teacher(dense_sparse, tmp_path, annotated_score=0.95, extra=[(scene.scene_id, "Pedestrian", pole)])
+    config = MineConfig(round=2, total_rounds=10, use_dcs=False, use_dcf=False,
+                        guards=GuardConfig(use_clutter_guard=False, use_teacher_guard=False))
+    summary = mine(dense_sparse, dense_sparse, plain, plain, tmp_path / "d0.json", tmp_path / "mined", config)
+    by = accuracy_by_value(tmp_path / "mined", dense_sparse, 2)
+    n_ped, n_car = summary["selected"]["Pedestrian"], summary["selected"]["Car"]
+    assert n_ped >= 2 and n_car >= 1
+    cut, kept, share = by["Pedestrian"]["score"][0]  # score >= 0.5 keeps all (0.95 each): every truth box and the pole
+    assert (cut, kept) == (0.5, n_ped) and share == pytest.approx((n_ped - 1) / n_ped)
+    assert all(share == 1.0 and kept == n_car for _, kept, share in by["Car"]["score"])  # the teacher's cars are the truth
+    assert accuracy_by_value(tmp_path / "mined", dense_sparse, 3)["Car"]["score"][0] == (0.5, 0, None)  # nothing gained in round 3

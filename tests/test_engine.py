@@ -331,7 +331,35 @@ def test_one_forward_pass_serves_plain_and_nonms(tmp_path, toy_data_dir):
     assert part_bytes(tmp_path / "nonms") == part_bytes(tmp_path / "nonms1")
     assert both["scenes"] == 6 and json.loads((tmp_path / "nonms" / "summary.json").read_text())["pass_id"] == "nonms"
     two = predict(toy_data_dir, model, tmp_path / "plain2", config, executor=ExecutorConfig(workers=2), device="cpu")
-    assert two["shards_written"] == 2 and part_bytes(tmp_path / "plain2") == part_bytes(tmp_path / "plain1")
+    assert two["shards_written"] == 2
+    # Two workers run torch with one thread each. An fp32 convolution's sums may then be taken in another
+    # order (seen on an AVX2 CPU; with bf16 on AVX512-BF16 the bytes matched), so the same boxes and
+    # labels, with values equal to float rounding.
+    assert_same_predictions(tmp_path / "plain2", tmp_path / "plain1")
+
+
+def assert_same_predictions(folder: Path, reference: Path) -> None:
+    """Shard by shard, the same rows and non-float values as ``reference``, floats within rounding."""
+    import pyarrow.types as pat
+
+    from ss3dctl.shards import read_shard
+
+    files, ref_files = sorted(Path(folder).glob("*/part-*.parquet")), sorted(Path(reference).glob("*/part-*.parquet"))
+    assert [p.relative_to(folder) for p in files] == [p.relative_to(reference) for p in ref_files]
+    for path, ref_path in zip(files, ref_files):
+        table, ref = read_shard(path, "predictions"), read_shard(ref_path, "predictions")
+        assert table.schema == ref.schema and table.num_rows == ref.num_rows, path
+        for name in table.column_names:
+            col, ref_col = table.column(name).combine_chunks(), ref.column(name).combine_chunks()
+            nested = hasattr(col.type, "value_type")  # list and fixed-size list columns (class_probs)
+            if pat.is_floating(col.type.value_type if nested else col.type):
+                if pat.is_list(col.type):
+                    assert col.offsets.equals(ref_col.offsets), f"{path}: {name}"
+                a = np.asarray(col.flatten() if nested else col, np.float64)
+                b = np.asarray(ref_col.flatten() if nested else ref_col, np.float64)
+                np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5, err_msg=f"{path}: {name}")
+            else:
+                assert col.equals(ref_col), f"{path}: {name}"
 
 
 KITTI_SAMPLES = REPO.parent / "shared" / "data" / "kitti-object-samples"

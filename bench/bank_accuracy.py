@@ -44,13 +44,12 @@ def accuracy_by_value(bank_dir: Path, sparse: Path, round_: int) -> dict:
     import numpy as np
     import pyarrow as pa
 
-    from ss3dctl.bank_accuracy import instance_kinds
+    from ss3dctl.bank_accuracy import instance_kind_list
 
     gt = read_boxes(sparse, "gt_boxes")
     bank = read_bank_table(bank_dir)
     bank = bank.filter(pa.array(np.asarray(bank.column("round_added").to_numpy()) == round_))
-    correct = np.array([instance_kinds(bank.slice(i, 1), gt).get(label, {}).get("correct", 0) == 1
-                        for i, label in enumerate(bank.column("label").to_pylist())], dtype=bool)
+    correct = np.array([kind == "correct" for kind in instance_kind_list(bank, gt)], dtype=bool)
     labels = np.asarray(bank.column("label").to_pylist(), dtype=object)
     out = {}
     for c in CLASSES:

@@ -69,7 +69,8 @@ def coverage(run: Path, rounds: int) -> dict:
     from ss3dctl.layout import RunLayout
 
     layout = RunLayout(run)
-    return unlabeled_coverage(layout.sparse(), layout.held_bank(rounds, layout.sparse()))
+    sparse = layout.sparse()
+    return unlabeled_coverage(sparse, layout.held_bank(rounds, sparse))
 
 
 def unlabeled_coverage(sparse: Path, bank_dir: Path) -> dict:

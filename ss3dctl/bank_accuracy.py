@@ -66,7 +66,17 @@ KINDS = ("correct", "misplaced", "other_class", "background")
 
 
 def instance_kinds(table: pa.Table, gt) -> dict:
-    """The bank instances of ``table`` (box columns, label, scene_id) per class, by kind (``KINDS``).
+    """The bank instances of ``table`` (box columns, label, scene_id) per class, by kind (``KINDS``;
+    each instance's kind is :func:`instance_kind_list`'s)."""
+    out = {c: dict.fromkeys(KINDS, 0) for c in CLASSES}
+    for label, kind in zip(table.column("label").to_pylist(), instance_kind_list(table, gt)):
+        if kind is not None:
+            out[label][kind] += 1
+    return out
+
+
+def instance_kind_list(table: pa.Table, gt) -> list:
+    """Each instance's kind (``KINDS``) against the truth ``gt``, None for a label that is not a class.
 
     correct: 3D IoU >= the class threshold with a ground-truth box of its class; misplaced: BEV
     IoU > 0.1 with one of its class but below that; other_class: BEV IoU > 0.1 only with a box of
@@ -82,9 +92,10 @@ def instance_kinds(table: pa.Table, gt) -> dict:
     gt_rows: dict[str, list[int]] = {}
     for j, sid in enumerate(gt.scene_id):
         gt_rows.setdefault(sid, []).append(j)
-    out = {c: dict.fromkeys(KINDS, 0) for c in CLASSES}
+    kinds: list = []
     for i in range(len(labels)):
-        if labels[i] not in out:
+        if labels[i] not in CLASSES:
+            kinds.append(None)
             continue
         g = np.asarray(gt_rows.get(scenes[i], []), dtype=np.int64)
         kind = "background"
@@ -98,8 +109,8 @@ def instance_kinds(table: pa.Table, gt) -> dict:
                 kind = "misplaced"
             elif (bev > 0.1).any():
                 kind = "other_class"
-        out[labels[i]][kind] += 1
-    return out
+        kinds.append(kind)
+    return kinds
 
 
 def retired_errors(bank_dir, gt, round_: int) -> dict:

@@ -64,13 +64,15 @@ def same_annotations(mixed_sparse: Path, alone_sparse: Path) -> bool:
     return keys(read_boxes(mixed_sparse)) == keys(read_boxes(alone_sparse))
 
 
-def coverage(run: Path, rounds: int) -> dict:
-    """Per class: coverage and accuracy of the final bank on the unlabeled scenes."""
+def coverage_by_round(run: Path, rounds: int) -> list[dict | None]:
+    """``unlabeled_coverage`` of the bank each round 1..``rounds`` trained on (how coverage grows over the
+    rounds, and at what accuracy); None for a round whose bank is not made yet."""
     from ss3dctl.layout import RunLayout
 
     layout = RunLayout(run)
     sparse = layout.sparse()
-    return unlabeled_coverage(sparse, layout.held_bank(rounds, sparse))
+    banks = [layout.held_bank(t, sparse) for t in range(1, rounds + 1)]
+    return [None if bank is None else unlabeled_coverage(sparse, bank) for bank in banks]
 
 
 def unlabeled_coverage(sparse: Path, bank_dir: Path) -> dict:
@@ -129,7 +131,8 @@ def main() -> int:
     same = same_annotations(out / "mixed" / "sparse", out / "labeled" / "sparse")
     if not same:
         print("warning: the two runs annotate different boxes in the labeled scenes; the comparison is not like for like")
-    cov = coverage(out / "mixed", args.rounds)
+    by_round = coverage_by_round(out / "mixed", args.rounds)
+    cov = by_round[-1]
     mixed, alone = moderate_by_round(out / "mixed", args.rounds), moderate_by_round(out / "labeled", args.rounds)
     print(f"\n{n_labeled} labeled scenes (one box each), {cov['unlabeled_scenes']} unlabeled; {args.rounds} rounds; final bank {cov['bank']}")
     print(f"{'class':12s}| coverage | accuracy | instances | coverage >= {100 * COVERAGE:.0f}% at accuracy >= {100 * ACCURACY:.0f}%")
@@ -140,6 +143,11 @@ def main() -> int:
         targets[f"{c} coverage/accuracy"] = ok
         cell = lambda v: "      - " if v is None else f"{100 * v:7.1f}%"  # noqa: E731
         print(f"{c:12s}| {cell(k)} | {cell(a)} | {cov[c]['instances'] or 0:>9} | {'-' if ok is None else ('met' if ok else 'MISSED')}")
+    print("\ncoverage / accuracy of the unlabeled scenes' objects, by the bank each round trained on")
+    for t, r in enumerate(by_round, start=1):
+        pct = lambda v: "  - " if v is None else f"{100 * v:4.1f}"  # noqa: E731
+        print(f"  round {t:>2}: " + ("not made yet" if r is None else
+                                    "  ".join(f"{c[:3]} {pct(r[c]['coverage'])} / {pct(r[c]['accuracy'])}" for c in CLASSES)))
     print("\nmoderate 3D AP R40: with the unlabeled scenes / the labeled scenes alone")
     for t, (m, a) in enumerate(zip(mixed, alone)):
         print(f"  round {t:>2}: " + "  ".join(f"{c[:3]} {m[c] if m[c] is not None else float('nan'):6.2f} / {a[c] if a[c] is not None else float('nan'):6.2f}"
@@ -150,7 +158,7 @@ def main() -> int:
     print("\ntargets: " + ", ".join(f"{k} {'-' if v is None else ('met' if v else 'MISSED')}" for k, v in targets.items()))
     total = time.time() - start
     print(f"wall time (this call): {total:.0f} s")
-    (out / "bench.json").write_text(json.dumps({"settings": vars(args) | {"out": str(out)}, "labeled_scenes": n_labeled, "same_annotations": same, "coverage": cov,
+    (out / "bench.json").write_text(json.dumps({"settings": vars(args) | {"out": str(out)}, "labeled_scenes": n_labeled, "same_annotations": same, "coverage": cov, "coverage_by_round": by_round,
                                                 "ap_with_unlabeled": mixed, "ap_labeled_only": alone, "targets": targets,
                                                 "seconds": seconds | {"total": total}}, indent=2))
     return 0

@@ -42,3 +42,39 @@ def test_a_class_with_no_mined_instance_misses_the_coverage_target():
     assert bu.coverage_verdict(0.61, 0.91) is True
     assert bu.coverage_verdict(0.61, 0.89) is False
     assert bu.coverage_verdict(0.59, 0.99) is False
+
+
+def test_coverage_by_round_scores_each_rounds_bank_on_the_unlabeled_scenes(tmp_path):
+    import numpy as np
+
+    from conftest import toy_dataset
+    from helpers import predictions_table, write_predictions
+    from ss3dctl.dataset import write_dataset
+    from ss3dctl.shards import StepOutput
+    from ss3dctl.steps.mine import MineConfig, init_density, mine
+
+    bu = load()
+    scenes, boxes = toy_dataset(n_scenes=14, seed=2)
+    with StepOutput(tmp_path / "toy", "synth") as step:
+        write_dataset(step, scenes, boxes, per_shard=5)
+        step.finish()
+    run = tmp_path / "run"
+    sparse = run / "sparse"
+    sparsify(tmp_path / "toy", sparse, SparsifyConfig(per_scene=3, seed=0, labeled_fraction=0.5))
+    (run / "run.json").write_text(json.dumps({"sparse": str(sparse), "rounds": 3}))
+    # a teacher that finds every object at 0.95: round 2 mines the unlabeled scenes' objects, all correct
+    gt = read_boxes(sparse, "gt_boxes")
+    rows = np.flatnonzero(np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))
+    args = (list(gt.scene_id[rows]), list(gt.label[rows]), gt.boxes[rows], np.full(len(rows), 0.95, np.float32))
+    plain = write_predictions(tmp_path / "plain", [predictions_table(*args, round_=2)], round_=2)
+    pred1 = write_predictions(tmp_path / "pred1", [predictions_table(*args, round_=1)], round_=1)
+    init_density(sparse, pred1, tmp_path / "d0.json", round_=1)
+    mine(sparse, sparse, plain, plain, tmp_path / "d0.json", run / "round-02" / "mined",
+         MineConfig(round=2, total_rounds=3, use_dcs=False, use_dcf=False))
+
+    first, second, third = bu.coverage_by_round(run, 3)
+    assert third is None  # round 3 has not mined: no bank yet
+    for c in ("Car", "Pedestrian", "Cyclist"):
+        assert first[c]["coverage"] == 0.0 and first[c]["instances"] == 0  # round 1 trains on the annotations alone
+    assert all(second[c]["coverage"] > 0 and second[c]["accuracy"] == 1.0 for c in ("Car", "Pedestrian", "Cyclist"))
+    assert first["unlabeled_scenes"] == second["unlabeled_scenes"] == len(json.loads((sparse / "split.json").read_text())["unlabeled"])

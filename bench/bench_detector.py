@@ -30,7 +30,7 @@ from ss3dctl.detector.fit import TrainConfig, pretrain  # noqa: E402
 from ss3dctl.steps.predict import PredictConfig, predict  # noqa: E402
 from ss3dctl.eval.ap import evaluate, format_table  # noqa: E402
 from ss3dctl.eval.entry import frames_from_tables  # noqa: E402
-from ss3dctl.shards import read_table  # noqa: E402
+from ss3dctl.engine.shards import read_table  # noqa: E402
 
 
 def peak_rss_gb() -> float:

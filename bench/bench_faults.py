@@ -44,7 +44,7 @@ def main() -> int:
     parser.add_argument("--verbose", action="store_true", help="Print every case and its message.")
     parser.add_argument("--no-kill", action="store_true", help="Skip the SIGKILL-and-rerun cases.")
     args = parser.parse_args()
-    from ss3dctl.progress import set_quiet
+    from ss3dctl.engine.progress import set_quiet
 
     set_quiet(True)
     tried, held = Counter(), Counter()

@@ -111,9 +111,9 @@ def oracle_run(root: Path, scenes: int, seed: int, round_: int) -> Path:
     """A street world, one box per scene, and the clutter-detecting oracle teacher of round ``round_``."""
     import numpy as np
 
-    from ss3dctl.dataset import iter_scenes, read_boxes
+    from ss3dctl.tables.dataset import iter_scenes, read_boxes
     from ss3dctl.geometry.augment import GlobalAugment
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.engine.shards import StepOutput
     from ss3dctl.steps.init_density import init_density
     from ss3dctl.tables.common import CLASSES as CL
     from ss3dctl.tables.predictions import predictions_to_table
@@ -155,7 +155,7 @@ def oracle_run(root: Path, scenes: int, seed: int, round_: int) -> Path:
 def mine_config(run: Path, t: int):
     """The MineConfig the run's mine of round t used (the ``config`` its ``summary.json`` records), else
     the defaults for the run's T with the round's teacher (round t-1's ``teacher.pt``) where it exists."""
-    from ss3dctl.layout import RunLayout
+    from ss3dctl.run.layout import RunLayout
     from ss3dctl.configs import config_from_dict
     from ss3dctl.steps.mine import MineConfig
     from ss3dctl.tables.predictions import teacher_model_id
@@ -173,14 +173,14 @@ def mine_config(run: Path, t: int):
 
 def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = None, variants=tuple(VARIANTS)) -> dict:
     from bench.bench_unlabeled import unlabeled_coverage
-    from ss3dctl.bank_accuracy import retired_errors
+    from ss3dctl.run.bank_quality import retired_errors
     from ss3dctl.eval.entry import ground_truth_table
-    from ss3dctl.layout import RunLayout
-    from ss3dctl.report import bank_quality, mined_errors
+    from ss3dctl.run.layout import RunLayout
+    from ss3dctl.run.report import bank_quality, mined_errors
     from ss3dctl.steps.mine import mine
     from ss3dctl.tables.bank import read_bank_table
     from ss3dctl.tables.boxes import boxes_from_arrow
-    from ss3dctl.progress import set_quiet
+    from ss3dctl.engine.progress import set_quiet
 
     set_quiet(quiet)
     layout = RunLayout(run)
@@ -207,7 +207,7 @@ def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = Non
 
 
 def print_round(t: int, result: dict) -> None:
-    from ss3dctl.report import MINED_KINDS
+    from ss3dctl.run.report import MINED_KINDS
 
     print(f"\nround {t}: newly mined correct / misplaced / other class / background; bank precision after the round")
     head = f"{'variant':21s}" + "".join(f"| {c:28s}" for c in CLASSES)
@@ -259,7 +259,7 @@ def main() -> None:
         run = oracle_run(args.oracle, args.scenes, args.seed, args.oracle_round)
     else:
         run = fresh_run(args.fresh, args.scenes, args.epochs, args.seed) if args.fresh else args.run
-    from ss3dctl.layout import RunLayout
+    from ss3dctl.run.layout import RunLayout
 
     layout = RunLayout(run)
     rounds = args.rounds or [t for t, r in layout.rounds().items() if t >= 2 and (r.pred("plain") / "manifest.json").exists()

@@ -32,8 +32,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench import round_table  # noqa: E402
-from ss3dctl.layout import RunLayout  # noqa: E402
-from ss3dctl.report import step_seconds  # noqa: E402
+from ss3dctl.run.layout import RunLayout  # noqa: E402
+from ss3dctl.run.report import step_seconds  # noqa: E402
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 LEVELS = ("easy", "moderate", "hard")

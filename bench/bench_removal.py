@@ -70,11 +70,11 @@ def no_nms_pass(sparse: Path, teacher: Path, out: Path, tau: float, device: str)
 
 def sweep(sparse: Path, pred: Path, taus, margins) -> dict:
     """Counts for every (tau_low, margin) over all scenes of ``sparse``."""
-    from ss3dctl.dataset import iter_scenes, read_boxes
+    from ss3dctl.tables.dataset import iter_scenes, read_boxes
     from ss3dctl.geometry.inside import points_in_boxes
     from ss3dctl.geometry.iou import bev_iou
-    from ss3dctl.progress import progress
-    from ss3dctl.shards import read_table
+    from ss3dctl.engine.progress import progress
+    from ss3dctl.engine.shards import read_table
     from ss3dctl.tables.common import BOX_COLUMNS, boxes_from_table
     from ss3dctl.tables.predictions import load_predictions
 
@@ -183,7 +183,7 @@ def curve_table(result: dict, taus, margins) -> str:
 
 
 def plot(result: dict, taus, margins, target: float, chosen: dict, path: Path) -> None:
-    from ss3dctl.viz import _pyplot, save_png
+    from ss3dctl.viz.bev import _pyplot, save_png
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 5), dpi=100)

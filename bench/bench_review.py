@@ -40,10 +40,10 @@ def ss3dctl(*args) -> float:
 
 def damage(data: Path, out: Path, seed: int, delete_share: float, shift_share: float) -> dict:
     """A copy of ``data`` (scenes referenced) with deleted and shifted labels; returns what changed."""
-    from ss3dctl.dataset import read_boxes, read_scenes, scene_shards
+    from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_shards
     from ss3dctl.geometry.inside import count_points_in_boxes
     from ss3dctl.tables.boxes import boxes_from_arrow, boxes_to_table
-    from ss3dctl.shards import StepOutput, list_shards, read_shard
+    from ss3dctl.engine.shards import StepOutput, list_shards, read_shard
 
     record = out.with_suffix(".json")
     if (out / "manifest.json").exists() and record.exists():
@@ -84,7 +84,7 @@ def damage(data: Path, out: Path, seed: int, delete_share: float, shift_share: f
 def score(review_dir: Path, damaged: dict, top_precision: int = 50, top_recall: int = 200) -> dict:
     from ss3dctl.geometry.iou import bev_iou
     from ss3dctl.tables.common import BOX_COLUMNS
-    from ss3dctl.shards import read_table
+    from ss3dctl.engine.shards import read_table
 
     rows = read_table(review_dir, "review").to_pylist()
     shifted = set(damaged["shifted"])

@@ -37,7 +37,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench.bench_loop import CLASSES, ap_row, fmt, make, seed_round0  # noqa: E402
-from ss3dctl.layout import RunLayout  # noqa: E402
+from ss3dctl.run.layout import RunLayout  # noqa: E402
 
 
 def _read_json(path: Path):

@@ -24,7 +24,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from ss3dctl.datasets.synth import SynthConfig, generate_scenes, synthesize  # noqa: E402
-from ss3dctl.progress import set_quiet  # noqa: E402
+from ss3dctl.engine.progress import set_quiet  # noqa: E402
 
 
 def _row(name, workers, scenes, seconds, points, boxes):

@@ -10,7 +10,7 @@ per sequence), sparsified, a pretrained teacher and round 1 through the Makefile
 (``RUN/round-02/mined`` and ``RUN/round-02/refined``). Both banks come from the same mining round,
 so everything but the refinement is equal. Measured against the hidden truth (``gt_boxes``; this
 bench is evaluation): per bank and class the mined instances' mean 3D IoU where correct
-(``ss3dctl.bank_accuracy``), their precision, the whole bank's precision and recall; paired, the
+(``ss3dctl.run.bank_quality``), their precision, the whole bank's precision and recall; paired, the
 mean 3D IoU of the same mined instances before and after (those correct as mined, and all that lie
 on an object of their class); per refinement reason, the size and centre errors before and after.
 ``--final-ap`` also trains round 2 both ways (TEMPORAL=0 in RUN, TEMPORAL=1 in a copy of it that
@@ -85,7 +85,7 @@ def best_truth(bank, gt) -> tuple[np.ndarray, np.ndarray]:
 
 def paired(before, after, refinement, gt) -> dict:
     """The same mined instances before and after refinement: mean 3D IoU and box errors."""
-    from ss3dctl.report import IOU_THRESH
+    from ss3dctl.run.report import IOU_THRESH
     from ss3dctl.tables.common import boxes_from_table
 
     ids_b = before.column("instance_id").to_pylist()
@@ -129,9 +129,9 @@ def paired(before, after, refinement, gt) -> dict:
 
 def measure(mined: Path, refined: Path, sparse: Path) -> dict:
     """The mined bank against the refined one made from it (both resolved: tables.bank)."""
-    from ss3dctl.bank_accuracy import bank_accuracy
-    from ss3dctl.dataset import read_boxes
-    from ss3dctl.shards import read_table
+    from ss3dctl.run.bank_quality import bank_accuracy
+    from ss3dctl.tables.dataset import read_boxes
+    from ss3dctl.engine.shards import read_table
     from ss3dctl.tables.bank import read_bank_table
 
     gt = read_boxes(sparse, "gt_boxes")

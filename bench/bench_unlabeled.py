@@ -38,8 +38,8 @@ COVERAGE, ACCURACY = 0.60, 0.90
 def labeled_subset(data: Path, split: Path, out: Path) -> int:
     """``out``: the scenes of ``data`` that ``split.json`` lists as labeled, with all their boxes (a
     dataset like ``synth``'s, so the loop's sparsify runs on it); returns the number of scenes."""
-    from ss3dctl.dataset import read_scenes, scene_shards, write_dataset
-    from ss3dctl.shards import StepOutput, list_shards, read_shard
+    from ss3dctl.tables.dataset import read_scenes, scene_shards, write_dataset
+    from ss3dctl.engine.shards import StepOutput, list_shards, read_shard
     from ss3dctl.tables.boxes import boxes_from_arrow, concat_boxes
 
     labeled = set(json.loads(split.read_text())["labeled"])
@@ -58,7 +58,7 @@ def labeled_subset(data: Path, split: Path, out: Path) -> int:
 
 def same_annotations(mixed_sparse: Path, alone_sparse: Path) -> bool:
     """Both runs annotate the same box in each labeled scene (what makes the comparison fair)."""
-    from ss3dctl.dataset import read_boxes
+    from ss3dctl.tables.dataset import read_boxes
 
     keys = lambda b: sorted(zip(b.scene_id.tolist(), b.box_index.tolist()))  # noqa: E731
     return keys(read_boxes(mixed_sparse)) == keys(read_boxes(alone_sparse))
@@ -67,7 +67,7 @@ def same_annotations(mixed_sparse: Path, alone_sparse: Path) -> bool:
 def coverage_by_round(run: Path, rounds: int) -> list[dict | None]:
     """``unlabeled_coverage`` of the bank each round 1..``rounds`` trained on (how coverage grows over the
     rounds, and at what accuracy); None for a round whose bank is not made yet."""
-    from ss3dctl.layout import RunLayout
+    from ss3dctl.run.layout import RunLayout
 
     layout = RunLayout(run)
     sparse = layout.sparse()
@@ -79,8 +79,8 @@ def unlabeled_coverage(sparse: Path, bank_dir: Path) -> dict:
     """Per class: coverage and accuracy of the bank of ``bank_dir`` on the unlabeled scenes of ``sparse``
     (its ``split.json``): the share of their truth boxes with points that a bank instance matches, and
     the share of the bank's instances there that are correct."""
-    from ss3dctl.bank_accuracy import bank_accuracy
-    from ss3dctl.dataset import read_boxes
+    from ss3dctl.run.bank_quality import bank_accuracy
+    from ss3dctl.tables.dataset import read_boxes
     from ss3dctl.tables.bank import read_bank_table
     import pyarrow as pa
 

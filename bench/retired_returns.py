@@ -17,8 +17,8 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from ss3dctl.bank_accuracy import RETURNS, retired_returns  # noqa: E402
-from ss3dctl.dataset import read_boxes  # noqa: E402
+from ss3dctl.run.bank_quality import RETURNS, retired_returns  # noqa: E402
+from ss3dctl.tables.dataset import read_boxes  # noqa: E402
 from ss3dctl.tables.common import CLASSES  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 # Algorithm 1 of SS3D++ as make rules. Every step writes its own folder; its manifest.json (or the
 # checkpoint) is the target, so completed steps are skipped on rerun and nothing earlier is overwritten.
-# These folders are the run layout of ss3dctl/layout.py (report and check-run read it from there);
+# These folders are the run layout of ss3dctl/run/layout.py (report and check-run read it from there);
 # tests/test_layout.py checks that these rules agree with it.
 #
 #   sparsify DATA                       -> RUN/sparse                 (Alg. 1 line 1: initial bank)
@@ -27,7 +27,7 @@ prev = $(shell echo $$(( $(1) - 1 )))
 # With TEMPORAL=1 it is the refined bank of round t (refine-temporal on what round t mined).
 bank_of = $(if $(or $(filter 1,$(1)),$(filter 0,$(MINE))),$(SPARSE),$(RUN)/round-$(call pad,$(1))/$(if $(filter 1,$(TEMPORAL)),refined,mined))
 
-# What a round trains on (TRAIN_SOURCE, ss3dctl.layout.TrainSource): compose's variants (composed), the
+# What a round trains on (TRAIN_SOURCE, ss3dctl.run.layout.TrainSource): compose's variants (composed), the
 # broken scenes GT-sampled from the round's bank at every step (broken+bank: compose is not run), or both.
 # train_data: the folders train reads in round folder $(1); train_bank: its --bank for round t = $(1).
 ifeq ($(filter $(TRAIN_SOURCE),composed broken+bank both),)

@@ -1,5 +1,5 @@
 # SS3D++ on streaming unlabeled scenes (paper Sec. "online manner", appendix Algorithm "stream_input";
-# `ss3dctl stream`, ss3dctl/stream.py). Settings: pipelines/defaults.mk (STREAM_*); the loop's own
+# `ss3dctl stream`, ss3dctl/run/stream.py). Settings: pipelines/defaults.mk (STREAM_*); the loop's own
 # settings (SIZE, PRETRAIN_EPOCHS, TRAIN_EPOCHS, ...) reach every batch's rounds from the make command line.
 #
 #   make stream-data     STREAM_RUN/data/{train,val}: STREAM_INITIAL + STREAM_BATCHES * STREAM_BATCH

@@ -55,7 +55,7 @@ def check_frame_order(meta: pa.Table, where: str) -> None:
 def read_scene_meta(dataset: Path) -> tuple[pa.Table, list[Path], list[list[str]]]:
     """The scenes' sequence columns (no points), their shard files and each shard's scene ids;
     every shard's poses and the sequences' frame order checked."""
-    from ss3dctl.shards import list_shards, read_shard
+    from ss3dctl.engine.shards import list_shards, read_shard
 
     files = list_shards(dataset, "scenes")
     parts = []

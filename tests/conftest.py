@@ -66,8 +66,8 @@ def toy_dataset(n_scenes: int = 6, seed: int = 0):
 
 @pytest.fixture
 def toy_data_dir(tmp_path) -> Path:
-    from ss3dctl.dataset import write_dataset
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.tables.dataset import write_dataset
+    from ss3dctl.engine.shards import StepOutput
 
     scenes, boxes = toy_dataset()
     out = tmp_path / "toy"

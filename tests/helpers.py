@@ -10,7 +10,7 @@ import pyarrow as pa
 
 from ss3dctl.tables.predictions import predictions_to_table
 from ss3dctl.tables.common import CLASSES
-from ss3dctl.shards import StepOutput
+from ss3dctl.engine.shards import StepOutput
 
 
 def predictions_table(scene_ids, labels, boxes, scores, frame="original", augment=None, round_=1, pass_id="plain", model_id="test") -> pa.Table:
@@ -33,7 +33,7 @@ def write_manifest(folder: Path, step: str = "synth", round_: int = -1) -> Path:
     for tests that build or alter a dataset by hand and still want it to pass input verification."""
     import pyarrow.parquet as pq
 
-    from ss3dctl.shards import atomic_write_json, sha256_file
+    from ss3dctl.engine.shards import atomic_write_json, sha256_file
 
     folder = Path(folder)
     files = [{"path": str(p.relative_to(folder)), "rows": pq.ParquetFile(p).metadata.num_rows, "bytes": p.stat().st_size,

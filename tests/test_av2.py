@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ss3dctl.dataset import read_boxes, read_scenes
+from ss3dctl.tables.dataset import read_boxes, read_scenes
 from ss3dctl.datasets.av2 import CATEGORY_CLASS, av2_difficulty, ingest_av2, quaternion_matrix
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.inside import count_points_in_boxes
-from ss3dctl.progress import set_quiet
-from ss3dctl.shards import list_shards
+from ss3dctl.engine.progress import set_quiet
+from ss3dctl.engine.shards import list_shards
 
 AV2 = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "argoverse2-sensor-samples"
 PAIR = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"  # two sweeps 0.1 s apart sharing all 81 track ids
@@ -157,7 +157,7 @@ def test_the_pair_is_one_sequence_with_its_track_ids(av2_out, tmp_path):
     """refine-temporal links the two sweeps of the pair: boxes with one track_uuid share one track."""
     from ss3dctl.tables.bank import bank_to_table
     from ss3dctl.tables.common import SOURCE_PSEUDO, SOURCE_SPARSE
-    from ss3dctl.shards import StepOutput, read_table
+    from ss3dctl.engine.shards import StepOutput, read_table
     from ss3dctl.steps.refine_temporal import RefineConfig, collect_points, refine_temporal
 
     out, _ = av2_out

@@ -9,10 +9,10 @@ import pyarrow as pa
 import pytest
 
 from helpers import assert_mine_option_refused, predictions_table, write_manifest, write_predictions
-from ss3dctl.dataset import read_boxes
+from ss3dctl.tables.dataset import read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import GlobalAugment
-from ss3dctl.shards import list_shards, read_shard, read_table
+from ss3dctl.engine.shards import list_shards, read_shard, read_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.mine import Candidates, MineConfig, init_density, mine
@@ -55,7 +55,7 @@ def predictions(sparse_dir, out, round_, extra=(), drop_annotated=False):
 
 def config(round_, **kw):
     """DCS alone decides (the planted Car has no points); the guards are off: they are not under test here."""
-    from ss3dctl.guards import GuardConfig
+    from ss3dctl.mining.guards import GuardConfig
 
     return MineConfig(round=round_, total_rounds=10, use_dlf=False, use_dcf=False,
                       guards=GuardConfig(use_clutter_guard=False, use_teacher_guard=False), **kw)
@@ -171,7 +171,7 @@ def test_retire_after_two_rounds_keeps_it_on_probation_first(tmp_path, round2):
 
 
 def test_a_probation_row_naming_an_instance_not_in_the_bank_is_refused(tmp_path, round2):
-    from ss3dctl.shards import write_parquet
+    from ss3dctl.engine.shards import write_parquet
     from ss3dctl.tables.probation import probation_to_table
 
     round3(tmp_path, round2, "mined3", retire_after=2)
@@ -207,7 +207,7 @@ def test_break_background_compose_and_training_skip_retired(tmp_path, round2):
 
 
 def test_report_counts_retired_and_how_many_were_wrong(tmp_path, round2):
-    from ss3dctl.bank_accuracy import retired_errors
+    from ss3dctl.run.bank_quality import retired_errors
 
     round3(tmp_path, round2, "mined3")
     out = retired_errors(tmp_path / "mined3", read_boxes(round2["sparse"], "gt_boxes"), 3)
@@ -219,7 +219,7 @@ def test_report_counts_retired_and_how_many_were_wrong(tmp_path, round2):
 
 def test_revise_instances_reasons():
     """Pure: supported kept, unsupported retired with the failing criterion, annotations never."""
-    from ss3dctl.bank_revision import criterion_failures, revise_instances
+    from ss3dctl.mining.revision import criterion_failures, revise_instances
 
     car = [10.0, 0.0, -0.8, 4.0, 1.8, 1.5, 0.0]
     far = [30.0, 5.0, -0.8, 4.0, 1.8, 1.5, 0.0]
@@ -264,7 +264,7 @@ def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_d
     from click.testing import CliRunner
 
     from ss3dctl.cli import main
-    from ss3dctl.layout import RunLayout
+    from ss3dctl.run.layout import RunLayout
 
     run = tmp_path / "run"
     layout = RunLayout(run)
@@ -309,7 +309,7 @@ def test_mine_cli_retire_after_reaches_the_step(tmp_path, round2):
 
 
 def test_report_text_shows_what_waits_on_probation():
-    from ss3dctl.report import format_rounds
+    from ss3dctl.run.report import format_rounds
 
     retired = {c: {"retired": n, "wrong": 0, "wrong_share": 0.0 if n else None} for c, n in zip(CLASSES, (3, 0, 1))}
     rows = [{"round": 3, "retired": retired}, {"round": 4, "retired": retired, "on_probation": {"Car": 7, "Pedestrian": 0, "Cyclist": 2}}]
@@ -325,8 +325,8 @@ def test_retired_returns_finds_a_retired_instance_mined_again(tmp_path, round2, 
     import importlib.util
     from pathlib import Path
 
-    from ss3dctl.bank_accuracy import retired_returns
-    from ss3dctl.layout import RunLayout
+    from ss3dctl.run.bank_quality import retired_returns
+    from ss3dctl.run.layout import RunLayout
 
     run = tmp_path / "run"
     layout = RunLayout(run)

@@ -6,7 +6,7 @@ import importlib.util
 import json
 from pathlib import Path
 
-from ss3dctl.dataset import read_boxes, scene_ids
+from ss3dctl.tables.dataset import read_boxes, scene_ids
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
 
 REPO = Path(__file__).resolve().parents[1]
@@ -49,8 +49,8 @@ def test_coverage_by_round_scores_each_rounds_bank_on_the_unlabeled_scenes(tmp_p
 
     from conftest import toy_dataset
     from helpers import predictions_table, write_predictions
-    from ss3dctl.dataset import write_dataset
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.tables.dataset import write_dataset
+    from ss3dctl.engine.shards import StepOutput
     from ss3dctl.steps.mine import MineConfig, init_density, mine
 
     bu = load()

@@ -20,7 +20,7 @@ from click.testing import CliRunner
 
 from helpers import predictions_table, write_predictions
 from ss3dctl.cli import main
-from ss3dctl.layout import RunLayout
+from ss3dctl.run.layout import RunLayout
 
 REPO = Path(__file__).resolve().parents[1]
 AP = {c: {"3d": {"R40": {"moderate": v}}} for c, v in (("Car", 50.0), ("Pedestrian", 40.0), ("Cyclist", 30.0))}
@@ -49,9 +49,9 @@ def write_model(folder: Path, detector, losses=(2.0, 1.5)) -> None:
 def built_run(tmp_path_factory) -> Path:
     """RUN/{run.json, data, sparse, round-00/{model, d0.json, eval.json}, round-01/{pred/plain, model, eval.json}}."""
     from conftest import toy_dataset
-    from ss3dctl.dataset import read_boxes, write_dataset
+    from ss3dctl.tables.dataset import read_boxes, write_dataset
     from ss3dctl.detector.fit import TrainConfig
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.engine.shards import StepOutput
 
     root = tmp_path_factory.mktemp("built") / "run"
     scenes, boxes = toy_dataset(n_scenes=4)
@@ -230,7 +230,7 @@ def test_a_failed_report_leaves_the_previous_one_untouched(run, monkeypatch):
         raise RuntimeError("drawing failed")
 
     # the AP plot is drawn (into the temp folder) before the stages picture fails
-    monkeypatch.setattr("ss3dctl.report.plot_stages", fails)
+    monkeypatch.setattr("ss3dctl.run.report.plot_stages", fails)
     (run / "round-01" / "eval.json").write_text(json.dumps({**AP, "Car": {"3d": {"R40": {"moderate": 99.0}}}}))
     r = invoke("report", run)
     assert r.exit_code == 2 and len(r.stderr.splitlines()) == 1 and "drawing failed" in r.stderr
@@ -242,7 +242,7 @@ def test_a_failed_first_report_writes_nothing(run, monkeypatch):
     def fails(*args, **kwargs):
         raise RuntimeError("drawing failed")
 
-    monkeypatch.setattr("ss3dctl.report.plot_stages", fails)
+    monkeypatch.setattr("ss3dctl.run.report.plot_stages", fails)
     assert invoke("report", run).exit_code == 2
     assert not (run / "report").exists() and not hidden_leftovers(run)
 
@@ -268,7 +268,7 @@ def test_report_shows_the_seconds_of_each_step(run):
 
 
 def test_train_seconds_fall_back_to_the_log(run):
-    from ss3dctl.report import step_seconds
+    from ss3dctl.run.report import step_seconds
 
     layout = RunLayout(run)
     (layout.round(1).model / "train_summary.json").unlink()
@@ -309,7 +309,7 @@ def test_check_run_and_report_on_a_smoke_run(tmp_path):
 
 def test_a_referenced_dataset_outside_the_run_is_checked(run, tmp_path):
     """sparse/scenes refers to the dataset it was made from; moved out of the run, it is still verified."""
-    from ss3dctl.shards import REF_FILE
+    from ss3dctl.engine.shards import REF_FILE
 
     shutil.move(run / "data", tmp_path / "elsewhere")
     ref = run / "sparse" / "scenes" / REF_FILE

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from helpers import predictions_table, write_predictions
 from ss3dctl.cli import main
-from ss3dctl.dataset import read_boxes
+from ss3dctl.tables.dataset import read_boxes
 from ss3dctl.geometry.augment import scene_augment
 
 REPO = Path(__file__).resolve().parents[1]
@@ -92,7 +92,7 @@ def test_eval_command_both_formats(tmp_path, toy_data_dir):
     cars = ap["Car"]["3d"]["R40"]
     assert all(v is None or v > 0 for v in cars.values())
     # KITTI format: export the truth as labels and as results, evaluate them
-    from ss3dctl.interop import DEFAULT_CALIB, kitti_lines
+    from ss3dctl.kitti.interop import DEFAULT_CALIB, kitti_lines
 
     labels, results = tmp_path / "labels", tmp_path / "results"
     labels.mkdir()

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from ss3dctl.curriculum import DEFAULT_D_MIN, check_density_config, density_schedule, density_threshold, floor_d0
+from ss3dctl.mining.curriculum import DEFAULT_D_MIN, check_density_config, density_schedule, density_threshold, floor_d0
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
 from tests.helpers import predictions_table, write_predictions
@@ -65,7 +65,7 @@ def test_floor_d0():
 
 
 def test_init_density_falls_back_to_the_annotated_boxes_then_d_min(tmp_path, toy_data_dir):
-    from ss3dctl.dataset import read_boxes
+    from ss3dctl.tables.dataset import read_boxes
     from ss3dctl.steps.init_density import init_density
 
     sparse = tmp_path / "sparse"
@@ -100,7 +100,7 @@ def test_mine_uses_the_d_min_and_fraction_given(tmp_path, toy_data_dir):
     sparse = tmp_path / "sparse"
     sparsify(toy_data_dir, sparse, SparsifyConfig(seed=0))
     (tmp_path / "d0.json").write_text(json.dumps({"d0": {"Car": 300.0, "Pedestrian": 2.0, "Cyclist": 40.0}}))
-    from ss3dctl.dataset import read_boxes
+    from ss3dctl.tables.dataset import read_boxes
 
     gt = read_boxes(sparse, "gt_boxes")
     keep = np.array([l in ("Car", "Pedestrian", "Cyclist") for l in gt.label])
@@ -197,7 +197,7 @@ def test_no_nms_pass_keeps_every_box_above_tau_low(tmp_path, toy_data_dir):
     caps (500 boxes a scene, top-1000 cells) cut it."""
     import torch
 
-    from ss3dctl.dataset import iter_scenes
+    from ss3dctl.tables.dataset import iter_scenes
     from ss3dctl.detector.fit import TrainConfig
     from ss3dctl.steps.predict import PredictConfig, predict
     from ss3dctl.tables.predictions import load_predictions

@@ -108,7 +108,7 @@ def test_help_shows_the_config_value():
 
 
 def test_init_density_and_mine_share_d_min():
-    from ss3dctl.curriculum import DEFAULT_D_MIN
+    from ss3dctl.mining.curriculum import DEFAULT_D_MIN
 
     for cls, value in DEFAULT_D_MIN:
         option = f"d_min_{cls.lower()}"

@@ -12,7 +12,7 @@ import pyarrow.compute as pc
 import pytest
 import torch
 
-from ss3dctl.dataset import write_dataset
+from ss3dctl.tables.dataset import write_dataset
 from ss3dctl.detector import base as detbase
 from ss3dctl.detector.base import (
     BaseDetector,
@@ -33,7 +33,7 @@ from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment
 from ss3dctl.tables.boxes import make_boxes
 from ss3dctl.tables.scenes import Scene
 from ss3dctl.tables.common import SCHEMA_VERSION
-from ss3dctl.shards import StepOutput, read_table
+from ss3dctl.engine.shards import StepOutput, read_table
 from ss3dctl.tables.common import boxes_from_table
 
 # A tiny range keeps the canvas at 64 x 64 pillars.

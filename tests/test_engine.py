@@ -17,10 +17,10 @@ from click.testing import CliRunner
 
 from helpers import predictions_table, write_manifest, write_predictions
 from ss3dctl.cli import main
-from ss3dctl.dataset import read_boxes, write_dataset
+from ss3dctl.tables.dataset import read_boxes, write_dataset
 from ss3dctl.errors import InputError
-from ss3dctl.executor import ExecutorConfig, execute, threads_per_worker
-from ss3dctl.shards import StepOutput, read_table
+from ss3dctl.engine.executor import ExecutorConfig, execute, threads_per_worker
+from ss3dctl.engine.shards import StepOutput, read_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
@@ -266,7 +266,7 @@ def test_a_referenced_table_is_verified_too(tmp_path, toy_data_dir):
 def test_hand_built_dataset_with_a_proper_manifest_is_accepted(tmp_path, toy_data_dir):
     copy = tmp_path / "copy"
     shutil.copytree(toy_data_dir, copy)
-    from ss3dctl.shards import read_shard, write_parquet
+    from ss3dctl.engine.shards import read_shard, write_parquet
 
     shard = copy / "boxes" / "part-00001.parquet"
     write_parquet(shard, read_shard(shard, "boxes").slice(1), "boxes", "synth")  # one box fewer, by hand
@@ -342,7 +342,7 @@ def assert_same_predictions(folder: Path, reference: Path) -> None:
     """Shard by shard, the same rows and non-float values as ``reference``, floats within rounding."""
     import pyarrow.types as pat
 
-    from ss3dctl.shards import read_shard
+    from ss3dctl.engine.shards import read_shard
 
     files, ref_files = sorted(Path(folder).glob("*/part-*.parquet")), sorted(Path(reference).glob("*/part-*.parquet"))
     assert [p.relative_to(folder) for p in files] == [p.relative_to(reference) for p in ref_files]

@@ -20,7 +20,7 @@ import shapely
 from ss3dctl.eval import ap as ev
 from ss3dctl.eval.ap import EvalConfig, FrameBoxes, evaluate, format_table
 from ss3dctl.eval.entry import frames_from_tables, read_kitti_label_dir
-from ss3dctl.eval.kitti_format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty
+from ss3dctl.kitti.format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty
 from ss3dctl.geometry import iou as iou_mod
 
 LEVELS = ("easy", "moderate", "hard")

@@ -1,4 +1,4 @@
-"""mine's guards (ss3dctl.guards): the clutter prior from annotated instances and the weak-teacher decision."""
+"""mine's guards (ss3dctl.mining.guards): the clutter prior from annotated instances and the weak-teacher decision."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from helpers import assert_mine_option_refused, predictions_table, write_predictions
-from ss3dctl.guards import FEATURES, GuardConfig, clutter_reject, fit_priors, reproduction_loss, shard_guard_data, teacher_decision
+from ss3dctl.mining.guards import FEATURES, GuardConfig, clutter_reject, fit_priors, reproduction_loss, shard_guard_data, teacher_decision
 from ss3dctl.tables.scenes import Scene
 
 GROUND = -1.73  # the ground's z in the LiDAR frame
@@ -206,8 +206,8 @@ def test_teacher_decision_at_a_fixed_score_ignores_the_rounds_threshold():
 def dense_sparse(tmp_path):
     """A toy dataset of 12 scenes sparsified to 3 boxes a scene: enough annotated boxes per class."""
     from conftest import toy_dataset
-    from ss3dctl.dataset import write_dataset
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.tables.dataset import write_dataset
+    from ss3dctl.engine.shards import StepOutput
     from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
 
     scenes, boxes = toy_dataset(n_scenes=14, seed=2)
@@ -221,7 +221,7 @@ def dense_sparse(tmp_path):
 def _teacher(sparse, tmp_path, annotated_score, extra=()):
     """Plain predictions of round 2: every class truth box (the annotated ones at ``annotated_score``,
     the rest at 0.95), plus ``extra`` [(scene, label, box)] at 0.95; and d0."""
-    from ss3dctl.dataset import read_boxes
+    from ss3dctl.tables.dataset import read_boxes
     from ss3dctl.steps.mine import init_density
 
     gt = read_boxes(sparse, "gt_boxes")
@@ -284,7 +284,7 @@ def test_mine_weak_teacher_mines_nothing_and_says_why(tmp_path, dense_sparse):
 
 def test_mine_cli_clutter_guard_rejects_a_pole_box_and_switches_off(tmp_path, dense_sparse):
     from ss3dctl.cli import main
-    from ss3dctl.dataset import iter_scenes
+    from ss3dctl.tables.dataset import iter_scenes
 
     scene = next(iter_scenes(dense_sparse))
     pole = _box(60.0, -30.0, (0.2, 0.2, 2.8))  # a tall thin "Pedestrian" far from every object
@@ -326,7 +326,7 @@ def test_mine_cli_guard_defaults_come_from_the_config():
 
 
 def test_report_shows_the_guards_of_a_round():
-    from ss3dctl.report import format_guards
+    from ss3dctl.run.report import format_guards
 
     guards = {"clutter_rejected": {"Car": {}, "Pedestrian": {"bev_spread": 3, "points_top": 2}, "Cyclist": {"points_top": 7}},
               "teacher": {"Car": {"mine": True, "recall": 0.9, "withheld": 0}, "Pedestrian": {"mine": False, "recall": 0.2, "withheld": 11},
@@ -388,8 +388,8 @@ def test_bench_guards_measure_scores_each_variant_of_a_round(tmp_path, dense_spa
 
 
 def test_bank_accuracy_by_value_counts_the_rounds_instances_at_each_cut(tmp_path, dense_sparse):
-    from bench.bank_accuracy import accuracy_by_value
-    from ss3dctl.dataset import iter_scenes
+    from bench.bank_breakdown import accuracy_by_value
+    from ss3dctl.tables.dataset import iter_scenes
     from ss3dctl.steps.mine import MineConfig, mine
 
     scene = next(iter_scenes(dense_sparse))

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from ss3dctl.dataset import iter_scenes, read_boxes
+from ss3dctl.tables.dataset import iter_scenes, read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import scene_augment
 from ss3dctl.geometry.iou import iou3d
-from ss3dctl.interop import DEFAULT_CALIB, EMPTY_SCENE_LINE, ExportConfig, export_kitti, import_kitti_predictions, kitti_lines
+from ss3dctl.kitti.interop import DEFAULT_CALIB, EMPTY_SCENE_LINE, ExportConfig, export_kitti, import_kitti_predictions, kitti_lines
 from ss3dctl.tables.predictions import load_predictions
 
 
@@ -20,7 +20,7 @@ def class_rows(b):
 
 
 def test_export_then_ingest_round_trip(tmp_path, toy_data_dir):
-    from ss3dctl.datasets.kitti import ingest_kitti
+    from ss3dctl.kitti.ingest import ingest_kitti
 
     summary = export_kitti(toy_data_dir, tmp_path / "kitti", ExportConfig(fov="all", val_fraction=0.0))
     root = tmp_path / "kitti"
@@ -51,7 +51,7 @@ def test_export_refuses_hidden_truth(tmp_path, toy_data_dir):
 
 def test_camera_view_leaves_out_boxes_beside_and_behind(tmp_path, toy_data_dir):
     """Toy boxes lie up to 15 m to the side at 5 m ahead: outside the camera, left out and counted."""
-    from ss3dctl.kitti_fields import image_extent
+    from ss3dctl.kitti.fields import image_extent
 
     b = read_boxes(toy_data_dir)
     bbox, trunc = image_extent(b.boxes, DEFAULT_CALIB)
@@ -140,7 +140,7 @@ def test_import_refuses_scores_that_are_not_probabilities(tmp_path, toy_data_dir
 
 def test_kitti_fields_of_boxes_without_a_camera():
     """2D box, truncation and occlusion level computed the KITTI way for LiDAR-only scenes."""
-    from ss3dctl.kitti_fields import computed_fields, covered_share, image_extent, occlusion_level
+    from ss3dctl.kitti.fields import computed_fields, covered_share, image_extent, occlusion_level
 
     car = lambda x, y: [x, y, -0.93, 3.9, 1.6, 1.6, 0.0]  # noqa: E731  (bottom on the ground 1.73 m down)
     bbox, trunc = image_extent([car(20, 0), car(-10, 0), car(10, 15), car(6, 5.5), car(0.5, 0)], DEFAULT_CALIB)
@@ -175,7 +175,7 @@ def changed_copy(toy_data_dir, dest):
     import shutil
 
     from helpers import write_manifest
-    from ss3dctl.shards import read_shard, write_parquet
+    from ss3dctl.engine.shards import read_shard, write_parquet
 
     shutil.copytree(toy_data_dir, dest)
     shard = dest / "boxes" / "part-00001.parquet"
@@ -210,7 +210,7 @@ def test_export_rerun_reuses_only_matching_shards(tmp_path, toy_data_dir):
 
 
 def test_export_ranks_and_workers_give_the_same_files(tmp_path, toy_data_dir):
-    from ss3dctl.executor import ExecutorConfig
+    from ss3dctl.engine.executor import ExecutorConfig
 
     export_kitti(toy_data_dir, tmp_path / "one")
     half = export_kitti(toy_data_dir, tmp_path / "ranked", executor=ExecutorConfig(rank=1, world_size=2))

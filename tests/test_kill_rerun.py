@@ -10,7 +10,7 @@ write may be left, and the summary's counts must be the uninterrupted run's.
 
 To kill between and inside shards rather than after the last one, the killed run's shards are
 slowed down: a ``sitecustomize`` on its PYTHONPATH (only there) sleeps half of ``SHARD_DELAY``
-before each shard (wrapping :func:`ss3dctl.pipeline.run_one`) and half between a shard's files and
+before each shard (wrapping :func:`ss3dctl.engine.pipeline.run_one`) and half between a shard's files and
 its sidecar, so a kill lands before a shard, inside its writes, or after its files but before its
 sidecar (``KillOutcome.unfinished_files`` counts what such a kill left). ``init-density``'s
 per-shard map writes no shard files: its case checks that the killed run left no d0.json and the
@@ -49,7 +49,7 @@ if os.environ.get("SS3DCTL_TEST_SHARD_DELAY"):
     from pathlib import Path
     _half = float(os.environ["SS3DCTL_TEST_SHARD_DELAY"]) / 2
     _progress = os.environ.get("SS3DCTL_TEST_PROGRESS")
-    import ss3dctl.pipeline as _pipeline
+    import ss3dctl.engine.pipeline as _pipeline
     import ss3dctl.steps.init_density as _density
 
     def _slowed(fn, mark):
@@ -106,7 +106,7 @@ def cli(*args: str) -> None:
 def gt_predictions(sparse: Path, out: Path, round_: int, pass_id: str = "plain", augment: dict | None = None) -> Path:
     """The hidden truth of the detection classes as predictions (a perfect teacher; scores spread in [0.6, 0.99])."""
     from helpers import predictions_table, write_predictions
-    from ss3dctl.dataset import read_boxes
+    from ss3dctl.tables.dataset import read_boxes
     from ss3dctl.geometry.augment import GlobalAugment
 
     gt = read_boxes(sparse, "gt_boxes")
@@ -122,8 +122,8 @@ def gt_predictions(sparse: Path, out: Path, round_: int, pass_id: str = "plain",
 def kitti_results(dataset: Path, folder: Path) -> Path:
     """An external detector's result files for every scene of ``dataset`` (its boxes, KITTI ids
     000000...) and the id map; returns the id map."""
-    from ss3dctl.dataset import read_boxes, scene_ids
-    from ss3dctl.interop import DEFAULT_CALIB, kitti_lines
+    from ss3dctl.tables.dataset import read_boxes, scene_ids
+    from ss3dctl.kitti.interop import DEFAULT_CALIB, kitti_lines
 
     b = read_boxes(dataset)
     folder.mkdir(parents=True)
@@ -139,7 +139,7 @@ def kitti_results(dataset: Path, folder: Path) -> Path:
 
 def build_world(root: Path) -> World:
     """The inputs of every case and the uninterrupted run of each (through the CLI, in this process)."""
-    from ss3dctl.progress import set_quiet
+    from ss3dctl.engine.progress import set_quiet
 
     set_quiet(True)
     root = Path(root)

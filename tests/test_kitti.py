@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ss3dctl.dataset import read_boxes, read_scenes, scene_ids
-from ss3dctl.datasets.kitti import ingest_kitti
-from ss3dctl.eval.kitti_format import (
+from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_ids
+from ss3dctl.kitti.ingest import ingest_kitti
+from ss3dctl.kitti.format import (
     Calib,
     camera_to_lidar_boxes,
     lidar_to_camera_boxes,
@@ -24,8 +24,8 @@ from ss3dctl.eval.kitti_format import (
 )
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.boxes import wrap_angle
-from ss3dctl.progress import set_quiet
-from ss3dctl.shards import list_shards, read_shard
+from ss3dctl.engine.progress import set_quiet
+from ss3dctl.engine.shards import list_shards, read_shard
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SAMPLES = DATA / "kitti-object-samples"

@@ -1,4 +1,4 @@
-"""The run layout of ss3dctl.layout is the one pipelines/loop.mk writes (make -n prints the loop's commands)."""
+"""The run layout of ss3dctl.run.layout is the one pipelines/loop.mk writes (make -n prints the loop's commands)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from ss3dctl.layout import PRED_PASSES, RunLayout
+from ss3dctl.run.layout import PRED_PASSES, RunLayout
 
 REPO = Path(__file__).resolve().parents[1]
 

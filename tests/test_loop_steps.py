@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from helpers import predictions_table, write_predictions
-from ss3dctl.curriculum import density_threshold, histogram_breakpoint, initial_density
-from ss3dctl.dataset import iter_scenes, read_boxes
+from ss3dctl.mining.curriculum import density_threshold, histogram_breakpoint, initial_density
+from ss3dctl.tables.dataset import iter_scenes, read_boxes
 from ss3dctl.errors import InputError, StepOrderError
 from ss3dctl.geometry.augment import GlobalAugment
 from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
 from ss3dctl.geometry.iou import bev_iou
-from ss3dctl.shards import read_table
+from ss3dctl.engine.shards import read_table
 from ss3dctl.tables.bank import read_bank_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
@@ -103,8 +103,8 @@ def test_break_background_refuses_wrong_round_and_foreign_bank(tmp_path, sparse_
     for s in other_scenes:
         s.scene_id = "other-" + s.scene_id
     other_boxes.scene_id = np.array(["other-" + s for s in other_boxes.scene_id], dtype=object)
-    from ss3dctl.dataset import write_dataset
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.tables.dataset import write_dataset
+    from ss3dctl.engine.shards import StepOutput
 
     with StepOutput(tmp_path / "other", "synth") as step:
         write_dataset(step, other_scenes, other_boxes)
@@ -293,7 +293,7 @@ def test_unlabeled_scenes_go_through_the_loop(tmp_path, toy_data_dir):
 def test_report_sorts_mined_instances_by_kind():
     from ss3dctl.tables.bank import bank_to_table
     from ss3dctl.tables.boxes import make_boxes
-    from ss3dctl.report import mined_errors
+    from ss3dctl.run.report import mined_errors
 
     car = [10.0, 0.0, -0.8, 4.0, 1.8, 1.5, 0.0]
     ped = [15.0, 5.0, -0.9, 0.6, 0.6, 1.7, 0.0]
@@ -331,7 +331,7 @@ def test_removal_share_over_unannotated_objects_keeps_its_denominator(tmp_path, 
     object (a bank box on it) lowers it while its denominator stays."""
     import pyarrow as pa
 
-    from ss3dctl.report import removal_stats
+    from ss3dctl.run.report import removal_stats
     from ss3dctl.tables.bank import bank_to_table
     from ss3dctl.tables.common import boxes_from_table, conform
 
@@ -373,7 +373,7 @@ def test_removal_share_over_unannotated_objects_keeps_its_denominator(tmp_path, 
 
 
 def test_fuse_with_twins_averages_two_views():
-    from ss3dctl.twins import fuse_with_twins
+    from ss3dctl.mining.twins import fuse_with_twins
 
     boxes = np.array([[10.0, 2.0, -1.0, 4.0, 1.8, 1.5, 3.1], [5.0, 0.0, -1.0, 0.8, 0.6, 1.7, 0.2]])
     twins = np.array([[10.4, 2.2, -0.8, 4.2, 1.6, 1.5, -3.1], [5.0, 0.0, -1.0, 0.8, 0.6, 1.7, 0.2 + np.pi]])
@@ -415,7 +415,7 @@ def test_mine_fuse_twin_mines_the_mean_of_the_pair(tmp_path, sparse_dir):
 
 
 def test_report_names_the_detector_that_made_the_val_predictions(tmp_path):
-    from ss3dctl.report import format_rounds, scored_model
+    from ss3dctl.run.report import format_rounds, scored_model
 
     box = np.array([[10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]])
     folder = write_predictions(tmp_path / "val-pred", [predictions_table(["s0"], ["Car"], box, np.array([0.9]), model_id="teacher:0123456789abcdef")])

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ss3dctl.dataset import read_boxes
-from ss3dctl.interop import EMPTY_SCENE_LINE, ExportConfig, export_kitti, import_kitti_predictions
-from ss3dctl.progress import set_quiet
+from ss3dctl.tables.dataset import read_boxes
+from ss3dctl.kitti.interop import EMPTY_SCENE_LINE, ExportConfig, export_kitti, import_kitti_predictions
+from ss3dctl.engine.progress import set_quiet
 
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 WIDTH, HEIGHT = 1242, 375
@@ -264,7 +264,7 @@ def check_export(root: Path, dataset: Path, fov: str = "camera") -> dict:
 
 def check_round_trip(tmp_path: Path, exp: Export, dataset: Path) -> int:
     """ingest kitti of the export gives back the written boxes; their result files import back too."""
-    from ss3dctl.datasets.kitti import ingest_kitti
+    from ss3dctl.kitti.ingest import ingest_kitti
     from ss3dctl.geometry.boxes import wrap_angle
     from ss3dctl.tables.predictions import load_predictions
 
@@ -306,7 +306,7 @@ def check_round_trip(tmp_path: Path, exp: Export, dataset: Path) -> int:
 
 @pytest.fixture
 def real_dataset(shared_data, tmp_path):
-    from ss3dctl.datasets.kitti import ingest_kitti
+    from ss3dctl.kitti.ingest import ingest_kitti
 
     samples = shared_data / "kitti-object-samples"
     if not samples.is_dir():
@@ -337,7 +337,7 @@ def test_real_frames_difficulty_and_layout(tmp_path, real_dataset, shared_data):
 
 def test_frame_without_class_objects_is_not_empty(tmp_path, shared_data):
     """Frame 000001 reduced to its Truck and DontCare lines, and a frame with no line at all."""
-    from ss3dctl.datasets.kitti import ingest_kitti
+    from ss3dctl.kitti.ingest import ingest_kitti
 
     samples = shared_data / "kitti-object-samples" / "training"
     if not samples.is_dir():
@@ -422,7 +422,7 @@ def test_composed_scenes(tmp_path):
     assert summary["fields_from_table"] == m["class_boxes"] > 0 and summary["fields_computed"] == 0
     assert m["class_boxes"] + m["left_out"] == len(table)
     # The difficulty the files give equals the one the export computed from its own fields.
-    from ss3dctl.kitti_fields import computed_fields
+    from ss3dctl.kitti.fields import computed_fields
 
     agree = total = 0
     for name, objs in exp.labels.items():
@@ -437,7 +437,7 @@ def test_composed_scenes(tmp_path):
 
 
 def exp_calib(root: Path, name: str):
-    from ss3dctl.eval.kitti_format import read_calib
+    from ss3dctl.kitti.format import read_calib
 
     return read_calib(root / "training" / "calib" / f"{name}.txt")
 
@@ -509,7 +509,7 @@ def test_files_follow_the_umask(tmp_path, toy_data_dir, umask):
 
 
 def test_val_fraction_is_order_free_and_groups_sequences():
-    from ss3dctl.interop import fraction_split
+    from ss3dctl.kitti.interop import fraction_split
 
     ids = [f"s{i}" for i in range(20)]
     a = fraction_split(ids, ["x"] * 20, 0.25)

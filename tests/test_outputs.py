@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from ss3dctl.cli import main
-from ss3dctl.dataset import read_boxes
+from ss3dctl.tables.dataset import read_boxes
 
 
 def invoke(*args):
@@ -28,7 +28,7 @@ def one_error_line(result) -> str:
 @pytest.fixture
 def kitti_dirs(tmp_path, toy_data_dir):
     """KITTI label and result folders of the toy dataset (eval --format kitti needs nothing else)."""
-    from ss3dctl.interop import DEFAULT_CALIB, kitti_lines
+    from ss3dctl.kitti.interop import DEFAULT_CALIB, kitti_lines
 
     labels, results = tmp_path / "labels", tmp_path / "results"
     labels.mkdir()
@@ -98,7 +98,7 @@ def test_init_density_refuses_an_existing_file_and_a_dataset(tmp_path, toy_data_
 
 
 def test_another_tools_manifest_is_no_dataset(tmp_path):
-    from ss3dctl.outputs import check_file_output
+    from ss3dctl.engine.outputs import check_file_output
 
     (tmp_path / "manifest.json").write_text(json.dumps({"name": "a web app"}))
     assert check_file_output(tmp_path / "ap.json") == tmp_path / "ap.json"
@@ -125,7 +125,7 @@ def test_a_missing_dependency_is_one_line_and_exit_2(tmp_path, toy_data_dir, mon
     def no_scipy(*args, **kwargs):
         raise ModuleNotFoundError("No module named 'scipy'", name="scipy")
 
-    monkeypatch.setattr("ss3dctl.viz3d.scene_geometry", no_scipy)
+    monkeypatch.setattr("ss3dctl.viz.mesh.scene_geometry", no_scipy)
     r = invoke("view", toy_data_dir, "--out", tmp_path / "x.glb")
     assert r.exit_code == 2
     assert "a dependency is missing (No module named 'scipy')" in one_error_line(r)

@@ -8,12 +8,12 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from ss3dctl.dataset import iter_scenes, read_boxes
+from ss3dctl.tables.dataset import iter_scenes, read_boxes
 from ss3dctl.geometry.boxes import points_to_box_frame, wrap_angle
 from ss3dctl.geometry.inside import points_in_boxes
 from ss3dctl.geometry.iou import iou3d_pairs
-from ss3dctl.progress import set_quiet
-from ss3dctl.shards import read_table
+from ss3dctl.engine.progress import set_quiet
+from ss3dctl.engine.shards import read_table
 from ss3dctl.steps.refine_temporal import TO_MEDIAN, TO_TRACK, RefineConfig, refine_temporal
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.tables.common import SOURCE_PSEUDO, boxes_from_table, conform

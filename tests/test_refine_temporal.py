@@ -9,16 +9,16 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from ss3dctl.bank_accuracy import bank_accuracy
-from ss3dctl.dataset import iter_scenes, read_boxes, write_dataset
+from ss3dctl.run.bank_quality import bank_accuracy
+from ss3dctl.tables.dataset import iter_scenes, read_boxes, write_dataset
 from ss3dctl.errors import InputError, StepOrderError
 from ss3dctl.geometry.boxes import points_to_box_frame
 from ss3dctl.geometry.inside import points_in_boxes
 from ss3dctl.geometry.iou import iou3d_pairs
-from ss3dctl.progress import set_quiet
+from ss3dctl.engine.progress import set_quiet
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.tables.common import SOURCE_PSEUDO, conform
-from ss3dctl.shards import StepOutput, read_table
+from ss3dctl.engine.shards import StepOutput, read_table
 from ss3dctl.tables.common import boxes_from_table
 from ss3dctl.steps.refine_temporal import TO_ANNOTATION, RefineConfig, refine_temporal
 from ss3dctl.tracking import TrackerConfig, boxes_to_world, fit_box, link_tracks

@@ -45,10 +45,10 @@ def build_workspace(root: Path) -> Path:
 
     from conftest import toy_dataset
     from ss3dctl.cli import main
-    from ss3dctl.dataset import read_boxes, write_dataset
+    from ss3dctl.tables.dataset import read_boxes, write_dataset
     from ss3dctl.detector.fit import TrainConfig
     from ss3dctl.geometry.augment import scene_augment
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.engine.shards import StepOutput
 
     root = Path(root)
     scenes, boxes = toy_dataset(n_scenes=6)
@@ -374,7 +374,7 @@ def run_case(case: FaultCase, workspace: Path, scratch: Path) -> Outcome:
     from click.testing import CliRunner
 
     from ss3dctl.cli import main
-    from ss3dctl.progress import set_quiet
+    from ss3dctl.engine.progress import set_quiet
 
     ws, out = Path(scratch) / "ws", Path(scratch) / "out"
     for folder in (ws, out):
@@ -407,7 +407,7 @@ CASES = list(fault_cases())
 
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
-    from ss3dctl.progress import set_quiet
+    from ss3dctl.engine.progress import set_quiet
 
     set_quiet(True)
     yield build_workspace(tmp_path_factory.mktemp("reliability"))

@@ -174,7 +174,7 @@ class _Page(HTMLParser):
 def test_review_page_table_and_rerun(trained, tmp_path):
     import pyarrow.parquet as pq
 
-    from ss3dctl.shards import read_table, verify_folder
+    from ss3dctl.engine.shards import read_table, verify_folder
 
     data, model = trained
     out = tmp_path / "rev"
@@ -203,7 +203,7 @@ def test_review_page_table_and_rerun(trained, tmp_path):
 
 @pytest.mark.slow
 def test_review_of_a_bank(trained, tmp_path):
-    from ss3dctl.shards import read_table
+    from ss3dctl.engine.shards import read_table
     from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
 
     data, model = trained
@@ -261,7 +261,7 @@ def test_checkpoint_for_other_data(toy_data_dir, tmp_path):
 def test_bank_of_other_scenes(toy_data_dir, tmp_path):
     from ss3dctl.detector.base import build_detector
     from ss3dctl.tables.bank import bank_to_table
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.engine.shards import StepOutput
 
     model = tmp_path / "m.pt"
     build_detector("pillars", size="micro", point_bucket=4096).save(model)

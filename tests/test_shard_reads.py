@@ -13,9 +13,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from helpers import predictions_table, write_manifest
-from ss3dctl.dataset import read_boxes
+from ss3dctl.tables.dataset import read_boxes
 from ss3dctl.geometry.augment import GlobalAugment
-from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
+from ss3dctl.engine.shards import StepOutput, list_shards, read_shard, read_table
 from ss3dctl.steps.break_background import BackgroundConfig, BreakBackgroundStep, break_background
 from ss3dctl.steps.compose import ComposeConfig, ComposeStep, compose
 from ss3dctl.steps.mine import MineConfig, MineStep, init_density, mine
@@ -67,19 +67,19 @@ class ReadLog:
 
     def __init__(self, monkeypatch, steps):
         import ss3dctl.tables.predictions
-        import ss3dctl.shards
+        import ss3dctl.engine.shards
         import ss3dctl.steps.break_background
         import ss3dctl.steps.compose
 
         self.calls: list[tuple[int | None, Path, tuple | None]] = []
         self.task: int | None = None
-        real = ss3dctl.shards.read_shard
+        real = ss3dctl.engine.shards.read_shard
 
         def logged(path, table, columns=None):
             self.calls.append((self.task, Path(path), None if columns is None else tuple(columns)))
             return real(path, table, columns)
 
-        for module in (ss3dctl.shards, ss3dctl.tables.predictions, ss3dctl.steps.break_background, ss3dctl.steps.compose):
+        for module in (ss3dctl.engine.shards, ss3dctl.tables.predictions, ss3dctl.steps.break_background, ss3dctl.steps.compose):
             monkeypatch.setattr(module, "read_shard", logged)
         for cls, method in steps:
             original = getattr(cls, method)
@@ -170,7 +170,7 @@ def test_compose_loads_the_pool_once_and_prepare_reads_no_points(tmp_path, spars
 
 def test_sampling_reads_no_point_count_per_scene():
     """The pool's point counts are computed once; a draw touches only the pasted instances' points."""
-    from ss3dctl.gt_sampling import InstancePool, SamplingConfig, sample_into_scene
+    from ss3dctl.mining.gt_sampling import InstancePool, SamplingConfig, sample_into_scene
 
     class Watched(list):
         touched = 0

@@ -12,10 +12,10 @@ import pytest
 from ss3dctl.tables import common as schema
 from ss3dctl.tables.boxes import BOXES
 from ss3dctl.tables.registry import TABLES
-from ss3dctl.dataset import read_boxes, read_scenes, scene_shards
+from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_shards
 from ss3dctl.errors import InputError, SchemaError
 from ss3dctl.tables.boxes import boxes_to_table, make_boxes
-from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table, table_dir, write_parquet
+from ss3dctl.engine.shards import StepOutput, list_shards, read_shard, read_table, table_dir, write_parquet
 from ss3dctl.tables.common import points_from_arrow, points_to_arrow
 
 
@@ -154,7 +154,7 @@ def test_schemas_folder_matches_code():
 
 
 def test_atomic_write_removes_what_a_killed_writer_left(tmp_path):
-    from ss3dctl.shards import atomic_write_json
+    from ss3dctl.engine.shards import atomic_write_json
 
     stale = tmp_path / ".d0.json.x1y2z3.tmp"
     stale.write_text("half")

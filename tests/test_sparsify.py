@@ -7,13 +7,13 @@ import json
 import numpy as np
 import pytest
 
-from ss3dctl.dataset import read_boxes
+from ss3dctl.tables.dataset import read_boxes
 from ss3dctl.errors import ConfigError
 from ss3dctl.geometry.boxes import points_from_box_frame
 from ss3dctl.geometry.iou import iou3d_pairs
 from ss3dctl.tables.boxes import boxes_from_arrow, make_boxes
 from ss3dctl.tables.common import CLASSES
-from ss3dctl.shards import read_table
+from ss3dctl.engine.shards import read_table
 from ss3dctl.steps.sparsify import SparsifyConfig, perturb_box, select_boxes, sparsify
 
 

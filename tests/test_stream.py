@@ -11,12 +11,12 @@ import pytest
 from click.testing import CliRunner
 
 from ss3dctl.cli import main
-from ss3dctl.dataset import read_boxes, scene_ids
+from ss3dctl.tables.dataset import read_boxes, scene_ids
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.shards import read_table
+from ss3dctl.engine.shards import read_table
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
 from ss3dctl.steps.stream import choose_memory, stream_input, stream_memory
-from ss3dctl.stream import StreamConfig, parse_settings, plan
+from ss3dctl.run.stream import StreamConfig, parse_settings, plan
 
 REPO = Path(__file__).resolve().parents[1]
 

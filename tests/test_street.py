@@ -10,14 +10,14 @@ import pytest
 from click.testing import CliRunner
 
 from ss3dctl.cli import main
-from ss3dctl.dataset import read_boxes, read_scenes, scene_shards
+from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_shards
 from ss3dctl.datasets.street import CONFUSER_KINDS, IGNORED_LABELS, SMALL_CLUTTER_KINDS, bicycle_shape, small_clutter_shape, vehicle_shape, vehicle_size
 from ss3dctl.datasets.synth import LABEL_PAD, SynthConfig, _generate, _render, _street, generate_scenes, synthesize
 from ss3dctl.datasets.world import WORLDS, WorldConfig, world_named
 from ss3dctl.errors import ConfigError
 from ss3dctl.geometry.inside import count_points_in_boxes
 from ss3dctl.geometry.iou import bev_iou
-from ss3dctl.progress import set_quiet
+from ss3dctl.engine.progress import set_quiet
 from ss3dctl.tables.common import CLASSES
 
 STREET = SynthConfig(scenes=10, seed=4, world=WORLDS["street"], azimuth_fov_deg=180.0, scenes_per_shard=5)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from ss3dctl.dataset import read_boxes, read_scenes, scene_shards
+from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_shards
 from ss3dctl.datasets import raycast as rc
 from ss3dctl.datasets.synth import (
     LABEL_PAD,
@@ -28,7 +28,7 @@ from ss3dctl.datasets.world import WorldConfig
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.boxes import points_to_box_frame
 from ss3dctl.geometry.inside import count_points_in_boxes
-from ss3dctl.progress import set_quiet
+from ss3dctl.engine.progress import set_quiet
 from ss3dctl.tables.common import CLASSES
 
 H = 1.73
@@ -310,7 +310,7 @@ def test_synthesize_writes_an_aligned_readable_dataset(tmp_path):
         scenes = read_scenes(path)
         all_ids += [s.scene_id for s in scenes]
         from ss3dctl.tables.boxes import boxes_from_arrow
-        from ss3dctl.shards import read_shard
+        from ss3dctl.engine.shards import read_shard
 
         shard_boxes = boxes_from_arrow(read_shard(out / "boxes" / path.name, "boxes"))
         assert set(shard_boxes.scene_id) <= {s.scene_id for s in scenes}  # aligned shards
@@ -364,7 +364,7 @@ def test_workers_do_not_change_results(tmp_path):
 def test_glb_and_ply_export(tmp_path):
     import trimesh
 
-    from ss3dctl.viz3d import class_meshes, export_scene_mesh
+    from ss3dctl.viz.mesh import class_meshes, export_scene_mesh
 
     (scene,), boxes = generate_scenes(SynthConfig(scenes=1, seed=1), [0])
     glb = export_scene_mesh(scene.points, boxes.boxes, boxes.label, tmp_path / "scene.glb")
@@ -379,7 +379,7 @@ def test_glb_and_ply_export(tmp_path):
     with pytest.raises(InputError):
         export_scene_mesh(scene.points, boxes.boxes, boxes.label, tmp_path / "scene.obj")
     # From a written dataset, by scene id (what `ss3dctl view` does).
-    from ss3dctl.viz3d import export_dataset_scene
+    from ss3dctl.viz.mesh import export_dataset_scene
 
     synthesize(tmp_path / "ds", SynthConfig(scenes=3, seed=1, scenes_per_shard=2))
     out = export_dataset_scene(tmp_path / "ds", "synth-1-000002", tmp_path / "view.glb")

@@ -10,7 +10,7 @@ from ss3dctl.tables import common as schema
 from ss3dctl.tables.boxes import BOXES
 from ss3dctl.errors import SchemaError
 from ss3dctl.tables.boxes import boxes_from_arrow, boxes_to_table, make_boxes
-from ss3dctl.shards import read_shard, write_parquet
+from ss3dctl.engine.shards import read_shard, write_parquet
 
 
 def _boxes(instance_id=None):
@@ -54,7 +54,7 @@ def test_version_2_boxes_without_instance_id_are_refused(tmp_path):
 
 
 def test_pasted_boxes_name_their_bank_instance():
-    from ss3dctl.gt_sampling import InstancePool
+    from ss3dctl.mining.gt_sampling import InstancePool
     from ss3dctl.steps.break_background import bank_boxes
 
     pool = InstancePool(instance_id=np.array(["a/0/r0", "b/2/r1"], dtype=object), scene_id=np.array(["a", "b"], dtype=object),
@@ -93,7 +93,7 @@ def test_pretrain_refuses_an_out_inside_its_input(tmp_path):
     from click.testing import CliRunner
 
     from ss3dctl.cli import main
-    from ss3dctl.shards import StepOutput
+    from ss3dctl.engine.shards import StepOutput
 
     with StepOutput(tmp_path / "ds", "synth") as out:
         out.finish()

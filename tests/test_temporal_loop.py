@@ -1,5 +1,5 @@
 """TEMPORAL=1 in the loop: refine-temporal runs after mine, and its refined bank is what
-break-background, compose and the next round's mine read (make -n; the layout of ss3dctl.layout)."""
+break-background, compose and the next round's mine read (make -n; the layout of ss3dctl.run.layout)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.layout import RunLayout
-from ss3dctl.shards import StepOutput
+from ss3dctl.run.layout import RunLayout
+from ss3dctl.engine.shards import StepOutput
 from test_layout import expected, loop_commands, option, outputs, targets
 
 
@@ -115,7 +115,7 @@ def test_report_and_check_run_read_the_refined_bank(tmp_path):
     _bank_folder(layout.round(2).refined, "refine-temporal", ["a", "b", "c"])
     assert layout.held_bank(2, sparse) == layout.round(2).refined
 
-    from ss3dctl.checks import check_run
+    from ss3dctl.run.checks import check_run
 
     layout.run_json.write_text('{"sparse": "%s"}' % sparse)
     _bank_folder(layout.round(3).mined, "mine", ["a", "b", "c", "d"], round_=3)
@@ -133,7 +133,7 @@ def test_report_and_check_run_read_the_refined_bank(tmp_path):
 
 
 def test_report_measures_the_refined_bank_and_the_bank_as_mined(tmp_path):
-    from ss3dctl.report import build_report, format_rounds
+    from ss3dctl.run.report import build_report, format_rounds
     from ss3dctl.tables.bank import bank_to_table
     from ss3dctl.tables.boxes import boxes_to_table, make_boxes
 

@@ -11,14 +11,14 @@ from click.testing import CliRunner
 
 from helpers import predictions_table, write_predictions
 from ss3dctl.cli import main
-from ss3dctl.dataset import read_boxes, write_dataset
+from ss3dctl.tables.dataset import read_boxes, write_dataset
 from ss3dctl.detector import fit
 from ss3dctl.detector.base import build_detector
 from ss3dctl.detector.fit import TrainConfig
 from ss3dctl.detector.pillars import PillarConfig
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.layout import RunLayout, TrainSource
-from ss3dctl.shards import StepOutput, read_table
+from ss3dctl.run.layout import RunLayout, TrainSource
+from ss3dctl.engine.shards import StepOutput, read_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify

@@ -187,7 +187,7 @@ def test_unique_across_shards():
 
 
 def _dataset_with(tmp_path, name, table) -> Path:
-    from ss3dctl.shards import write_parquet
+    from ss3dctl.engine.shards import write_parquet
 
     write_parquet(tmp_path / "ds" / name / "part-00000.parquet", table, name, "test")
     return tmp_path / "ds"
@@ -195,7 +195,7 @@ def _dataset_with(tmp_path, name, table) -> Path:
 
 def test_read_shard_validates_the_columns_it_reads(tmp_path):
     from ss3dctl.errors import SchemaError
-    from ss3dctl.shards import read_shard
+    from ss3dctl.engine.shards import read_shard
 
     ds = _dataset_with(tmp_path, "bank", _bank_table())
     path = ds / "bank" / "part-00000.parquet"
@@ -209,7 +209,7 @@ def test_read_shard_validates_the_columns_it_reads(tmp_path):
 
 def test_bank_pool_refuses_repeated_instances(tmp_path):
     from ss3dctl.errors import SchemaError
-    from ss3dctl.gt_sampling import InstancePool
+    from ss3dctl.mining.gt_sampling import InstancePool
 
     table = _bank_table()
     assert len(InstancePool.from_bank(table)) == 3

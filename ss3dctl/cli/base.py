@@ -10,7 +10,7 @@ import click
 
 from ss3dctl import __version__
 
-_SAMPLING = "ss3dctl.gt_sampling:SamplingConfig"  # train's and compose's GT-sampling defaults
+_SAMPLING = "ss3dctl.mining.gt_sampling:SamplingConfig"  # train's and compose's GT-sampling defaults
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
@@ -84,7 +84,7 @@ class ConfigDefault:
 def quiet_option(fn):
     def set_quiet(ctx, param, value):
         if value:
-            from ss3dctl.progress import set_quiet as _set
+            from ss3dctl.engine.progress import set_quiet as _set
 
             _set(True)
         return value
@@ -109,7 +109,7 @@ def engine_options(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, workers, executor_kind, ray_address, rank, world_size, **kwargs):
-        from ss3dctl.executor import ExecutorConfig
+        from ss3dctl.engine.executor import ExecutorConfig
 
         kwargs["executor"] = ExecutorConfig(workers=workers, kind=executor_kind, ray_address=ray_address, rank=rank, world_size=world_size)
         return fn(*args, **kwargs)

@@ -27,7 +27,7 @@ def ingest() -> None:
 @engine_options
 def ingest_kitti_cmd(root, out, split, per_shard, executor, force):
     """Ingest a KITTI object ROOT (training/{velodyne|velodyne_reduced,label_2,calib})."""
-    from ss3dctl.datasets.kitti import ingest_kitti
+    from ss3dctl.kitti.ingest import ingest_kitti
 
     summary = ingest_kitti(root, out, split=split, per_shard=per_shard, executor=executor, force=force)
     if not finished(summary):
@@ -115,7 +115,7 @@ def sparsify(in_dir, out, per_scene, strategy, labeled_fraction, noise_ratio, se
 @reports_errors
 def view(dataset, scene_id, out, tables):
     """Draw one scene with its boxes: a BEV PNG, or a GLB/PLY to open in a 3D viewer."""
-    from ss3dctl.views import view_scene
+    from ss3dctl.viz.view import view_scene
 
     path = view_scene(dataset, out, scene_id=scene_id, tables=tables)
     click.echo(f"wrote {path}")

@@ -127,7 +127,7 @@ def eval_cmd(gt, pred, fmt, split, pass_id, json_out, force):
     """KITTI-protocol AP (3D and BEV, R40 and R11, easy/moderate/hard) for Car, Pedestrian, Cyclist."""
     from ss3dctl.eval.entry import evaluate_kitti_dirs, evaluate_dataset
     from ss3dctl.eval.ap import format_table
-    from ss3dctl.outputs import check_file_output
+    from ss3dctl.engine.outputs import check_file_output
 
     if json_out:
         check_file_output(json_out, force)
@@ -137,7 +137,7 @@ def eval_cmd(gt, pred, fmt, split, pass_id, json_out, force):
         results = evaluate_dataset(gt, pred, pass_id=pass_id)
     click.echo(format_table(results))
     if json_out:
-        from ss3dctl.shards import atomic_write_json
+        from ss3dctl.engine.shards import atomic_write_json
 
         atomic_write_json(json_out, results)
         click.echo(f"wrote {json_out}")

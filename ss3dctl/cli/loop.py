@@ -16,7 +16,7 @@ from ss3dctl.cli.base import CONTEXT, ConfigDefault, StepFailed, _SAMPLING, engi
 
 
 _MINE = "ss3dctl.steps.mine:MineConfig"  # mine's defaults
-_CURRICULUM = "ss3dctl.curriculum:DEFAULT_D_MIN"  # d_min per class (mine's and init-density's)
+_CURRICULUM = "ss3dctl.mining.curriculum:DEFAULT_D_MIN"  # d_min per class (mine's and init-density's)
 _CLASS_NAMES = ("Car", "Pedestrian", "Cyclist")  # ss3dctl.tables.common.CLASSES, not imported here (pyarrow at start-up)
 
 
@@ -36,7 +36,7 @@ def d_min_options(fn):
     return wrapper
 
 
-_GUARDS = "ss3dctl.guards:GuardConfig"  # mine's clutter and weak-teacher guards
+_GUARDS = "ss3dctl.mining.guards:GuardConfig"  # mine's clutter and weak-teacher guards
 
 
 def guard_options(fn):
@@ -46,7 +46,7 @@ def guard_options(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from ss3dctl.guards import GuardConfig
+        from ss3dctl.mining.guards import GuardConfig
 
         recall = tuple((c, float(kwargs.pop(n))) for c, n in names.items())
         kwargs["guards"] = GuardConfig(use_clutter_guard=not kwargs.pop("no_clutter_guard"), clutter_z=kwargs.pop("clutter_z"),
@@ -86,8 +86,8 @@ def guard_options(fn):
 @reports_errors
 def init_density_cmd(predictions, dataset, out, min_score, round_, force, workers, executor_kind, ray_address, d_min):
     """d0 per class: mean points in the pretrained detector's boxes (Eq. con:init, once after pretrain)."""
-    from ss3dctl.outputs import check_file_output
-    from ss3dctl.executor import ExecutorConfig
+    from ss3dctl.engine.outputs import check_file_output
+    from ss3dctl.engine.executor import ExecutorConfig
     from ss3dctl.steps.init_density import init_density
 
     check_file_output(out, force)
@@ -135,13 +135,13 @@ def mine(dataset, bank, plain, aug, d0_path, out, round_, total_rounds, no_dlf, 
          down_fraction, revise, revise_iou, retire_after, fuse_twin, d_min, guards, executor, force):
     """Mine confident missing-annotated instances into the bank (Algorithm 2)."""
     from ss3dctl.tables.predictions import teacher_model_id
-    from ss3dctl.guards import guard_lines
+    from ss3dctl.mining.guards import guard_lines
     from ss3dctl.steps.mine import MineConfig, mine as run
 
     config = MineConfig(round=round_, total_rounds=total_rounds, use_dlf=not no_dlf, use_dcs=not no_dcs, use_dcf=not no_dcf, min_score=min_score,
                         max_cls_loss=max_cls_loss, max_reg_loss=max_reg_loss, teacher_id=teacher_model_id(teacher), revise=revise,
                         revise_iou=revise_iou, retire_after=retire_after, fuse_twin=fuse_twin)
-    config = dataclasses.replace(config, d_min=d_min, down_fraction=down_fraction, guards=guards)  # DCF; the guards (ss3dctl.guards)
+    config = dataclasses.replace(config, d_min=d_min, down_fraction=down_fraction, guards=guards)  # DCF; the guards (ss3dctl.mining.guards)
     summary = run(dataset, bank, plain, aug, d0_path, out, config, executor=executor, force=force)
     if not finished(summary):
         return
@@ -226,7 +226,7 @@ def break_background_cmd(dataset, pred, bank, out, round_, margin, score_thresh,
 @engine_options
 def compose(broken, bank, out, round_, variants, seed, min_points, cars, pedestrians, cyclists, executor, force):
     """GT-sample bank instances into broken scenes: confident fully-annotated scenes."""
-    from ss3dctl.gt_sampling import SamplingConfig
+    from ss3dctl.mining.gt_sampling import SamplingConfig
     from ss3dctl.steps.compose import ComposeConfig, compose as run
 
     sampling = SamplingConfig(targets=(("Car", cars), ("Pedestrian", pedestrians), ("Cyclist", cyclists)), min_points=min_points)
@@ -244,14 +244,14 @@ def compose(broken, bank, out, round_, variants, seed, min_points, cars, pedestr
 @reports_errors
 def report(run_dir, dataset):
     """Round table of a run (val AP, bank precision/recall, removal) and its PNGs in RUN/report."""
-    from ss3dctl.report import format_rounds, write_report
+    from ss3dctl.run.report import format_rounds, write_report
 
     result = write_report(run_dir, dataset)
     click.echo(format_rounds(result))
     click.echo(f"wrote {run_dir}/report/report.json and {len(result['pictures'])} pictures")
 
 
-_STREAM = "ss3dctl.stream:StreamConfig"  # the stream's defaults
+_STREAM = "ss3dctl.run.stream:StreamConfig"  # the stream's defaults
 
 
 @main.command(context_settings=CONTEXT)
@@ -271,8 +271,8 @@ _STREAM = "ss3dctl.stream:StreamConfig"  # the stream's defaults
 @reports_errors
 def stream(sparse, val, out, initial, batch_size, memory, rounds, initial_rounds, seed, max_batches, offline, settings):
     """SS3D++ on streaming unlabeled scenes with a bounded memory (paper: the online setting)."""
-    from ss3dctl.progress import is_quiet
-    from ss3dctl.stream import StreamConfig, format_entry, parse_settings, run_stream
+    from ss3dctl.engine.progress import is_quiet
+    from ss3dctl.run.stream import StreamConfig, format_entry, parse_settings, run_stream
 
     config = StreamConfig(initial=initial, batch_size=batch_size, memory=memory, rounds=rounds, initial_rounds=initial_rounds,
                           seed=seed, max_batches=max_batches)
@@ -286,7 +286,7 @@ def stream(sparse, val, out, initial, batch_size, memory, rounds, initial_rounds
 @reports_errors
 def check_run_cmd(run_dir):
     """Verify a run: manifests and checksums, every file's schema, JSON files, checkpoints, a bank that only grows."""
-    from ss3dctl.checks import check_run
+    from ss3dctl.run.checks import check_run
 
     result = check_run(run_dir)
     for problem in result["problems"]:

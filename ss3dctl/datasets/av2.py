@@ -45,15 +45,15 @@ from typing import Sequence
 
 import numpy as np
 
-from ss3dctl.datasets.kitti import check_point_file, read_xyzi_bin, write_frames_shard
+from ss3dctl.kitti.ingest import check_point_file, read_xyzi_bin, write_frames_shard
 from ss3dctl.datasets.stats import stats_of
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, json_digest, run_step
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import PipelineStep, Task, json_digest, run_step
 from ss3dctl.tables.boxes import Boxes, boxes_to_table, check_box_values, make_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, check_scene_points
 from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, validate_values
-from ss3dctl.shards import sha256_file, shard_name
+from ss3dctl.engine.shards import sha256_file, shard_name
 from ss3dctl.tracking import rigid_problem
 
 __all__ = ["STEP", "CATEGORY_CLASS", "av2_difficulty", "read_poses", "read_cuboids", "read_sweep", "log_dirs", "IngestAv2Step", "ingest_av2"]
@@ -365,7 +365,7 @@ def ingest_av2(root: Path, out: Path, per_shard: int = DEFAULT_SCENES_PER_SHARD,
     """Ingest the Argoverse 2 logs under ``root`` into ``out``; returns the summary.
 
     Every label and pose file is checked before anything is written; a rerun keeps every shard whose
-    files are unchanged (:mod:`ss3dctl.pipeline`); ``skipped`` says nothing had to be written.
+    files are unchanged (:mod:`ss3dctl.engine.pipeline`); ``skipped`` says nothing had to be written.
     """
     if int(per_shard) < 1:
         raise ConfigError(f"per_shard must be >= 1, got {per_shard}")

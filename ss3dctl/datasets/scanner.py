@@ -44,20 +44,20 @@ def _sensor_draws(config: SynthConfig, rng: np.random.Generator):
 
 def truncation_of(boxes: np.ndarray) -> np.ndarray:
     """Share of each box outside the synthetic camera's image (KITTI truncation, rounded to 0.01)."""
-    from ss3dctl.kitti_fields import image_extent
+    from ss3dctl.kitti.fields import image_extent
 
     return image_extent(boxes)[1]
 
 
 def difficulty_from(bbox_2d, occlusion_level, truncation) -> np.ndarray:
     """KITTI difficulty of image boxes ``(M, 4)``, occlusion levels and truncations: (M,) int8."""
-    from ss3dctl.kitti_fields import difficulty_of
+    from ss3dctl.kitti.fields import difficulty_of
 
     return difficulty_of(["Car"] * len(np.asarray(truncation).reshape(-1)), bbox_2d, occlusion_level, truncation)
 
 
 def _occlusion_level(occ: np.ndarray, expected: np.ndarray) -> np.ndarray:
-    from ss3dctl.kitti_fields import occlusion_level
+    from ss3dctl.kitti.fields import occlusion_level
 
     return occlusion_level(np.where(expected > 0, occ, np.nan))
 
@@ -139,7 +139,7 @@ def _scan_shapes(
     on_prim = hit >= 0
     obj_hit[on_prim] = owner_of_prim[hit[on_prim]]  # object index, or -1 for clutter
     num_points = count_points_in_boxes(pts, boxes) if len(boxes) else np.zeros(0, np.int32)
-    from ss3dctl.kitti_fields import image_extent
+    from ss3dctl.kitti.fields import image_extent
 
     bbox, trunc = image_extent(boxes)
     occ = np.where(expected > 0, 1.0 - visible / np.maximum(expected, 1), 1.0)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 from typing import Sequence
 
-from ss3dctl.dataset import DatasetStats
+from ss3dctl.tables.dataset import DatasetStats
 from ss3dctl.tables.boxes import Boxes
 
 

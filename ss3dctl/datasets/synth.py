@@ -39,8 +39,8 @@ difficulty -1); objects are placed mostly ahead, a few behind (those are truncat
 it includes the few ground points inside the footprint).
 
 Difficulty: KITTI's own rule on KITTI's label fields, seen by the synthetic camera
-(:data:`ss3dctl.kitti_fields.DEFAULT_CALIB`, KITTI's P2 at the LiDAR origin looking along +x), so a
-KITTI export's labels give back the same difficulty (:mod:`ss3dctl.kitti_fields`):
+(:data:`ss3dctl.kitti.fields.DEFAULT_CALIB`, KITTI's P2 at the LiDAR origin looking along +x), so a
+KITTI export's labels give back the same difficulty (:mod:`ss3dctl.kitti.fields`):
 
 - ``occlusion`` fraction = ``1 - visible / expected``, where ``expected`` is the number of rays that
   would hit the object if it were alone in the scene and ``visible`` the number whose closest hit is
@@ -48,7 +48,7 @@ KITTI export's labels give back the same difficulty (:mod:`ss3dctl.kitti_fields`
   1 (< 0.6), 2 (< 0.9), 3 (otherwise, or no ray reaches it).
 - ``truncation`` = share of the box outside the camera image, ``bbox_2d`` = the projected box clipped
   to the 1242x375 image (both rounded to 0.01 as label files write them).
-- ``difficulty`` = :func:`ss3dctl.eval.kitti_format.kitti_difficulty` of ``y2 - y1``, level and truncation:
+- ``difficulty`` = :func:`ss3dctl.kitti.format.kitti_difficulty` of ``y2 - y1``, level and truncation:
   easy > 40 px, level 0, truncation <= 0.15; moderate > 25 px, level <= 1, <= 0.30; hard > 25 px,
   level <= 2, <= 0.50; -1 otherwise (behind or beside the camera, too occluded, too small).
 
@@ -76,10 +76,10 @@ from ss3dctl.datasets.stats import shard_counts, stats_of
 from ss3dctl.datasets.synth_config import SynthConfig
 from ss3dctl.datasets.world import world_summary
 from ss3dctl.errors import ConfigError
-from ss3dctl.executor import ExecutorConfig
+from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.geometry.boxes import wrap_angle
-from ss3dctl.pipeline import PipelineStep, Task, run_step
-from ss3dctl.shards import shard_name, write_parquet
+from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
+from ss3dctl.engine.shards import shard_name, write_parquet
 from ss3dctl.tables.boxes import Boxes, boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH
 from ss3dctl.tables.scenes import Scene, scenes_to_table
@@ -290,7 +290,7 @@ def synthesize(out: Path, config: SynthConfig, workers: int = 1, executor: Execu
     """Generate ``config.scenes`` scenes into ``out`` (aligned ``scenes``/``boxes`` shards of
     ``config.scenes_per_shard`` scenes, full ground truth in ``boxes``); returns the summary (also
     written to ``out/summary.json``). A rerun keeps every shard made with the same config and
-    redoes the rest (:mod:`ss3dctl.pipeline`); each shard is generated and written by one worker."""
+    redoes the rest (:mod:`ss3dctl.engine.pipeline`); each shard is generated and written by one worker."""
     if not isinstance(config, SynthConfig):
         raise ConfigError(f"synth: config must be a SynthConfig, got {type(config).__name__}")
     executor = executor or ExecutorConfig(workers=int(workers))

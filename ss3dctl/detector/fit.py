@@ -45,10 +45,10 @@ from ss3dctl.detector.base import (
 )
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.augment import AugmentConfig, sample_augment
-from ss3dctl.gt_sampling import DEFAULT_TARGETS
-from ss3dctl.progress import is_quiet
+from ss3dctl.mining.gt_sampling import DEFAULT_TARGETS
+from ss3dctl.engine.progress import is_quiet
 from ss3dctl.tables.common import CLASS_INDEX, CLASSES
-from ss3dctl.shards import atomic_write_json
+from ss3dctl.engine.shards import atomic_write_json
 
 __all__ = [
     "TrainConfig",

@@ -1,7 +1,7 @@
 """Batch inference: scenes shards -> aligned ``predictions`` shards, on the step engine.
 
 :func:`ss3dctl.steps.predict.predict` (``predict(dataset, model, out, config)``) writes ``OUT/predictions/part-NNNNN.parquet`` (one per
-scenes shard, same index) through :mod:`ss3dctl.pipeline` (step ``predict``): shards are keyed by
+scenes shard, same index) through :mod:`ss3dctl.engine.pipeline` (step ``predict``): shards are keyed by
 the checkpoint's and the scenes' content, a rerun recomputes only what changed, a failed run
 leaves nothing of its own; ``--workers``/``--executor ray`` run shards in parallel. With
 ``nonms_out`` one forward pass also gives the no-NMS predictions (``NONMS/predictions``).
@@ -26,13 +26,13 @@ from typing import Sequence
 import numpy as np
 import pyarrow as pa
 
-from ss3dctl.dataset import read_scenes, scene_shards
+from ss3dctl.tables.dataset import read_scenes, scene_shards
 from ss3dctl.detector.base import BaseDetector, Detections, config_to_dict, load_detector, model_id_of
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment
 from ss3dctl.geometry.augment import scene_augment as geometry_scene_augment
-from ss3dctl.pipeline import PipelineStep, Task, cached, file_sha256
-from ss3dctl.shards import shard_name, verify_folder, write_parquet
+from ss3dctl.engine.pipeline import PipelineStep, Task, cached, file_sha256
+from ss3dctl.engine.shards import shard_name, verify_folder, write_parquet
 
 __all__ = ["PredictConfig", "PredictStep", "scene_augment", "detections_table"]
 

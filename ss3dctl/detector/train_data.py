@@ -10,11 +10,11 @@ from typing import Sequence
 
 import numpy as np
 
-from ss3dctl.dataset import boxes_by_scene, read_boxes, read_scenes, scene_shards
+from ss3dctl.tables.dataset import boxes_by_scene, read_boxes, read_scenes, scene_shards
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import GlobalAugment
-from ss3dctl.gt_sampling import InstancePool, SamplingConfig, sample_into_scene
-from ss3dctl.shards import has_table, read_shard
+from ss3dctl.mining.gt_sampling import InstancePool, SamplingConfig, sample_into_scene
+from ss3dctl.engine.shards import has_table, read_shard
 from ss3dctl.tables.common import CLASS_INDEX, CLASSES
 
 __all__ = ["SceneSource", "gt_sample", "read_bank", "training_labels"]
@@ -60,7 +60,7 @@ def read_bank(dataset: Path) -> InstancePool | None:
 
 def gt_sample(points: np.ndarray, boxes: np.ndarray, labels: np.ndarray, pool: InstancePool, counts: Sequence[tuple[str, int]],
               rng: np.random.Generator, min_points: int = 5, scene_id: str | None = None):
-    """GT-sampling (SECOND) through :func:`ss3dctl.gt_sampling.sample_into_scene` on class-index
+    """GT-sampling (SECOND) through :func:`ss3dctl.mining.gt_sampling.sample_into_scene` on class-index
     labels (-1 = don't care, still blocks pasting). Returns ``(points, boxes, labels)``."""
     names = np.array([CLASSES[i] if 0 <= i < len(CLASSES) else "DontCare" for i in labels], dtype=object)
     pasted = sample_into_scene(points, boxes.reshape(-1, 7), names, pool, rng,

@@ -1,3 +1,3 @@
 """Evaluation: KITTI-protocol AP (:mod:`.ap`), its entry points for the CLI and report
 (:mod:`.entry`), and the KITTI text formats and camera/LiDAR conversion every KITTI reader uses
-(:mod:`.kitti_format`)."""
+(:mod:`ss3dctl.kitti.format`)."""

@@ -11,7 +11,7 @@ Protocol
   *strictly greater* than the threshold (devkit ``overlap > min_overlap``). IoUs come from
   :mod:`ss3dctl.geometry.iou` (``iou3d`` / ``bev_iou``) in the LiDAR frame.
 - Difficulty levels easy / moderate / hard = 0 / 1 / 2. A GT row carries ``difficulty`` = the easiest
-  level it qualifies for (-1 = none; :func:`ss3dctl.eval.kitti_format.kitti_difficulty` computes it from a KITTI label). At level
+  level it qualifies for (-1 = none; :func:`ss3dctl.kitti.format.kitti_difficulty` computes it from a KITTI label). At level
   ``L`` a GT of the evaluated class is *valid* iff ``0 <= difficulty <= L``; a GT of the class with
   ``difficulty > L`` or ``-1`` is *ignored*, and so is every GT of the neighbour class (``Van`` for
   ``Car``, ``Person_sitting`` for ``Pedestrian``; label comparison is case-insensitive). An ignored GT
@@ -61,7 +61,7 @@ import numba
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.eval.kitti_format import LEVELS, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
+from ss3dctl.kitti.format import LEVELS, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 
 __all__ = [
     "EvalConfig",

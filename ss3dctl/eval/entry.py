@@ -11,8 +11,8 @@ import numpy as np
 
 from ss3dctl.errors import InputError
 from ss3dctl.eval.ap import EvalConfig, EvalInputError, FrameBoxes, evaluate
-from ss3dctl.eval.kitti_format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty, read_kitti_objects
-from ss3dctl.shards import has_table, read_table, verify_folder
+from ss3dctl.kitti.format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty, read_kitti_objects
+from ss3dctl.engine.shards import has_table, read_table, verify_folder
 
 __all__ = ["evaluate_dataset", "evaluate_kitti_dirs", "frames_from_tables", "ground_truth_table", "read_kitti_label_dir"]
 
@@ -103,7 +103,7 @@ def frames_from_tables(gt_table, pred_table, scene_ids: Sequence[str] | None = N
 
 def _read_kitti_file(path: Path, scene_id: str, with_score: bool) -> FrameBoxes:
     """One label (GT) or result file as a frame: DontCare rows dropped, boxes in the
-    calibration-free LiDAR-like frame (:data:`~ss3dctl.eval.kitti_format.UNCALIBRATED`)."""
+    calibration-free LiDAR-like frame (:data:`~ss3dctl.kitti.format.UNCALIBRATED`)."""
     objects = read_kitti_objects(path, with_score=with_score, ignore_extra=not with_score)
     keep = ~objects.dont_care if len(objects) else np.zeros(0, bool)
     cam = objects.boxes_cam[keep]
@@ -130,8 +130,8 @@ def read_kitti_label_dir(label_dir, split_ids: Sequence | None = None, with_scor
     from ``label_dir/<id>.txt``, one frame per id (``split_ids``, ints are zero-padded to 6 digits;
     default: every ``*.txt`` in the folder, sorted); ``scene_id`` = the id.
 
-    Lines are parsed by :func:`ss3dctl.eval.kitti_format.read_kitti_objects`. Camera boxes are mapped
-    into a LiDAR-like frame without calibration (:data:`~ss3dctl.eval.kitti_format.UNCALIBRATED`, the
+    Lines are parsed by :func:`ss3dctl.kitti.format.read_kitti_objects`. Camera boxes are mapped
+    into a LiDAR-like frame without calibration (:data:`~ss3dctl.kitti.format.UNCALIBRATED`, the
     fixed rotation ``x_l = z_c, y_l = -x_c, z_l = -y_c + h/2``), ``dx, dy, dz = l, w, h``,
     ``heading = -(ry + pi/2)`` wrapped. The true LiDAR frame differs from this one only by a rigid motion (the calibration),
     and IoU is invariant under rigid motions: the (x_c, z_c) ground plane maps to (x_l, y_l) by a

@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.gt_sampling import InstancePool
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, aligned_shards, run_step
+from ss3dctl.mining.gt_sampling import InstancePool
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
 from ss3dctl.tables.boxes import boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
-from ss3dctl.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
+from ss3dctl.engine.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 # Chosen from the removal curve (make bench-removal; README "Measured"): on this detector the paper's
 # 0.01 deletes a quarter of the background for 98.5% removal; 0.1 with a 0.2 m margin removes 98.8% of the

@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.gt_sampling import SamplingConfig, sample_into_scene
-from ss3dctl.pipeline import PipelineStep, Task, cached, run_step
-from ss3dctl.kitti_fields import computed_fields
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.mining.gt_sampling import SamplingConfig, sample_into_scene
+from ss3dctl.engine.pipeline import PipelineStep, Task, cached, run_step
+from ss3dctl.kitti.fields import computed_fields
 from ss3dctl.tables.boxes import boxes_from_arrow, boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.tables.common import SOURCE_SAMPLED
-from ss3dctl.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
+from ss3dctl.engine.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 
 @dataclass(frozen=True)
@@ -77,7 +77,7 @@ class ComposeStep(PipelineStep):
                 for i, (s, b) in enumerate(zip(self.scene_files, self.box_files))]
 
     def run_shard(self, task: Task) -> dict:
-        from ss3dctl.gt_sampling import InstancePool
+        from ss3dctl.mining.gt_sampling import InstancePool
 
         config = self.config
         # The bank resolved (and checked) in prepare; a worker reads its files once, points included.

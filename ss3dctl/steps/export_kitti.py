@@ -1,4 +1,4 @@
-"""``export kitti``: a dataset as a KITTI object root, on the step engine (format: :mod:`ss3dctl.interop`).
+"""``export kitti``: a dataset as a KITTI object root, on the step engine (format: :mod:`ss3dctl.kitti.interop`).
 
 One task per scenes shard: it writes the four files of each of its scenes,
 ``{training|testing}/{velodyne/<id>.bin, calib/<id>.txt, image_2/<id>.png, label_2/<id>.txt}``,
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.interop import (
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.kitti.interop import (
     DEFAULT_CALIB,
     EMPTY_SCENE_LINE,
     SPLIT_FOLDER,
@@ -38,8 +38,8 @@ from ss3dctl.interop import (
     scene_label_lines,
     umask_mode,
 )
-from ss3dctl.pipeline import PipelineStep, Task, aligned_shards, run_step
-from ss3dctl.shards import atomic_write_bytes, list_shards, read_shard, verify_folder
+from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
+from ss3dctl.engine.shards import atomic_write_bytes, list_shards, read_shard, verify_folder
 
 STEP = "export-kitti"
 KITTI_FOLDERS = ("training", "testing")
@@ -102,8 +102,8 @@ class ExportKittiStep(PipelineStep):
         return b.take(np.nonzero([sid in ids for sid in b.scene_id])[0])
 
     def run_shard(self, task: Task) -> dict:
-        from ss3dctl.dataset import read_scenes
-        from ss3dctl.eval.kitti_format import write_calib
+        from ss3dctl.tables.dataset import read_scenes
+        from ss3dctl.kitti.format import write_calib
         from ss3dctl.geometry.augment import scene_augment
 
         config, out = self.config, self.outs[0]

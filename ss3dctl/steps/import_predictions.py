@@ -6,8 +6,8 @@ scenes. A shard's fingerprint covers the content of the scenes shard (each scene
 content of each of its result files and which scene each belongs to, and the settings (round,
 model id, augment seed, x-flip); a rerun reuses only shards whose fingerprint matches. Scenes
 without a result file get no rows. Results are read with the one KITTI parser
-(:func:`ss3dctl.eval.kitti_format.read_kitti_objects`), converted to LiDAR boxes with each
-scene's calib (or :data:`ss3dctl.interop.DEFAULT_CALIB`), classes other than Car, Pedestrian and
+(:func:`ss3dctl.kitti.format.read_kitti_objects`), converted to LiDAR boxes with each
+scene's calib (or :data:`ss3dctl.kitti.interop.DEFAULT_CALIB`), classes other than Car, Pedestrian and
 Cyclist are dropped and counted, and a score outside [0, 1] is refused. With ``augment_seed`` the
 results are on A(P) (``export kitti --augment-seed``) and each box is stored twice: ``augmented``
 as detected and ``original`` mapped back by A's inverse.
@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.errors import InputError
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.interop import DEFAULT_CALIB, read_id_map
-from ss3dctl.pipeline import PipelineStep, Task, run_step
-from ss3dctl.shards import list_shards, read_shard, sha256_file, shard_name, verify_folder, write_parquet
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.kitti.interop import DEFAULT_CALIB, read_id_map
+from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
+from ss3dctl.engine.shards import list_shards, read_shard, sha256_file, shard_name, verify_folder, write_parquet
 from ss3dctl.tables.common import CLASSES
 
 STEP = "import-predictions"
@@ -83,7 +83,7 @@ class ImportPredictionsStep(PipelineStep):
         return out
 
     def run_shard(self, task: Task) -> dict:
-        from ss3dctl.eval.kitti_format import Calib, camera_to_lidar_boxes, read_kitti_objects
+        from ss3dctl.kitti.format import Calib, camera_to_lidar_boxes, read_kitti_objects
         from ss3dctl.geometry.augment import scene_augment
         from ss3dctl.tables.predictions import predictions_to_table
 

@@ -4,7 +4,7 @@ A map over the dataset's scenes shards (points inside the pretrained detector's 
 class in each shard, on any executor) and a reduce to the mean per class, written to one JSON file.
 A class the detector never predicted above ``min_score`` falls back to the mean point count of its
 annotated boxes (the sparse annotations), and one with neither starts at d_min; no d0 is below its
-class's d_min (:func:`ss3dctl.curriculum.floor_d0`), so the curriculum starts at or above where it
+class's d_min (:func:`ss3dctl.mining.curriculum.floor_d0`), so the curriculum starts at or above where it
 ends and never rises. The file records the detector's own mean (``d0_detected``) and where each d0
 came from (``d0_source``).
 """
@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.curriculum import DEFAULT_D_MIN
-from ss3dctl.executor import ExecutorConfig, execute
+from ss3dctl.mining.curriculum import DEFAULT_D_MIN
+from ss3dctl.engine.executor import ExecutorConfig, execute
 from ss3dctl.tables.common import CLASSES
 
 STEP = "init-density"
@@ -37,7 +37,7 @@ def shard_density(task: DensityTask) -> dict:
     from ss3dctl.geometry.inside import count_points_in_boxes
     from ss3dctl.tables.predictions import load_predictions
     from ss3dctl.tables.scenes import scenes_from_arrow
-    from ss3dctl.shards import read_shard
+    from ss3dctl.engine.shards import read_shard
 
     preds = load_predictions(Path(task.predictions), frame="original", round_=task.round, min_score=task.min_score,
                              shards=[Path(p) for p in task.prediction_files])
@@ -58,10 +58,10 @@ def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: fl
                  executor: ExecutorConfig = ExecutorConfig(), d_min=DEFAULT_D_MIN) -> dict:
     """d0 per class: the mean points inside the pretrained detector's boxes (floored, see the module
     docstring); writes ``out_path``."""
-    from ss3dctl.curriculum import check_density_config, floor_d0
-    from ss3dctl.pipeline import aligned_shards
+    from ss3dctl.mining.curriculum import check_density_config, floor_d0
+    from ss3dctl.engine.pipeline import aligned_shards
     from ss3dctl.tables.predictions import scan_predictions
-    from ss3dctl.shards import atomic_write_json, list_shards, read_table, verify_folder
+    from ss3dctl.engine.shards import atomic_write_json, list_shards, read_table, verify_folder
 
     check_density_config(d_min, 1.0)
     d_min = {c: float(v) for c, v in dict(d_min).items()}

@@ -13,7 +13,7 @@ new and is dropped. Three criteria, each switchable for ablations, select among 
   (``fuse_twin``: the candidate's box becomes the mean of r and A^-1(r~));
 - DCF, density-aware curriculum filtering: the candidate must hold at least
   lambda_k(t) = max(d_min, d0 - (d0 - d_min) t / T_down) points, T_down = ``down_fraction`` (4/5)
-  of the rounds, d_min per class; lambda_k never rises (ss3dctl.curriculum.density_threshold).
+  of the rounds, d_min per class; lambda_k never rises (ss3dctl.mining.curriculum.density_threshold).
 
 Each adaptive threshold is capped by an absolute bound (``max_cls_loss``, ``max_reg_loss``): the
 breakpoint follows the teacher's loss distribution, and a weak teacher's distribution is a broad
@@ -23,7 +23,7 @@ augmented twin at IoU >= 0.5. A strong teacher's breakpoints lie below them, so 
 
 Selected instances join the bank with their points in the box frame, the round, the score and each
 criterion's value. Before that the round's teacher re-checks every mined bank instance with the same
-criteria (``revise``, :mod:`ss3dctl.bank_revision`); those it no longer supports are retired, so they
+criteria (``revise``, :mod:`ss3dctl.mining.revision`); those it no longer supports are retired, so they
 no longer block candidates (``retire_after`` > 1: only once that many rounds running have not
 supported them; ``OUT/probation`` holds those still waiting). The bank is append-only: ``OUT/bank``
 holds only this round's instances (shards aligned with the scenes), ``OUT/retired`` this round's
@@ -44,15 +44,15 @@ from ss3dctl.errors import InputError, StepOrderError
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.steps.init_density import init_density  # noqa: F401  (its command's home; kept importable here)
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, json_digest
-from ss3dctl.shards import shard_name
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, json_digest
+from ss3dctl.engine.shards import shard_name
 from ss3dctl.tables.common import boxes_from_table
 
-from ss3dctl.curriculum import DEFAULT_D_MIN, DOWN_FRACTION, check_density_config  # the DCF defaults live there
-from ss3dctl.guards import GuardConfig  # the clutter and weak-teacher guards (issue 9)
-from ss3dctl.bank_revision import count_retired, merge_counts, overlaps_known  # the bank's self-correction (issue 9)
-from ss3dctl.twins import fuse_with_twins, paired_twins  # DCS's pairing with the augmented prediction
+from ss3dctl.mining.curriculum import DEFAULT_D_MIN, DOWN_FRACTION, check_density_config  # the DCF defaults live there
+from ss3dctl.mining.guards import GuardConfig  # the clutter and weak-teacher guards (issue 9)
+from ss3dctl.mining.revision import count_retired, merge_counts, overlaps_known  # the bank's self-correction (issue 9)
+from ss3dctl.mining.twins import fuse_with_twins, paired_twins  # DCS's pairing with the augmented prediction
 
 
 @dataclass(frozen=True)
@@ -70,8 +70,8 @@ class MineConfig:
     bins: int = 20
     d_min: tuple[tuple[str, float], ...] = DEFAULT_D_MIN
     down_fraction: float = DOWN_FRACTION  # T_down = down_fraction * total_rounds
-    guards: GuardConfig = GuardConfig()  # clutter guard and weak-teacher guard (ss3dctl.guards)
-    revise: bool = True  # re-check every mined bank instance with this round's teacher, retire the unsupported (ss3dctl.bank_revision)
+    guards: GuardConfig = GuardConfig()  # clutter guard and weak-teacher guard (ss3dctl.mining.guards)
+    revise: bool = True  # re-check every mined bank instance with this round's teacher, retire the unsupported (ss3dctl.mining.revision)
     revise_iou: float = 0.5  # 3D IoU at which a same-class candidate supports a bank instance
     retire_after: int = 1  # retire an instance once this many rounds running have not supported it (before: on probation)
     fuse_twin: bool = False  # a candidate's box is the mean of the plain box and its back-mapped augmented twin
@@ -146,7 +146,7 @@ def shard_candidates(scenes, plain: dict, aug: dict, config: MineConfig) -> tupl
 
 def select(cand: Candidates, d0: dict[str, float], config: MineConfig) -> tuple[np.ndarray, dict]:
     """Boolean mask of selected candidates and the per-class thresholds/histograms behind it."""
-    from ss3dctl.curriculum import density_schedule, density_threshold, histogram_breakpoint
+    from ss3dctl.mining.curriculum import density_schedule, density_threshold, histogram_breakpoint
 
     labels = np.asarray(cand.label, dtype=object)
     loss = np.asarray(cand.cls_loss, np.float64)
@@ -272,11 +272,11 @@ class MineStep(PipelineStep):
         self.report: dict | None = None
 
     def prepare(self) -> None:
-        from ss3dctl.pipeline import file_sha256
+        from ss3dctl.engine.pipeline import file_sha256
         from ss3dctl.tables.predictions import scan_predictions
-        from ss3dctl.shards import list_shards, verify_folder
+        from ss3dctl.engine.shards import list_shards, verify_folder
         from ss3dctl.steps.break_background import scene_ids_by_shard
-        from ss3dctl.bank_revision import read_probation
+        from ss3dctl.mining.revision import read_probation
         from ss3dctl.tables.bank import resolve_bank
 
         config = self.config
@@ -328,10 +328,10 @@ class MineStep(PipelineStep):
 
     # phase 1 (the candidate phase runs this through pipeline.CandidatePhase)
     def run_candidates(self, task: Task) -> dict:
-        from ss3dctl.guards import annotated_boxes, shard_guard_data, write_guard_data
+        from ss3dctl.mining.guards import annotated_boxes, shard_guard_data, write_guard_data
         from ss3dctl.tables.predictions import load_predictions
         from ss3dctl.tables.scenes import scenes_from_arrow
-        from ss3dctl.shards import read_shard, write_parquet
+        from ss3dctl.engine.shards import read_shard, write_parquet
 
         i, config = task.index, self.config
         ids = read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
@@ -358,8 +358,8 @@ class MineStep(PipelineStep):
 
     # reduce
     def thresholds(self) -> dict:
-        from ss3dctl.guards import read_guard_data, round_guards
-        from ss3dctl.shards import atomic_write_json, read_shard
+        from ss3dctl.mining.guards import read_guard_data, round_guards
+        from ss3dctl.engine.shards import atomic_write_json, read_shard
 
         files = sorted((self.outs[0] / CANDIDATES).glob("part-*.parquet"))
         tables = [read_shard(p, "bank", columns=["scene_id", "label", "cls_loss", "consistency", "num_points"]) for p in files]
@@ -370,16 +370,16 @@ class MineStep(PipelineStep):
         guards = round_guards(cand.label, apply_thresholds(cand, report, self.config), lambda_u,
                               [read_guard_data(p.with_suffix(".guard.npz")) for p in files], report, self.config.guards)
         atomic_write_json(self.outs[0] / "thresholds.json", {"round": self.config.round, "classes": report, "guards": guards})
-        from ss3dctl.viz import mining_histograms_png
+        from ss3dctl.viz.bev import mining_histograms_png
 
         mining_histograms_png(report, self.outs[0] / "histograms.png", CLASSES)
         return report
 
     # phase 2
     def run_shard(self, task: Task) -> dict:
-        from ss3dctl.guards import guard_counts, guard_keep, read_guard_data
+        from ss3dctl.mining.guards import guard_counts, guard_keep, read_guard_data
         from ss3dctl.tables.common import conform
-        from ss3dctl.shards import read_shard, write_parquet
+        from ss3dctl.engine.shards import read_shard, write_parquet
 
         config = self.config
         cand_path = self.outs[0] / CANDIDATES / shard_name(task.index)
@@ -431,7 +431,7 @@ class MineStep(PipelineStep):
     def _revise(self, previous, cand: Candidates, supported: np.ndarray):
         """Which of ``previous`` (the shard's active bank) this round retires, and their ``retired`` rows
         (none with ``revise`` off; a class the weak-teacher guard withholds is not revised)."""
-        from ss3dctl.bank_revision import criterion_failures, revise_instances
+        from ss3dctl.mining.revision import criterion_failures, revise_instances
 
         config = self.config
         skip = tuple(CLASSES) if not config.revise else tuple(
@@ -442,7 +442,7 @@ class MineStep(PipelineStep):
 
     def finalize(self, counts: list[dict]) -> dict:
         from ss3dctl.configs import config_to_dict
-        from ss3dctl.guards import guard_summary
+        from ss3dctl.mining.guards import guard_summary
         from ss3dctl.tables.bank import write_base
 
         write_base(self.outs[0], self.bank, self.resolved.digest)  # this bank = the bank it grew from + bank/ - retired/
@@ -467,7 +467,7 @@ class MineStep(PipelineStep):
             "bank_after": sum(c["bank_after"] for c in counts),
             "thresholds": {c: {"lambda_u": report[c]["dlf"]["lambda_u"], "lambda_v": report[c]["dcs"]["lambda_v"],
                                "lambda_k": report[c]["dcf"]["lambda_k"]} for c in CLASSES},
-            "guards": guard_summary(report, [c["guards"] for c in counts]),  # ss3dctl.guards
+            "guards": guard_summary(report, [c["guards"] for c in counts]),  # ss3dctl.mining.guards
             "config": config_to_dict(self.config),  # what a replay of this round needs (bench/bench_guards.py)
         }
 
@@ -478,11 +478,11 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
     import shutil
     import time
 
-    from ss3dctl.pipeline import finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
+    from ss3dctl.engine.pipeline import finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
 
     t0 = time.perf_counter()
     if executor.kind == "ray":
-        from ss3dctl.executor import require_ray
+        from ss3dctl.engine.executor import require_ray
 
         require_ray()
     step = MineStep(dataset, bank, plain_pred, aug_pred, d0_path, out_dir, config)

@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 
 from ss3dctl.detector.infer import PredictConfig, PredictStep
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import run_step
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import run_step
 from ss3dctl.steps.break_background import TAU_LOW
 
 __all__ = ["PredictConfig", "predict"]

@@ -21,7 +21,7 @@ from typing import Sequence
 from ss3dctl.detector.fit import TrainConfig
 from ss3dctl.detector.fit import pretrain as fit_pretrain
 from ss3dctl.errors import InputError
-from ss3dctl.shards import list_shards, path_within, read_shard, verify_folder
+from ss3dctl.engine.shards import list_shards, path_within, read_shard, verify_folder
 
 __all__ = ["TrainConfig", "check_training_inputs", "labeled_scenes", "pretrain"]
 

@@ -44,11 +44,11 @@ import numpy as np
 import pyarrow as pa
 
 from ss3dctl.errors import ConfigError, InputError, StepOrderError
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, cached, json_digest, run_step
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import PipelineStep, Task, cached, json_digest, run_step
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
 from ss3dctl.sequence_meta import read_scene_meta
-from ss3dctl.shards import shard_name
+from ss3dctl.engine.shards import shard_name
 from ss3dctl.tracking import TrackerConfig
 
 STEP = "refine-temporal"
@@ -300,7 +300,7 @@ def _sequences(meta: pa.Table, bank: pa.Table) -> list[SequenceInstances]:
 
 def plan_refinement(meta: pa.Table, bank: pa.Table, config: RefineConfig) -> Plan:
     """Track and size-align every sequence of the bank (:func:`refine_sequence` per sequence)."""
-    from ss3dctl.progress import progress
+    from ss3dctl.engine.progress import progress
     from ss3dctl.tables.common import boxes_from_table
 
     n = bank.num_rows
@@ -418,7 +418,7 @@ class RefineTemporalStep(PipelineStep):
         self.round = config.round
 
     def prepare(self) -> None:
-        from ss3dctl.shards import verify_folder
+        from ss3dctl.engine.shards import verify_folder
         from ss3dctl.tables.bank import resolve_bank
         from ss3dctl.tracking import ANCHORS
 
@@ -457,7 +457,7 @@ class RefineTemporalStep(PipelineStep):
 
     def run_shard(self, task: Task) -> dict:
         from ss3dctl.tables.scenes import scenes_from_arrow
-        from ss3dctl.shards import read_shard, write_parquet
+        from ss3dctl.engine.shards import read_shard, write_parquet
         bank = cached(("bank", self.bank_digest), lambda: self.resolved.table())
         rows, plan = self.shard_rows[task.index], self.shard_plans[task.index]
         part = bank.take(pa.array(rows, pa.int64()))

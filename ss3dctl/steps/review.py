@@ -28,7 +28,7 @@ difficulty) and no ``missing`` items are listed. All scores lie in [0, 1]; rank 
 (ties by item id).
 
 Outputs: ``OUT/review/part-00000.parquet`` (every item, ranked), ``OUT/index.html`` and
-``OUT/items/<item_id>.png`` for the top ``top`` items (:mod:`ss3dctl.review_page`), summary.json.
+``OUT/items/<item_id>.png`` for the top ``top`` items (:mod:`ss3dctl.viz.review_page`), summary.json.
 Two phases on the step engine (like ``mine``): per scenes shard, inference and the shard's items
 (``OUT/_candidates``, ranked within each scene; removed at the end); then one task ranks them and draws the page.
 """
@@ -47,11 +47,11 @@ import numpy as np
 import pyarrow as pa
 
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, cached, file_sha256
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, cached, file_sha256
 from ss3dctl.tables.common import BOX_COLUMNS, CLASSES
 from ss3dctl.tables.review import REVIEW_REASONS
-from ss3dctl.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
+from ss3dctl.engine.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
 
 STEP = "review"
 RANKED = f"review/{shard_name(0)}"
@@ -394,7 +394,7 @@ class ReviewStep(PipelineStep):
         return Task(0, tuple((0, rel) for rel in sorted(files)), params=keys)
 
     def run_shard(self, task: Task) -> dict:
-        from ss3dctl.review_page import write_page
+        from ss3dctl.viz.review_page import write_page
 
         table = self.ranked  # set by rank_task, in this process
         write_parquet(self.outs[0] / RANKED, table, "review", STEP)
@@ -418,11 +418,11 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
            executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
     """Rank suspected label errors of ``dataset`` (or of ``bank``'s instances); returns the summary."""
     from ss3dctl.detector.base import resolve_device
-    from ss3dctl.pipeline import StepRun, finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
+    from ss3dctl.engine.pipeline import StepRun, finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
 
     t0 = time.perf_counter()
     if executor.kind == "ray":
-        from ss3dctl.executor import require_ray
+        from ss3dctl.engine.executor import require_ray
 
         require_ray()
     step = ReviewStep(dataset, model, out, config, bank, resolve_device(device))

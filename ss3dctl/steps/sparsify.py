@@ -36,9 +36,9 @@ from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, check_box_values
 from ss3dctl.tables.scenes import scenes_from_arrow
 from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE, check_unique_across
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, run_step
-from ss3dctl.shards import REF_FILE, atomic_write_json, list_shards, read_shard, shard_name, verify_folder, write_parquet
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
+from ss3dctl.engine.shards import REF_FILE, atomic_write_json, list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 STRATEGIES = ("random", "easy", "hard")
 NOISE_IOU_RANGE = (0.45, 0.55)

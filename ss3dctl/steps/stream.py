@@ -29,9 +29,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ss3dctl.errors import InputError
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, aligned_shards, run_step
-from ss3dctl.shards import atomic_write_json, has_table, list_shards, read_shard, shard_name, verify_folder, write_parquet
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
+from ss3dctl.engine.shards import atomic_write_json, has_table, list_shards, read_shard, shard_name, verify_folder, write_parquet
 from ss3dctl.tables.common import CLASSES, conform
 
 TABLES = ("scenes", "boxes", "gt_boxes", "bank")
@@ -107,7 +107,7 @@ class StreamInputStep(PipelineStep):
         self.per_shard = per_shard
 
     def prepare(self) -> None:
-        from ss3dctl.layout import read_json
+        from ss3dctl.run.layout import read_json
 
         self.origins = {"source": _Origin(self.source)}
         if self.memory is not None:

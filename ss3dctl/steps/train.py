@@ -5,7 +5,7 @@ refused before the training loop of :mod:`ss3dctl.detector.fit` runs. A round tr
 epochs at a lower rate than pretraining: :data:`ROUND_TRAINING` holds those defaults (the CLI's and
 ``pipelines/defaults.mk``'s), everything else is :class:`~ss3dctl.detector.fit.TrainConfig`'s.
 
-What a round trains on is its :class:`RoundInput` ``source`` (a :class:`~ss3dctl.layout.TrainSource`,
+What a round trains on is its :class:`RoundInput` ``source`` (a :class:`~ss3dctl.run.layout.TrainSource`,
 ``TRAIN_SOURCE`` of the loop):
 
 - ``composed``: compose's fixed variants, as they are (no GT-sampling here: they hold no bank);
@@ -25,8 +25,8 @@ from typing import Sequence
 from ss3dctl.detector.fit import TrainConfig
 from ss3dctl.detector.fit import train as fit_train
 from ss3dctl.errors import ConfigError, InputError
-from ss3dctl.layout import TrainSource
-from ss3dctl.shards import path_within, verify_folder
+from ss3dctl.run.layout import TrainSource
+from ss3dctl.engine.shards import path_within, verify_folder
 from ss3dctl.steps.pretrain import check_training_inputs
 
 __all__ = ["ROUND_INPUT", "ROUND_TRAINING", "RoundInput", "TrainConfig", "TrainSource", "train"]

@@ -156,7 +156,7 @@ class ResolvedBank:
     def _read(self, files, columns=None, scene_ids=None) -> pa.Table:
         import pyarrow.compute as pc
 
-        from ss3dctl.shards import read_shard
+        from ss3dctl.engine.shards import read_shard
         from ss3dctl.tables.common import conform
 
         cols = None if columns is None else list(dict.fromkeys([*columns, "instance_id", *(["scene_id"] if scene_ids is not None else [])]))
@@ -190,7 +190,7 @@ class ResolvedBank:
 
     def retirements(self) -> pa.Table:
         """Every retirement of the chain (the ``retired`` table of each level, oldest first)."""
-        from ss3dctl.shards import read_shard
+        from ss3dctl.engine.shards import read_shard
         from ss3dctl.tables.retired import RETIRED
 
         parts = [read_shard(p, "retired") for level in self.levels for p in level.retired]
@@ -227,7 +227,7 @@ def write_base(out: Path, base: Path, digest: str) -> Path:
     """``OUT/bank/_base.json``: the bank of ``out`` grew from the bank of ``base`` (whose resolved digest is ``digest``)."""
     import os
 
-    from ss3dctl.shards import atomic_write_json
+    from ss3dctl.engine.shards import atomic_write_json
 
     path = Path(out) / "bank" / BASE_FILE
     atomic_write_json(path, {"dataset": os.path.relpath(Path(base).resolve(), Path(out).resolve()), "digest": digest})
@@ -256,8 +256,8 @@ def chain_digest(chain: list[Path], rehash: bool = True) -> str:
     import json
 
     from ss3dctl.errors import StaleBaseError
-    from ss3dctl.pipeline import json_digest
-    from ss3dctl.shards import verify_folder
+    from ss3dctl.engine.pipeline import json_digest
+    from ss3dctl.engine.shards import verify_folder
 
     digest = None
     for k, folder in enumerate(chain):
@@ -296,7 +296,7 @@ def resolve_bank(bank_dir: Path, scene_files=None, shard_ids: list[list[str]] | 
     import pyarrow.compute as pc
 
     from ss3dctl.errors import InputError
-    from ss3dctl.shards import list_shards, read_shard
+    from ss3dctl.engine.shards import list_shards, read_shard
     from ss3dctl.tables.common import SOURCE_SPARSE, check_unique_across
     from ss3dctl.tables.registry import TABLES
 

@@ -181,7 +181,7 @@ def schema_as_json(name: str) -> str:
 # ---------------------------------------------------------------- value rules (validated on every read)
 #
 # Arrow types say what a column holds; these rules say which values are sane. Every shard read through
-# ss3dctl.shards.read_shard is checked with validate_values (on the columns that were read), and a
+# ss3dctl.engine.shards.read_shard is checked with validate_values (on the columns that were read), and a
 # violation is one SchemaError line: "<file>: row <i> (scene '<id>'): dx is NaN". Rows count from 0
 # within the file.
 

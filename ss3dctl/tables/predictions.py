@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ss3dctl.errors import InputError
-from ss3dctl.shards import list_shards, read_shard, shard_meta
+from ss3dctl.engine.shards import list_shards, read_shard, shard_meta
 from ss3dctl.tables.common import box_columns, boxes_from_table
 from ss3dctl.tables.common import BOX_RANGES, CLASSES, FRAMES, NON_NEGATIVE, UNIT, TableRules, _box_fields
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from ss3dctl.errors import InputError
 from ss3dctl.tables.scenes import scenes_from_arrow
-from ss3dctl.shards import has_table, list_shards, read_shard, read_table, verify_folder
+from ss3dctl.engine.shards import has_table, list_shards, read_shard, read_table, verify_folder
 from ss3dctl.tables.common import boxes_from_table
 
 LINESTYLES = {"boxes": "-", "gt_boxes": ":", "predictions": "--"}
@@ -27,7 +27,7 @@ def find_scene(dataset: Path, scene_id: str | None):
 
 
 def view_scene(dataset: Path, out: Path, scene_id: str | None = None, tables: Sequence[str] = ("boxes",)) -> Path:
-    from ss3dctl.viz import BoxLayer, bev_png
+    from ss3dctl.viz.bev import BoxLayer, bev_png
 
     dataset, out = Path(dataset), Path(out)
     verify_folder(dataset)  # a half-written or foreign folder is refused, as every step does
@@ -49,7 +49,7 @@ def view_scene(dataset: Path, out: Path, scene_id: str | None = None, tables: Se
     if suffix == ".png":
         return bev_png(out, scene.points, layers, title=f"{dataset.name}: {scene.scene_id}")
     if suffix in (".glb", ".ply"):
-        from ss3dctl.viz3d import export_scene_mesh
+        from ss3dctl.viz.mesh import export_scene_mesh
 
         boxes = np.concatenate([l.boxes for l in layers]) if layers else np.zeros((0, 7))
         labels = [lbl for l in layers for lbl in l.labels]

@@ -1,6 +1,6 @@
 """Bank box accuracy against the hidden truth, for the with/without ``refine-temporal`` measurement.
 
-Run: ``python bench/bank_accuracy.py --gt SPARSE BANK_DIR [BANK_DIR ...] [--json OUT.json]``, e.g. the
+Run: ``python bench/bank_breakdown.py --gt SPARSE BANK_DIR [BANK_DIR ...] [--json OUT.json]``, e.g. the
 mined bank of a round and the refined bank made from it (``RUN/round-03/mined`` and
 ``RUN/round-03/refined``). Per bank and class: mined (pseudo) instances, mean 3D IoU of the correct
 ones, precision; and over the whole bank (annotations included) precision and recall, as
@@ -22,8 +22,8 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from ss3dctl.bank_accuracy import bank_accuracy  # noqa: E402
-from ss3dctl.dataset import read_boxes  # noqa: E402
+from ss3dctl.run.bank_quality import bank_accuracy  # noqa: E402
+from ss3dctl.tables.dataset import read_boxes  # noqa: E402
 from ss3dctl.tables.common import CLASSES  # noqa: E402
 from ss3dctl.tables.bank import read_bank_table  # noqa: E402
 
@@ -44,7 +44,7 @@ def accuracy_by_value(bank_dir: Path, sparse: Path, round_: int) -> dict:
     import numpy as np
     import pyarrow as pa
 
-    from ss3dctl.bank_accuracy import instance_kind_list
+    from ss3dctl.run.bank_quality import instance_kind_list
 
     gt = read_boxes(sparse, "gt_boxes")
     bank = read_bank_table(bank_dir)

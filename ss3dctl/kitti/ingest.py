@@ -9,11 +9,11 @@ Layout read (``ROOT`` may be the object root or its ``training/`` folder itself)
 Camera labels become LiDAR boxes (ARCHITECTURE.md): the bottom centre goes rect -> LiDAR through the
 inverse of ``R0_rect @ Tr_velo_to_cam`` (4x4 homogeneous), then ``z += h/2``, ``dx, dy, dz = l, w, h``
 and ``heading = wrap(-(ry + pi/2))``; the label/calib parsers and the conversion live in
-:mod:`ss3dctl.eval.kitti_format` (export, import and eval use the same ones).
+:mod:`ss3dctl.kitti.format` (export, import and eval use the same ones).
 
 Every input problem raises a one-line :class:`~ss3dctl.errors.InputError` naming the file (and line).
 Labels, calibs and file sizes of all frames are checked before anything is written; point contents
-are checked while loading, by the step engine (:mod:`ss3dctl.pipeline`), which rolls back what a failed run wrote,
+are checked while loading, by the step engine (:mod:`ss3dctl.engine.pipeline`), which rolls back what a failed run wrote,
 so bad input never leaves partial output.
 """
 
@@ -26,14 +26,14 @@ from typing import Sequence
 import numpy as np
 
 from ss3dctl.errors import ConfigError, InputError, read_text_file
-from ss3dctl.eval.kitti_format import Calib, KittiLabels, camera_to_lidar_boxes, kitti_difficulty, read_calib, read_kitti_objects
+from ss3dctl.kitti.format import Calib, KittiLabels, camera_to_lidar_boxes, kitti_difficulty, read_calib, read_kitti_objects
 from ss3dctl.datasets.stats import shard_counts, stats_of
-from ss3dctl.executor import ExecutorConfig
-from ss3dctl.pipeline import PipelineStep, Task, json_digest, run_step
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.pipeline import PipelineStep, Task, json_digest, run_step
 from ss3dctl.tables.boxes import Boxes, check_box_values, concat_boxes, boxes_to_table, make_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, check_scene_points, scenes_to_table
 from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, validate_values
-from ss3dctl.shards import sha256_file, shard_name, write_parquet
+from ss3dctl.engine.shards import sha256_file, shard_name, write_parquet
 
 __all__ = [
     "STEP",
@@ -297,7 +297,7 @@ def ingest_kitti(
 
     Labels, calibs and file sizes of every frame are checked before anything is written. A rerun
     keeps every shard whose frames' files are unchanged and rewrites the others
-    (:mod:`ss3dctl.pipeline`); ``skipped`` says nothing had to be written.
+    (:mod:`ss3dctl.engine.pipeline`); ``skipped`` says nothing had to be written.
     """
     if int(per_shard) < 1:
         raise ConfigError(f"per_shard must be >= 1, got {per_shard}")

@@ -1,7 +1,7 @@
 """Box accuracy of an instance bank against the hidden truth: evaluation only (the steps never read truth).
 
 For the with/without ``refine-temporal`` measurement of issue 10: mean 3D IoU of the correct
-instances, precision and recall, per class (``bench/bank_accuracy.py`` runs it on two banks).
+instances, precision and recall, per class (``bench/bank_breakdown.py`` runs it on two banks).
 :func:`instance_kinds` sorts instances into correct / misplaced / other class / background (the
 report's breakdown of what a round mined, and of what it retired).
 """
@@ -24,7 +24,7 @@ def bank_accuracy(bank: pa.Table, gt, pseudo_only: bool = False) -> dict:
     instances alone (precision and mean IoU; recall then counts only what they found).
     """
     from ss3dctl.geometry.iou import iou3d
-    from ss3dctl.report import IOU_THRESH
+    from ss3dctl.run.report import IOU_THRESH
     from ss3dctl.tables.common import boxes_from_table
 
     if pseudo_only:
@@ -83,7 +83,7 @@ def instance_kind_list(table: pa.Table, gt) -> list:
     another label; background: overlaps no ground-truth box at all.
     """
     from ss3dctl.geometry.iou import bev_iou, iou3d
-    from ss3dctl.report import IOU_THRESH
+    from ss3dctl.run.report import IOU_THRESH
     from ss3dctl.tables.common import boxes_from_table
 
     boxes = boxes_from_table(table)

@@ -6,7 +6,7 @@ table is the one of that other dataset"; readers follow it. ``sparsify`` uses th
 so point clouds are not copied.
 
 Writes go to a temp file in the same folder and are renamed into place, so a shard file that exists
-is complete. The sharded steps write through the step engine (:mod:`ss3dctl.pipeline`); the
+is complete. The sharded steps write through the step engine (:mod:`ss3dctl.engine.pipeline`); the
 single-process ones (pretrain, train, interop) through :class:`StepOutput`, which removes what *this
 run* wrote if the step fails (files of an earlier complete run are never touched) and writes
 ``manifest.json``. A step reads an input folder only after :func:`verify_folder` found its manifest

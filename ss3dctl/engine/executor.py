@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence, TypeVar
 
 from ss3dctl.errors import ConfigError
-from ss3dctl.progress import progress
+from ss3dctl.engine.progress import progress
 
 Task = TypeVar("Task")
 Result = TypeVar("Result")

@@ -141,7 +141,7 @@ def read_probation(bank_dir, resolved) -> dict[str, dict]:
     from pathlib import Path
 
     from ss3dctl.errors import InputError
-    from ss3dctl.shards import list_shards, read_shard
+    from ss3dctl.engine.shards import list_shards, read_shard
 
     files = list_shards(Path(bank_dir), "probation", required=False)
     if not files:

@@ -16,7 +16,7 @@ scene's calib or :data:`DEFAULT_CALIB` (a KITTI-like camera at the LiDAR origin 
   measures the hidden share by ray casting (rays blocked by nearer objects); for composed scenes,
   which have no rays, :func:`computed_fields` takes the share of the 2D box covered by the 2D boxes
   of nearer objects (by camera distance of the box centre).
-- ``difficulty``: KITTI's rule (:func:`ss3dctl.eval.kitti_format.kitti_difficulty`, the devkit's
+- ``difficulty``: KITTI's rule (:func:`ss3dctl.kitti.format.kitti_difficulty`, the devkit's
   ``clean_data``) on ``y2 - y1``, occlusion and truncation; -1 for labels other than the classes.
 
 Every value is rounded to 0.01 as label files write it, and the difficulty is computed from the
@@ -64,7 +64,7 @@ class KittiFields:
 
 
 def _calib(calib):
-    from ss3dctl.eval.kitti_format import Calib
+    from ss3dctl.kitti.format import Calib
 
     return calib if isinstance(calib, Calib) else Calib.from_dict(calib or DEFAULT_CALIB)
 
@@ -86,7 +86,7 @@ def _project_rect(rect: np.ndarray, p2: np.ndarray) -> np.ndarray:
 
 def image_extent(boxes, calib=None) -> tuple[np.ndarray, np.ndarray]:
     """``(bbox_2d (N, 4), truncation (N,))`` of LiDAR boxes ``(N, 7)``, rounded to 0.01 (module docstring)."""
-    from ss3dctl.eval.kitti_format import lidar_to_rect
+    from ss3dctl.kitti.format import lidar_to_rect
 
     boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
     n = len(boxes)
@@ -171,7 +171,7 @@ def covered_share(bbox_2d, distance) -> np.ndarray:
 
 def difficulty_of(labels, bbox_2d, occlusion, truncation) -> np.ndarray:
     """KITTI difficulty ``(N,) int8`` of label fields; -1 for labels that are not one of the classes."""
-    from ss3dctl.eval.kitti_format import kitti_difficulty
+    from ss3dctl.kitti.format import kitti_difficulty
     from ss3dctl.tables.common import CLASSES
 
     bbox = np.asarray(bbox_2d, np.float64).reshape(-1, 4)
@@ -182,7 +182,7 @@ def difficulty_of(labels, bbox_2d, occlusion, truncation) -> np.ndarray:
 
 def computed_fields(labels, boxes, calib=None) -> KittiFields:
     """Label fields of one scene's LiDAR boxes ``(N, 7)`` without a camera (module docstring)."""
-    from ss3dctl.eval.kitti_format import lidar_to_rect
+    from ss3dctl.kitti.format import lidar_to_rect
 
     boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
     bbox, trunc = image_extent(boxes, calib)

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Callable
 
 from ss3dctl.errors import InputError, SS3DError
-from ss3dctl.layout import RunLayout, read_json
+from ss3dctl.run.layout import RunLayout, read_json
 from ss3dctl.tables.common import CLASSES
 from ss3dctl.tables.registry import TABLES
 
@@ -81,7 +81,7 @@ def _is_step_folder(folder: Path, dirs: list[str], files: list[str]) -> bool:
 def check_manifest(folder: Path) -> list[str]:
     """The problems of ``folder/manifest.json`` against the folder's part files (one line each);
     a manifest that does not parse, or is not one, is an InputError."""
-    from ss3dctl.shards import sha256_file
+    from ss3dctl.engine.shards import sha256_file
 
     path = folder / MANIFEST
     data = read_json(path)
@@ -126,7 +126,7 @@ def _parquet_rows(path: Path) -> int:
 
 def _check_reference(folder: Path, table: str, run: Path, problems: Problems, outside: set[Path]) -> None:
     """A table referenced by ``_ref.json`` exists; a referenced dataset outside the run has a sound manifest."""
-    from ss3dctl.shards import table_dir
+    from ss3dctl.engine.shards import table_dir
 
     target = table_dir(folder, table)
     if not target.is_dir():
@@ -198,7 +198,7 @@ def check_checkpoint(path: Path) -> None:
 
 def check_run(run: Path) -> dict:
     """Check every artifact under ``run``; returns counts and ``problems`` (one line each, all of them)."""
-    from ss3dctl.shards import read_shard
+    from ss3dctl.engine.shards import read_shard
 
     run = Path(run)
     if not run.is_dir():
@@ -246,7 +246,7 @@ def check_run(run: Path) -> dict:
 def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> list[tuple[int, int]]:
     """The sparse dataset of run.json is sound, the bank's history only grows (retired instances
     stay in it) and has unique ids, and every trained round was evaluated."""
-    from ss3dctl.shards import has_table
+    from ss3dctl.engine.shards import has_table
     from ss3dctl.tables.bank import changed_base, resolve_bank
 
     sparse = layout.sparse()

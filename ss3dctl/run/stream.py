@@ -70,8 +70,8 @@ STREAM = StreamConfig()
 
 def plan(sparse: Path, config: StreamConfig) -> tuple[list[str], list[list[str]]]:
     """The initial (labeled) scenes and the batches of unlabeled scenes, in the dataset's order."""
-    from ss3dctl.layout import read_json
-    from ss3dctl.shards import list_shards, read_shard, verify_folder
+    from ss3dctl.run.layout import read_json
+    from ss3dctl.engine.shards import list_shards, read_shard, verify_folder
 
     verify_folder(sparse)
     split = read_json(Path(sparse) / "split.json")
@@ -128,7 +128,7 @@ def run_make(targets: list[str], variables: dict, quiet: bool) -> float:
 
 def final_bank(run: Path, rounds: int, sparse: Path) -> Path:
     """The bank of the last round as the run folder holds it: refined (TEMPORAL=1), else mined, else the input's."""
-    from ss3dctl.layout import RunLayout
+    from ss3dctl.run.layout import RunLayout
 
     r = RunLayout(run).round(rounds)
     for folder in (r.folder / "refined", r.mined):
@@ -149,7 +149,7 @@ def disk_mib(folder: Path) -> float:
 
 
 def moderate_ap(eval_json: Path) -> dict[str, float | None]:
-    from ss3dctl.layout import read_json
+    from ss3dctl.run.layout import read_json
 
     ap = read_json(eval_json)
     return {c: (ap.get(c, {}).get("3d", {}).get("R40", {}).get("moderate") if isinstance(ap, dict) else None) for c in CLASSES}
@@ -179,7 +179,7 @@ class Stream:
         return self.out / "evals" / f"batch-{k:02d}.json"
 
     def load_state(self) -> dict:
-        from ss3dctl.layout import read_json
+        from ss3dctl.run.layout import read_json
 
         config = asdict(self.config)
         key = {"config": config, "sparse": str(self.sparse.resolve()), "val": str(self.val.resolve()), "settings": self.settings}
@@ -201,7 +201,7 @@ class Stream:
 
     def stage(self, k: int, new_ids: list[str]) -> dict:
         """Batch ``k`` (0: the initial stage): input, rounds, memory-k, model-k, evals/batch-k.json."""
-        from ss3dctl.layout import RunLayout
+        from ss3dctl.run.layout import RunLayout
         from ss3dctl.steps.stream import stream_input, stream_memory
 
         t0 = time.time()
@@ -261,7 +261,7 @@ class Stream:
 
 def write_results(out: Path, state: dict, offline: Path | None) -> dict:
     """stream.json (the state, with the offline AP if given) and stream.png."""
-    from ss3dctl.shards import atomic_write_json
+    from ss3dctl.engine.shards import atomic_write_json
 
     state = dict(state)
     if offline is not None:
@@ -275,7 +275,7 @@ def write_results(out: Path, state: dict, offline: Path | None) -> dict:
 
 def plot_stream(state: dict, path: Path) -> Path:
     """Moderate 3D AP R40 per class against the scenes seen; the offline result as dashed lines."""
-    from ss3dctl.viz import CLASS_COLOURS, _pyplot, save_png
+    from ss3dctl.viz.bev import CLASS_COLOURS, _pyplot, save_png
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
@@ -302,7 +302,7 @@ def plot_stream(state: dict, path: Path) -> Path:
 def run_stream(sparse: Path, val: Path, out: Path, config: StreamConfig = STREAM, settings: dict[str, str] | None = None,
                offline: Path | None = None, quiet: bool = True, progress=None) -> dict:
     """Run (or resume) the stream of ``sparse`` into ``out``, AP on ``val``; returns the state (stream.json)."""
-    from ss3dctl.layout import read_json
+    from ss3dctl.run.layout import read_json
 
     if offline is not None:
         read_json(offline)  # a missing or garbled offline eval.json is refused before hours of work

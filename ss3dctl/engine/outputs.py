@@ -1,6 +1,6 @@
 """Single-file outputs (``eval --json FILE``, ``init-density --out FILE``): where they may be written.
 
-A step's folder output is guarded by :class:`ss3dctl.shards.StepOutput`; a single file needs its own
+A step's folder output is guarded by :class:`ss3dctl.engine.shards.StepOutput`; a single file needs its own
 guard: it never replaces an existing file unless asked to (``--force``), and never lands inside a
 dataset or step folder, whose manifest lists exactly what the step wrote (``eval --json
 sp/manifest.json`` once replaced a dataset's manifest).

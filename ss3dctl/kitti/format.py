@@ -170,7 +170,7 @@ def write_calib(path: Path, calib) -> None:
     KITTI tools expect all seven keys; a matrix missing from ``calib`` is written as P2 (for P0, P1,
     P3) or ``[I | 0]`` (Tr_imu_to_velo). The file is written atomically.
     """
-    from ss3dctl.shards import atomic_write_bytes
+    from ss3dctl.engine.shards import atomic_write_bytes
 
     calib = _as_calib(calib)
     lines = []

@@ -317,7 +317,7 @@ def shard_guard_data(scenes, cand_scene_ids, cand_boxes, cand_points, annotated:
 def write_guard_data(path, data: dict) -> None:
     import io
 
-    from ss3dctl.shards import atomic_write_bytes
+    from ss3dctl.engine.shards import atomic_write_bytes
 
     buf = io.BytesIO()
     np.savez(buf, **data)

@@ -18,7 +18,7 @@ Per round t:
   ``seconds``, training's ``train_summary.json``; else the gap between its file times and those of
   the artifact made before it (marked as estimated), else n/a.
 
-The run's folders are those of :mod:`ss3dctl.layout`.
+The run's folders are those of :mod:`ss3dctl.run.layout`.
 
 Writes ``RUN/report/report.json`` and PNGs: ``ap_rounds.png``, ``bank_quality.png``,
 ``stages.png`` (a scene before / after break-background / after compose) and copies nothing else:
@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.bank_accuracy import KINDS, instance_kinds, retired_errors
+from ss3dctl.run.bank_quality import KINDS, instance_kinds, retired_errors
 from ss3dctl.errors import InputError
-from ss3dctl.layout import PRED_PASSES, RunLayout, read_json
+from ss3dctl.run.layout import PRED_PASSES, RunLayout, read_json
 from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE
 
 IOU_THRESH = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
@@ -77,12 +77,12 @@ def bank_quality(bank_table, gt) -> dict:
     return out
 
 
-MINED_KINDS = KINDS  # correct / misplaced / other class / background (ss3dctl.bank_accuracy.instance_kinds)
+MINED_KINDS = KINDS  # correct / misplaced / other class / background (ss3dctl.run.bank_quality.instance_kinds)
 
 
 def mined_errors(bank_table, gt, round_: int) -> dict:
     """The instances a round added to the bank, per class, by kind (``MINED_KINDS``, see
-    :func:`ss3dctl.bank_accuracy.instance_kinds`)."""
+    :func:`ss3dctl.run.bank_quality.instance_kinds`)."""
     added = np.asarray(bank_table.column("round_added").to_numpy()) == round_
     return instance_kinds(bank_table.filter(added), gt)
 
@@ -95,7 +95,7 @@ def removal_stats(sparse: Path, broken: Path, bank_table, gt) -> dict:
     object is treated worse. ``unannotated_points_as_background`` has a fixed denominator, the points
     of every class object without an annotation: the share of them left in the scene without a bank
     box (neither mined nor removed), i.e. what trains as background."""
-    from ss3dctl.dataset import iter_scenes
+    from ss3dctl.tables.dataset import iter_scenes
     from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
     from ss3dctl.geometry.iou import bev_iou
     from ss3dctl.tables.common import boxes_from_table
@@ -154,7 +154,7 @@ def scored_model(val_pred: Path) -> str | None:
 def build_report(run: Path, sparse: Path | None = None) -> dict:
     from ss3dctl.eval.entry import ground_truth_table
     from ss3dctl.tables.boxes import boxes_from_arrow
-    from ss3dctl.shards import has_table
+    from ss3dctl.engine.shards import has_table
     from ss3dctl.tables.bank import read_bank_table
 
     layout = RunLayout(run)
@@ -189,7 +189,7 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
             classes = read_json(r.thresholds).get("classes", {})
             entry["thresholds"] = {c: {k: v for k, v in classes[c].items() if k != "histogram"} for c in CLASSES if c in classes}
         if (r.mined / "summary.json").exists() and "guards" in (mine_summary := read_json(r.mined / "summary.json")):
-            entry["guards"] = mine_summary["guards"]  # what the clutter and weak-teacher guards stopped (ss3dctl.guards)
+            entry["guards"] = mine_summary["guards"]  # what the clutter and weak-teacher guards stopped (ss3dctl.mining.guards)
             if mine_summary.get("retire_after", 1) > 1:  # unsupported but kept: mine --retire-after
                 entry["on_probation"] = mine_summary["on_probation"]
         rounds.append(entry)
@@ -360,7 +360,7 @@ def format_seconds(report: dict) -> list[str]:
 def write_report(run: Path, sparse: Path | None = None) -> dict:
     """Build the report and write RUN/report: every output or, on failure, nothing (the previous
     report is left as it was)."""
-    from ss3dctl.shards import atomic_write_json
+    from ss3dctl.engine.shards import atomic_write_json
 
     layout = RunLayout(run)
     report = build_report(layout.root, sparse)
@@ -388,7 +388,7 @@ REPORT_PICTURES = ("ap_rounds.png", "bank_quality.png", "stages.png")
 
 
 def plot_rounds(report: dict, out: Path) -> None:
-    from ss3dctl.viz import CLASS_COLOURS, _pyplot, save_png
+    from ss3dctl.viz.bev import CLASS_COLOURS, _pyplot, save_png
 
     plt = _pyplot()
     rounds = report["rounds"]
@@ -434,9 +434,9 @@ def _legend_or_note(ax, note: str) -> None:
 def plot_stages(run: Path, sparse: Path, out: Path) -> Path | None:
     """A scene of the last round: original (with hidden truth), broken (with bank), composed."""
     from ss3dctl.tables.boxes import boxes_from_arrow
-    from ss3dctl.shards import has_table, read_table
-    from ss3dctl.views import find_scene
-    from ss3dctl.viz import BoxLayer, bev_panels_png
+    from ss3dctl.engine.shards import has_table, read_table
+    from ss3dctl.viz.view import find_scene
+    from ss3dctl.viz.bev import BoxLayer, bev_panels_png
 
     rounds = [r for r in RunLayout(run).rounds().values() if has_table(r.composed, "scenes")]
     if not rounds:

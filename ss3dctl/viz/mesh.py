@@ -154,7 +154,7 @@ def export_scene_mesh(
         for name, geom in geometry.geometry.items():
             scene.add_geometry(geom, geom_name=name, transform=_Z_UP_TO_Y_UP)
         data = scene.export(file_type="glb")
-    from ss3dctl.shards import atomic_write_bytes
+    from ss3dctl.engine.shards import atomic_write_bytes
 
     atomic_write_bytes(path, data if isinstance(data, bytes) else data.encode())
     return path
@@ -166,7 +166,7 @@ def export_dataset_scene(dataset, scene_id: str, path, table: str = "boxes", col
     the boxes come from the aligned shard of the same name, or the whole table if that is absent."""
     from ss3dctl.tables.boxes import boxes_from_arrow
     from ss3dctl.tables.scenes import scenes_from_arrow
-    from ss3dctl.shards import list_shards, read_shard, read_table, table_dir
+    from ss3dctl.engine.shards import list_shards, read_shard, read_table, table_dir
 
     dataset = Path(dataset)
     for shard in list_shards(dataset, "scenes"):

@@ -10,7 +10,7 @@ import numpy as np
 from ss3dctl.errors import InputError
 from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, concat_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, scenes_from_arrow, scenes_to_table
-from ss3dctl.shards import StepOutput, list_shards, read_shard, read_table
+from ss3dctl.engine.shards import StepOutput, list_shards, read_shard, read_table
 
 
 def write_scene_shard(out: StepOutput, index: int, scenes: Sequence[Scene], boxes: Boxes, boxes_table: str = "boxes") -> None:

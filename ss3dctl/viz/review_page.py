@@ -41,8 +41,8 @@ def _box(row: dict, prefix: str) -> np.ndarray | None:
 
 
 def crop_png(path: Path, points: np.ndarray, row: dict) -> Path:
-    """A BEV crop around the item's label and detection (x forward = up, as in ss3dctl.viz)."""
-    from ss3dctl.viz import BoxLayer, _pyplot, draw_bev, save_png
+    """A BEV crop around the item's label and detection (x forward = up, as in ss3dctl.viz.bev)."""
+    from ss3dctl.viz.bev import BoxLayer, _pyplot, draw_bev, save_png
 
     label, det = _box(row, "label"), _box(row, "det")
     boxes = [b for b in (label, det) if b is not None]
@@ -88,9 +88,9 @@ def page_html(rows: Sequence[dict], total: int) -> str:
 
 def write_page(out: Path, top: pa.Table, scene_files: Sequence[Path], total: int) -> None:
     """``OUT/items/<item_id>.png`` for every row of ``top`` (its scenes read from ``scene_files``), then ``OUT/index.html``."""
-    from ss3dctl.dataset import read_scenes
-    from ss3dctl.progress import progress
-    from ss3dctl.shards import atomic_write_bytes
+    from ss3dctl.tables.dataset import read_scenes
+    from ss3dctl.engine.progress import progress
+    from ss3dctl.engine.shards import atomic_write_bytes
 
     rows = top.to_pylist()
     wanted: dict[str, list[dict]] = {}

@@ -2,10 +2,10 @@
 
 Modelled on datatrove's ``PipelineStep``. A step (a :class:`PipelineStep` subclass) declares
 
-- ``prepare()``: verify its inputs (:func:`ss3dctl.shards.verify_folder`) and read what planning needs;
+- ``prepare()``: verify its inputs (:func:`ss3dctl.engine.shards.verify_folder`) and read what planning needs;
 - ``tasks()``: one :class:`Task` per output shard, from its sorted input shards;
 - ``run_shard(task)``: a pure function of the task that reads its input shard(s), writes its own
-  output files atomically (:func:`ss3dctl.shards.write_parquet`) and returns counts by reason;
+  output files atomically (:func:`ss3dctl.engine.shards.write_parquet`) and returns counts by reason;
 - ``finalize(counts)``: the summary (and any whole-step files) from every shard's counts.
 
 :func:`run_step` does the rest. Each shard gets a sidecar ``OUT/_shards/part-NNNNN.json`` written
@@ -36,8 +36,8 @@ from typing import Any, Sequence
 
 from ss3dctl import __version__
 from ss3dctl.errors import InputError
-from ss3dctl.executor import ExecutorConfig, execute, require_ray
-from ss3dctl.shards import (
+from ss3dctl.engine.executor import ExecutorConfig, execute, require_ray
+from ss3dctl.engine.shards import (
     MANIFEST,
     STEP_STAMP,
     SUMMARY,
@@ -402,7 +402,7 @@ def aligned_shards(folder: Path, table: str, scene_files: Sequence[Path]) -> lis
     """For each scenes shard, the ``table`` shards of ``folder`` that can hold its rows: the shard
     of the same name when ``folder``'s shards are named like the scenes' (what ``predict`` writes),
     else all of them (e.g. an imported folder of another layout); readers filter by scene."""
-    from ss3dctl.shards import list_shards
+    from ss3dctl.engine.shards import list_shards
 
     files = list_shards(Path(folder), table)
     if [p.name for p in files] == [p.name for p in scene_files]:

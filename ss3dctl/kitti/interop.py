@@ -14,7 +14,7 @@ mmdetection3d's) KITTI preparation reads as is::
 
 Labels. Each line carries the table's ``truncation``, ``occlusion`` and ``bbox_2d`` where the table
 has them (ingested KITTI); for boxes without them (composed scenes) they are computed as KITTI
-defines them (:mod:`ss3dctl.kitti_fields`). DontCare lines come last (OpenPCDet's info builder
+defines them (:mod:`ss3dctl.kitti.fields`). DontCare lines come last (OpenPCDet's info builder
 takes the first non-DontCare lines as the objects). A scene with no line at all gets one
 :data:`EMPTY_SCENE_LINE` (a DontCare far away with a zero-size 2D box): OpenPCDet's and
 mmdetection3d's readers need at least one line, and both drop DontCare from the objects. With
@@ -40,7 +40,7 @@ result files (16 columns, the 16th the score), converts them to LiDAR boxes with
 and writes our ``predictions`` table (``pass_id`` "external").
 
 This module holds the format (label lines, splits, ids); both commands run on the step engine
-(:mod:`ss3dctl.pipeline`) from :mod:`ss3dctl.steps.export_kitti` and
+(:mod:`ss3dctl.engine.pipeline`) from :mod:`ss3dctl.steps.export_kitti` and
 :mod:`ss3dctl.steps.import_predictions`: one task per scenes shard, resumable by content,
 ``--workers``/``--executor``/``--rank``.
 """
@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.errors import ConfigError, InputError, read_text_file
-from ss3dctl.kitti_fields import DEFAULT_CALIB, IMAGE_SIZE, KittiFields, computed_fields, difficulty_of
+from ss3dctl.kitti.fields import DEFAULT_CALIB, IMAGE_SIZE, KittiFields, computed_fields, difficulty_of
 from ss3dctl.tables.boxes import Boxes
 
 __all__ = ["DEFAULT_CALIB", "IMAGE_SIZE", "EMPTY_SCENE_LINE", "ExportConfig", "export_kitti", "kitti_lines",
@@ -137,7 +137,7 @@ def _dont_care_line(bbox) -> str:
 
 def _camera(boxes: np.ndarray, calib) -> tuple[np.ndarray, np.ndarray]:
     """Camera boxes ``(N, 7) [x, y, z, h, w, l, ry]`` and KITTI's observation angle alpha of LiDAR boxes."""
-    from ss3dctl.eval.kitti_format import lidar_to_camera_boxes
+    from ss3dctl.kitti.format import lidar_to_camera_boxes
     from ss3dctl.geometry.boxes import wrap_angle
 
     if len(boxes) == 0:
@@ -149,7 +149,7 @@ def _camera(boxes: np.ndarray, calib) -> tuple[np.ndarray, np.ndarray]:
 
 def kitti_lines(labels, boxes: np.ndarray, calib, scores=None, fields: KittiFields | None = None) -> list[str]:
     """KITTI label (or, with scores, result) lines of LiDAR boxes ``(N, 7)``; ``fields`` default to
-    the computed ones (:func:`ss3dctl.kitti_fields.computed_fields`)."""
+    the computed ones (:func:`ss3dctl.kitti.fields.computed_fields`)."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
     fields = fields or computed_fields(labels, boxes, calib)
     cam, alpha = _camera(boxes, calib)

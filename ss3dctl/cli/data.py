@@ -37,17 +37,24 @@ def ingest_kitti_cmd(root, out, split, per_shard, executor, force):
 
 
 @ingest.command("av2", context_settings=CONTEXT)
-@click.argument("root", type=click.Path(path_type=Path))
+@click.argument("roots", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="ROOT...")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataset folder.")
-@click.option("--per-shard", type=click.IntRange(1), default=32, show_default=True, help="Scenes per shard.")
+@click.option("--logs", type=click.Path(path_type=Path), help="File of log ids, one per line: ingest only these logs.")
+@click.option("--keep-unlabeled/--no-keep-unlabeled", default=ConfigDefault("ss3dctl.datasets.av2:Av2IngestConfig", "keep_unlabeled"),
+              show_default=True, help="Keep sweeps without annotations (or logs without annotations.feather) as unlabeled scenes "
+                                      "instead of refusing them.")
+@click.option("--per-shard", type=click.IntRange(1), default=ConfigDefault("ss3dctl.datasets.av2:Av2IngestConfig", "per_shard"),
+              show_default=True, help="Scenes per shard.")
 @quiet_option
 @reports_errors
 @engine_options
-def ingest_av2_cmd(root, out, per_shard, executor, force):
-    """Ingest Argoverse 2 sensor logs: ROOT/<log>/{lidar/<ts>.bin, labels/<ts>.json, poses.json}."""
-    from ss3dctl.datasets.av2 import ingest_av2
+def ingest_av2_cmd(roots, out, logs, keep_unlabeled, per_shard, executor, force):
+    """Ingest Argoverse 2 sensor logs as downloaded; each ROOT is a split folder (ROOT/<log_id>/...) or one log folder
+    (<log_id>/{sensors/lidar/<ts>.feather, annotations.feather, city_SE3_egovehicle.feather})."""
+    from ss3dctl.datasets.av2 import Av2IngestConfig, ingest_av2
 
-    summary = ingest_av2(root, out, per_shard=per_shard, executor=executor, force=force)
+    config = Av2IngestConfig(per_shard=per_shard, keep_unlabeled=keep_unlabeled)
+    summary = ingest_av2(roots, out, config, logs=logs, executor=executor, force=force)
     if not finished(summary):
         return
     click.echo(f"ingested Argoverse 2 into {out}")

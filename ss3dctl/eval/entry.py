@@ -8,11 +8,13 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import pyarrow as pa
 
 from ss3dctl.errors import InputError
 from ss3dctl.eval.ap import EvalConfig, EvalInputError, FrameBoxes, evaluate
 from ss3dctl.kitti.format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty, read_kitti_objects
 from ss3dctl.engine.shards import has_table, read_table, verify_folder
+from ss3dctl.tables.dataset import scenes_without_labels
 
 __all__ = ["evaluate_dataset", "evaluate_kitti_dirs", "frames_from_tables", "ground_truth_table", "read_kitti_label_dir"]
 
@@ -171,6 +173,8 @@ def ground_truth_table(dataset: Path):
 
 
 def evaluate_dataset(dataset: Path, pred_dir: Path, pass_id: str | None = None, config=None) -> dict:
+    """AP of ``pred_dir``'s original-frame predictions against ``dataset``'s full ground truth, over
+    its scenes but those it has no annotation for at all (:func:`~ss3dctl.tables.dataset.scenes_without_labels`)."""
     verify_folder(dataset)  # manifests as every step checks them: nothing half-written is scored
     verify_folder(pred_dir)
     gt = ground_truth_table(dataset)
@@ -184,6 +188,10 @@ def evaluate_dataset(dataset: Path, pred_dir: Path, pass_id: str | None = None, 
     unknown = set(pred.column("scene_id").to_pylist()) - set(scene_ids)
     if unknown:
         raise InputError(f"{pred_dir}: predictions for scene '{sorted(unknown)[0]}' which is not in {dataset}")
+    without = scenes_without_labels(dataset)  # no truth to score against: left out, with their detections
+    if without:
+        scene_ids = [sid for sid in scene_ids if sid not in without]
+        pred = pred.filter(pa.array([sid not in without for sid in pred.column("scene_id").to_pylist()], pa.bool_()))
     gt_frames, pred_frames = frames_from_tables(gt, pred, scene_ids=scene_ids)
     return evaluate(gt_frames, pred_frames, config or EvalConfig())
 

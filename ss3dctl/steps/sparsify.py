@@ -34,6 +34,7 @@ import pyarrow as pa
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, check_box_values
+from ss3dctl.tables.dataset import scenes_without_labels
 from ss3dctl.tables.scenes import scenes_from_arrow
 from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE, check_unique_across
 from ss3dctl.engine.executor import ExecutorConfig
@@ -212,7 +213,10 @@ class SparsifyStep(PipelineStep):
         check_unique_across(zip(map(str, self.scene_files), id_tables), "scenes")  # names the file and row
         self.ids_by_shard = [t.column("scene_id").to_pylist() for t in id_tables]
         self.all_ids = [sid for ids in self.ids_by_shard for sid in ids]
-        self.labeled = choose_labeled_scenes(self.all_ids, self.config.labeled_fraction, self.config.seed)
+        # scenes the dataset has no annotation for at all are unlabeled whatever the fraction
+        self.without_labels = scenes_without_labels(self.in_dir) & set(self.all_ids)
+        candidates = [sid for sid in self.all_ids if sid not in self.without_labels]
+        self.labeled = choose_labeled_scenes(candidates, self.config.labeled_fraction, self.config.seed)
 
     def settings(self) -> dict:
         return dict(vars(self.config))
@@ -249,6 +253,7 @@ class SparsifyStep(PipelineStep):
             "labeled_scenes": sum(c["labeled_scenes"] for c in counts),
             "unlabeled_scenes": sum(c["scenes"] - c["labeled_scenes"] for c in counts),
             "labeled_scenes_without_annotatable_box": sum(c["no_candidate_scenes"] for c in counts),
+            "scenes_without_labels": len(self.without_labels),
             "boxes_total": sum(c["total_boxes"] for c in counts),
             "class_boxes_total": class_total,
             "kept": {cls: sum(c["kept"][cls] for c in counts) for cls in CLASSES},

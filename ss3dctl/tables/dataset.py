@@ -10,7 +10,11 @@ import numpy as np
 from ss3dctl.errors import InputError
 from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, concat_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, scenes_from_arrow, scenes_to_table
-from ss3dctl.engine.shards import StepOutput, list_shards, read_shard, read_table
+from ss3dctl.engine.shards import MANIFEST, StepOutput, list_shards, read_shard, read_table, table_dir
+
+# Manifest key of a dataset folder: the scenes an ingest kept without any annotation (Argoverse 2
+# sweeps under --keep-unlabeled). Their lack of boxes is not "nothing there".
+SCENES_WITHOUT_LABELS = "scenes_without_labels"
 
 
 def write_scene_shard(out: StepOutput, index: int, scenes: Sequence[Scene], boxes: Boxes, boxes_table: str = "boxes") -> None:
@@ -52,6 +56,23 @@ def iter_scenes(dataset: Path) -> Iterator[Scene]:
 def read_boxes(dataset: Path, table: str = "boxes", required: bool = True) -> Boxes:
     """All boxes of a dataset's ``table`` (``boxes`` or ``gt_boxes``)."""
     return boxes_from_arrow(read_table(Path(dataset), table, required=required))
+
+
+def scenes_without_labels(dataset: Path) -> set[str]:
+    """The scenes of ``dataset`` that have no annotation at all, as the manifest of the folder that
+    holds its ``scenes`` table lists them (following a ``_ref.json``); empty when it lists none."""
+    import json
+
+    manifest = table_dir(Path(dataset), "scenes").parent / MANIFEST
+    try:
+        ids = json.loads(manifest.read_text()).get(SCENES_WITHOUT_LABELS, [])
+    except FileNotFoundError:
+        return set()
+    except (ValueError, AttributeError, UnicodeDecodeError, OSError):
+        raise InputError(f"{manifest}: unreadable or malformed manifest") from None
+    if not isinstance(ids, list) or not all(isinstance(i, str) for i in ids):
+        raise InputError(f"{manifest}: '{SCENES_WITHOUT_LABELS}' is not a list of scene ids")
+    return set(ids)
 
 
 def scene_ids(dataset: Path) -> list[str]:

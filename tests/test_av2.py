@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import shutil
+import warnings
 from collections import Counter
 from pathlib import Path
 
@@ -243,6 +244,20 @@ def test_log_folders_and_a_log_list_select_logs(av2_out, tmp_path):
 
 
 @needs_av2
+def test_other_feather_compressions_read_the_same(av2_out, tmp_path):
+    out, _ = av2_out
+    root = _copy(tmp_path)
+    sweep = root / SINGLE / "sensors" / "lidar" / f"{SWEEPS[SINGLE][0]}.feather"
+    feather.write_feather(feather.read_table(str(sweep)), str(sweep), compression="uncompressed")
+    for name in ("annotations.feather", "city_SE3_egovehicle.feather"):
+        feather.write_feather(feather.read_table(str(root / PAIR / name)), str(root / PAIR / name), compression="zstd")
+    again = tmp_path / "again"
+    ingest_av2(root, again, Av2IngestConfig(per_shard=2))
+    parquet = {k: v for k, v in _tree_digest(out).items() if k.endswith(".parquet")}
+    assert {k: v for k, v in _tree_digest(again).items() if k.endswith(".parquet")} == parquet
+
+
+@needs_av2
 def test_the_pair_is_one_sequence_with_its_track_ids(av2_out, tmp_path):
     """refine-temporal links the two sweeps of the pair: boxes with one track_uuid share one track."""
     from ss3dctl.engine.shards import StepOutput, read_table
@@ -434,6 +449,14 @@ def _corrupt_annotations(root: Path) -> str:
     return f"{PAIR}/annotations.feather: unreadable Feather file"
 
 
+def _feather_v1(root: Path) -> str:
+    path = root / SINGLE / "city_SE3_egovehicle.feather"
+    with warnings.catch_warnings():  # pyarrow deprecates writing v1
+        warnings.simplefilter("ignore", DeprecationWarning)
+        feather.write_feather(feather.read_table(str(path)).combine_chunks(), str(path), version=1)
+    return f"{SINGLE}/city_SE3_egovehicle.feather: unreadable Feather file"
+
+
 def _corrupt_sweep(root: Path) -> str:
     path = root / PAIR / "sensors" / "lidar" / f"{SWEEPS[PAIR][1]}.feather"
     path.write_bytes(b"not a feather file at all")
@@ -518,6 +541,7 @@ BAD_INPUTS = {
     "null-value": _null_value,
     "corrupt-annotations": _corrupt_annotations,
     "corrupt-sweep": _corrupt_sweep,
+    "feather-v1": _feather_v1,
     "empty-sweep": _empty_sweep,
     "missing-pose": _missing_pose,
     "two-poses": _two_poses,
@@ -570,6 +594,16 @@ def test_not_an_av2_folder(tmp_path, layout):
         expected = "no such Argoverse 2 split or log folder"
     out = tmp_path / "out"
     _assert_refused(_ingest(str(root), "--out", str(out)), out, expected)
+
+
+@needs_av2
+def test_one_log_id_in_two_places_is_refused(tmp_path):
+    other = tmp_path / "elsewhere" / SINGLE
+    shutil.copytree(SPLIT / SINGLE, other)
+    out = tmp_path / "out"
+    _assert_refused(_ingest(str(SPLIT), str(other), "--out", str(out)), out, f"elsewhere/{SINGLE}: log {SINGLE} is also", "give each log once")
+    result = _ingest(str(SPLIT), str(SPLIT / SINGLE), "--out", str(out))  # the same folder twice is one log
+    assert result.exit_code == 0 and len(_scenes(out)) == 3, result.output
 
 
 @needs_av2

@@ -282,7 +282,8 @@ class IngestAv2Step(PipelineStep):
         self.frames = [frame for log in logs for frame in _log_tasks(log, self.config.keep_unlabeled)]
 
     def settings(self) -> dict:
-        return {"sensor": SENSOR, "per_shard": self.config.per_shard, "keep_unlabeled": self.config.keep_unlabeled}
+        # keep_unlabeled only decides which sweeps are accepted; whether a frame has labels is in its digest
+        return {"sensor": SENSOR, "per_shard": self.config.per_shard}
 
     def tasks(self) -> list[Task]:
         n = self.config.per_shard

@@ -63,8 +63,8 @@ def quaternion_yaw(quat_wxyz: np.ndarray) -> np.ndarray:
 
 
 def feather_schema(path: Path) -> pa.Schema:
-    """The schema of a Feather file without reading its data (v2 is Arrow IPC; v1 is read whole)."""
-    import pyarrow.feather as feather
+    """The schema of a Feather file without reading its data. AV2 ships Feather v2 (an Arrow IPC
+    file, compressed or not); the deprecated v1 is refused as unreadable with the rest."""
     import pyarrow.ipc as ipc
 
     path = Path(path)
@@ -73,10 +73,6 @@ def feather_schema(path: Path) -> pa.Schema:
     try:
         with pa.memory_map(str(path)) as source:
             return ipc.open_file(source).schema
-    except (pa.ArrowInvalid, OSError):
-        pass
-    try:
-        return feather.read_table(str(path), memory_map=False).schema
     except (pa.ArrowException, OSError, ValueError) as exc:
         raise InputError(f"{path}: unreadable Feather file ({type(exc).__name__})") from None
 

@@ -40,3 +40,14 @@ def read_text_file(path, what: str, error: type[SS3DError] = InputError) -> str:
         raise error(f"{path}: no such {what}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise error(f"{path}: unreadable {what} ({type(exc).__name__})") from None
+
+
+def optional_module(name: str, needed_for: str, install: str):
+    """The module ``name`` from an optional extra, or a one-line ConfigError: ``needed_for`` needs it,
+    ``install`` is the pip command that adds it (checked before any output is written)."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        raise ConfigError(f"{needed_for} needs the '{name}' package: {install}") from None

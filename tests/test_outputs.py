@@ -131,6 +131,22 @@ def test_a_missing_dependency_is_one_line_and_exit_2(tmp_path, toy_data_dir, mon
     assert "a dependency is missing (No module named 'scipy')" in one_error_line(r)
 
 
+def test_3d_output_without_the_mesh_extra_is_one_line_with_the_pip_command(tmp_path, toy_data_dir, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "trimesh", None)  # what an install without the extra gives: ImportError
+    for name in ("x.glb", "x.ply"):
+        r = invoke("view", toy_data_dir, "--out", tmp_path / name)
+        assert r.exit_code == 2
+        line = one_error_line(r)
+        assert "needs the 'trimesh' package" in line and "pip install 'trimesh>=4.0'" in line and "ss3dctl[mesh]" in line
+        assert not (tmp_path / name).exists()
+    # the PNG path does not need it
+    r = invoke("view", toy_data_dir, "--out", tmp_path / "x.png")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "x.png").stat().st_size > 0
+
+
 def test_the_traceback_is_there_when_asked_for(tmp_path, toy_data_dir, monkeypatch):
     import trimesh
 

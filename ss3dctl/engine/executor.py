@@ -17,7 +17,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence, TypeVar
 
-from ss3dctl.errors import ConfigError
+from ss3dctl.errors import ConfigError, optional_module
 from ss3dctl.engine.progress import progress
 
 Task = TypeVar("Task")
@@ -139,11 +139,7 @@ def _drain(pool, pending: dict, it, fn, threads: int, keyed: bool) -> Iterator:
 
 def require_ray():
     """The ``ray`` module, or a one-line ConfigError saying how to install it (checked before any work)."""
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("--executor ray needs the 'ray' package: pip install -e '.[ray]'") from None
-    return ray
+    return optional_module("ray", "--executor ray", "pip install 'ray>=2.9' (the ss3dctl[ray] extra)")
 
 
 def _call_bounded_fresh(fn: Callable, task, threads: int):

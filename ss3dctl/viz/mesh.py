@@ -21,9 +21,15 @@ from typing import Sequence
 
 import numpy as np
 
-from ss3dctl.errors import InputError
+from ss3dctl.errors import InputError, optional_module
 
 __all__ = ["CLASS_COLORS", "export_scene_mesh", "export_dataset_scene", "scene_geometry", "class_meshes", "color_ramp"]
+
+
+def _trimesh():
+    """trimesh, from the optional ``mesh`` extra: the core install draws PNGs only."""
+    return optional_module("trimesh", "3D output (view --out X.glb|X.ply)", "pip install 'trimesh>=4.0' (the ss3dctl[mesh] extra)")
+
 
 CLASS_COLORS: dict[str, tuple[int, int, int]] = {
     "Car": (230, 57, 70),
@@ -82,7 +88,8 @@ def scene_geometry(points, boxes, labels: Sequence[str] | None = None, color_by:
     # trimesh needs scipy for paths and vertex normals; without it some of its fallbacks log a
     # traceback and go on. Import it here so a broken install fails at once, as one line.
     import scipy.sparse.csgraph  # noqa: F401
-    import trimesh
+
+    trimesh = _trimesh()
 
     from ss3dctl.geometry.boxes import box_corners
 
@@ -127,14 +134,13 @@ def export_scene_mesh(
 ) -> Path:
     """Write the points ``(N, 4)`` and boxes ``(M, 7)`` (with their ``labels``) to ``path``: GLB (``.glb``,
     ``.gltf`` is written as binary GLB too) or PLY (``.ply``), chosen by the extension."""
-    import trimesh
-
     from ss3dctl.geometry.boxes import box_corners
 
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in (".glb", ".ply"):
         raise InputError(f"{path}: unsupported 3D format '{ext or path.name}' (use .glb or .ply)")
+    trimesh = _trimesh()
     pts, bx, labels = _check_inputs(points, boxes, labels)
     path.parent.mkdir(parents=True, exist_ok=True)
     if ext == ".ply":
@@ -184,7 +190,7 @@ def export_dataset_scene(dataset, scene_id: str, path, table: str = "boxes", col
 
 
 def _primitive_mesh(kind: int, row: np.ndarray):
-    import trimesh
+    trimesh = _trimesh()
 
     from ss3dctl.datasets import raycast as rc
 
@@ -210,7 +216,7 @@ def _primitive_mesh(kind: int, row: np.ndarray):
 def class_meshes(dims: dict[str, Sequence[float]] | None = None) -> dict:
     """Trimesh meshes of the synthetic class shapes at the mean class size (or ``dims[label]``),
     in the box frame (origin at the box centre, +x forward): ``{label: trimesh.Trimesh}``."""
-    import trimesh
+    trimesh = _trimesh()
 
     from ss3dctl.datasets.shapes import SIZE_MEAN, class_shape
 

@@ -26,9 +26,8 @@ test:
 
 # The main job on the embedded synthetic example: 200 training and 300 validation scenes, the sparse
 # split, 20 pretraining epochs and 2 rounds of SS3D++ with the small detector, ending in the round
-# table. (With 100 scenes and 10 epochs the teacher was too weak to mine from: Car 15 moderate AP,
-# and round 2 fell. 50 validation scenes hold 109 / 33 / 16 moderate Car / Ped / Cyc boxes and ranked two round-2
-# detectors the other way round from 300 scenes: too few to tell a round's gain from noise.)
+# table. (Fewer scenes or epochs leave a teacher too weak to mine from, and fewer validation scenes
+# cannot tell a round's gain from noise: bench/RESULTS.md, make demo.)
 demo:
 	$(MAKE) --no-print-directory rounds RUN=$(DEMO_RUN) DATA=$(DEMO_RUN)/data/train VAL=$(DEMO_RUN)/data/val \
 	  TRAIN_SCENES=200 VAL_SCENES=300 T=2 SIZE=small PRETRAIN_EPOCHS=20 TRAIN_EPOCHS=3
@@ -62,14 +61,14 @@ bench-faults:
 bench-review:
 	$(PYTHON) bench/bench_review.py
 
-# One mining round on synthetic sequences with and without refine-temporal (issue 10: mean 3D IoU of
+# One mining round on synthetic sequences with and without refine-temporal (target: mean 3D IoU of
 # the mined boxes +0.03 or more, no loss of precision); --final-ap also trains round 2 both ways. Quick check:
 # make bench-temporal BENCH_TEMPORAL_ARGS="--train-scenes 20 --val-scenes 10 --size micro --pretrain-epochs 2 --train-epochs 1 --out runs/bench-temporal-tiny"
 BENCH_TEMPORAL_ARGS ?=
 bench-temporal:
 	$(PYTHON) bench/bench_temporal.py $(BENCH_TEMPORAL_ARGS)
 
-# Break-background's removal curve (issue 9 item 8): removal recall of the missing-annotated objects'
+# Break-background's removal curve: removal recall of the missing-annotated objects'
 # points and background removed against tau_low and the margin, with the round-1 teacher; picks the
 # cheapest setting at >= 98% removal. Default: 500 street scenes, small detector. Quick check:
 # make bench-removal BENCH_REMOVAL_ARGS="--train-scenes 16 --size micro --pretrain-epochs 1 --out runs/bench-removal-tiny"
@@ -77,7 +76,7 @@ BENCH_REMOVAL_ARGS ?=
 bench-removal:
 	$(PYTHON) bench/bench_removal.py $(BENCH_REMOVAL_ARGS)
 
-# Issue 9's bench: T=10 on 500/200 street-world scenes; prints the per-round table and the targets
+# The main bench: T=10 on 500/200 street-world scenes; prints the per-round table and the targets
 # (bench/round_table.py), and the full-label reference continued as many rounds as SS3D++ runs, so it
 # trains the same optimizer steps (FULL_ROUNDS=N: N rounds, its AP curve; after 2 it had not plateaued).
 # E.g. make bench BENCH_ARGS="--world kind --rounds 3"
@@ -88,7 +87,7 @@ bench:
 	$(PYTHON) bench/bench_loop.py $(FULL_ROUNDS_ARG) $(BENCH_ARGS)
 
 # The paper's offline setting: 15% of the scenes with one box each, the rest unlabeled, against the
-# same labeled scenes alone (issue 9: coverage >= 60% at accuracy >= 90% per class, AP above). Quick check:
+# same labeled scenes alone (targets: coverage >= 60% at accuracy >= 90% per class, AP above). Quick check:
 # make bench-unlabeled BENCH_UNLABELED_ARGS="--train-scenes 20 --val-scenes 4 --labeled-fraction 0.3 --rounds 2 --size micro --pretrain-epochs 1 --train-epochs 1 --out runs/bench-unlabeled-tiny"
 BENCH_UNLABELED_ARGS ?=
 bench-unlabeled:
@@ -101,21 +100,21 @@ BENCH_STREAM_ARGS ?=
 bench-stream:
 	$(PYTHON) bench/bench_stream.py $(BENCH_STREAM_ARGS)
 
-# One SS3D++ round, seconds per step (round 2 on 500/200 synthetic scenes; issue 8: at most half of
-# the time before). E.g. make bench-round BENCH_ROUND_ARGS="--pretrain-epochs 8 --train-epochs 4"
+# One SS3D++ round, seconds per step (round 2 on 500/200 synthetic scenes; target: at most half the
+# time of the code before its speed-ups, bench/RESULTS.md). E.g. make bench-round BENCH_ROUND_ARGS="--pretrain-epochs 8 --train-epochs 4"
 BENCH_ROUND_ARGS ?=
 bench-round:
 	$(PYTHON) bench/bench_round.py $(BENCH_ROUND_ARGS)
 
 # How hard a world is: full labels vs one box per scene, moderate 3D AP per class and the gap
-# (issue 9: >= 10 points on every class). Default: the street world; e.g.
+# (target: >= 10 points on every class). Default: the street world; e.g.
 # make bench-world BENCH_WORLD_ARGS="--world kind street --train-scenes 500 --val-scenes 200"
 BENCH_WORLD_ARGS ?=
 bench-world:
 	$(PYTHON) bench/bench_world.py $(BENCH_WORLD_ARGS)
 
 # The curation steps on 500 and 2,000 synthetic scenes: time per scene and peak RSS at both sizes,
-# --workers 1 vs 2 and Ray vs local workers, each next to its target (issue 8). Resumable: steps
+# --workers 1 vs 2 and Ray vs local workers, each next to its target. Resumable: steps
 # measured before are not rerun (--fresh redoes them); a quick check:
 # make bench-scale BENCH_SCALE_ARGS="--scenes 20 80 --per-shard 8 --size micro --pretrain-epochs 1 --out runs/bench-scale-tiny"
 BENCH_SCALE_ARGS ?=

@@ -1,4 +1,4 @@
-"""mine with and without its guards (issue 9, items 3-4), scored by the report's error breakdown.
+"""mine with and without its guards, scored by the report's error breakdown.
 
     python bench/bench_guards.py --run runs/bench                 # every mining round of a finished run
     python bench/bench_guards.py --run runs/bench --rounds 2 3

@@ -4,16 +4,15 @@
     python bench/bench_loop.py --ablation      # adds RBMM only, CMIM only, DLF/DCS/DCF off, revision and guards off
     python bench/bench_loop.py --ablation --ablation-rounds 3   # the ablations compared at round 3
 
-The default is issue 9's `make bench`: the paper's KITTI schedule (T = 10) on the street world.
+The default is `make bench`: the paper's KITTI schedule (T = 10) on the street world.
 Everything runs through the Makefile (pipelines/loop.mk) into runs/bench/, so an interrupted bench
 resumes where it stopped. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
 bank precision and wall time, then SS3D++'s per-round table (bench/round_table.py: AP per class, bank
-precision / recall per class, retirements, removal recall, seconds) with issue 9's targets, and the
+precision / recall per class, retirements, removal recall, seconds) with its targets, and the
 full-label reference's AP by round with both detectors' optimizer steps. The reference is pretrained
 like round 0, then continued ``--full-rounds`` rounds of the same loop with every box annotated and
 nothing mined (MINE=0): ``--full-rounds`` = ``--rounds`` gives it SS3D++'s own budget of optimizer
-steps, and is the default (at 2 rounds the reference had not plateaued: from round 2 to 10 its moderate
-Car AP rose 3.9 and Pedestrian 4.9, README); fewer rounds print its curve, to show whether it has
+steps, and is the default (at 2 rounds the reference had not plateaued; bench/RESULTS.md); fewer rounds print its curve, to show whether it has
 plateaued. Writes runs/bench/bench.json.
 """
 
@@ -191,7 +190,7 @@ def main() -> int:
     print(f"both runs' steps by their own records: {recorded:.0f} s")
     targets = round_table.check_targets(per_round, best_full, moderate(ap_row(out / "ss3d" / "round-00" / "eval.json")),
                                         max(total, recorded) / 60.0)
-    print("\nissue 9 targets (time: this call or the steps' records, the longer):\n" + round_table.format_targets(targets))
+    print("\ntargets (time: this call or the steps' records, the longer):\n" + round_table.format_targets(targets))
     (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "seconds": total, "recorded_seconds": recorded, "rows": [
         {"name": n, "ap": ap, **extra} for n, ap, extra in rows], "per_round": per_round, "full_curve": full_curve,
         "optimizer_steps": steps, "targets": [{"target": n, "met": ok, "numbers": v} for n, ok, v in targets]}, indent=2))

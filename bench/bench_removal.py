@@ -17,7 +17,7 @@ a bench may read it) this measures:
 - background removed: the share of the points outside every ground-truth box removed.
 
 Prints the curve table, the no-NMS boxes per scene at each tau_low (and how many scenes a 500-box cap
-would have cut), and the cheapest setting reaching the target (issue 9: >= 98% removal at the least
+would have cut), and the cheapest setting reaching the target (>= 98% removal at the least
 background removed); writes OUT/bench_removal.json and OUT/removal_curve.png. The data, the split
 and the pretrained detector are made through pipelines/loop.mk, so a rerun reuses them.
 """
@@ -43,7 +43,7 @@ TAUS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
 MARGINS = (0.0, 0.1, 0.2, 0.3, 0.5)
 TARGET = 0.98  # removal recall (the paper's 98%)
 MAX_BACKGROUND = 0.20  # the background share a chosen setting may remove (what is left is what training sees as background)
-OLD_CAP = 500  # the per-scene cap the no-NMS pass had before issue 9
+OLD_CAP = 500  # the per-scene cap the no-NMS pass once had, for the comparison row
 
 
 def prepare(args) -> tuple[Path, Path]:

@@ -1,4 +1,4 @@
-"""Temporal refinement (issue 10 item 1): one SS3D++ mining round with and without ``refine-temporal``.
+"""Temporal refinement: one SS3D++ mining round with and without ``refine-temporal``.
 
     python bench/bench_temporal.py                      # the full run (see `make bench-temporal`)
     python bench/bench_temporal.py --train-scenes 20 --val-scenes 10 --size micro --pretrain-epochs 2 \
@@ -16,7 +16,7 @@ on an object of their class); per refinement reason, the size and centre errors 
 ``--final-ap`` also trains round 2 both ways (TEMPORAL=0 in RUN, TEMPORAL=1 in a copy of it that
 shares rounds 0-1 and round 2's predictions and mined bank) and compares moderate 3D AP R40.
 
-Target (issue 10): mean 3D IoU of the mined boxes +0.03 or more, no loss of precision.
+Target: mean 3D IoU of the mined boxes +0.03 or more, no loss of precision.
 Prints a table; writes ``--out``/bench_temporal.json. Resumable: make skips the steps already made.
 """
 

@@ -1,4 +1,4 @@
-"""The paper's offline setting with unlabeled scenes (`make bench-unlabeled`, issue 9).
+"""The paper's offline setting with unlabeled scenes (`make bench-unlabeled`).
 
     python bench/bench_unlabeled.py [--world street --train-scenes 500 --val-scenes 200 --labeled-fraction 0.15
                                      --rounds 3 --size small --pretrain-epochs 20 --train-epochs 4 --out runs/bench-unlabeled]

@@ -8,7 +8,7 @@ For each world: synthesise the training and validation scenes (``synth --world W
 detector on full labels (every box: the full-label reference of bench/bench_loop.py) and on the
 one-box-per-scene split (sparsify --per-scene 1), both with the same settings (so the same number of
 optimizer steps), evaluate both on validation, and print moderate 3D AP R40 per class and the gap.
-Issue 9's target for a world hard enough to show mining: sparse at least 10 points below full on
+The target for a world hard enough to show mining: sparse at least 10 points below full on
 every class. Everything runs through pipelines/loop.mk into OUT/<world>/, so a rerun skips what is
 done; writes OUT/<world>/bench_world.json.
 """
@@ -27,7 +27,7 @@ if str(REPO) not in sys.path:
 
 from bench.bench_loop import CLASSES, ap_row, make  # noqa: E402
 
-TARGET_GAP = 10.0  # moderate 3D AP points, sparse below full, on every class (issue 9)
+TARGET_GAP = 10.0  # moderate 3D AP points, sparse below full, on every class
 
 
 def moderate_3d(eval_json: Path) -> dict[str, float | None]:

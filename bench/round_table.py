@@ -1,4 +1,4 @@
-"""The per-round table of `make bench` (issue 9) and its targets, from a run's ``report/report.json``.
+"""The per-round table of `make bench` and its targets, from a run's ``report/report.json``.
 
 One row per round: moderate 3D AP R40 per class, bank precision / recall per class, instances retired
 that round per class, break-background's removal recall of the missing-annotated objects' points,
@@ -16,7 +16,7 @@ from pathlib import Path
 CLASSES = ("Car", "Pedestrian", "Cyclist")
 SHORT = {"Car": "Car", "Pedestrian": "Ped", "Cyclist": "Cyc"}
 
-# Issue 9's targets for `make bench` (T = 10 on the street world).
+# The targets of `make bench` (T = 10 on the street world).
 MAX_FALL = 1.0  # moderate 3D AP points, from round 2 on, round to round
 SHARE_OF_FULL = {"Car": 0.97, "Pedestrian": 0.90, "Cyclist": 0.90}
 ABOVE_SPARSE = 10.0  # points above one box per scene
@@ -100,7 +100,7 @@ def format_rounds(rows: list[dict]) -> str:
 
 
 def check_targets(rows: list[dict], full_ap: dict, sparse_ap: dict, minutes: float | None) -> list[tuple[str, bool | None, str]]:
-    """(target, met (None: not measurable), the numbers behind it) for each of issue 9's targets."""
+    """(target, met (None: not measurable), the numbers behind it) for each of `make bench`'s targets."""
     out = []
     falls = [(c, rows[k - 1]["round"], rows[k]["round"], rows[k - 1]["ap"][c] - rows[k]["ap"][c])
              for k in range(1, len(rows)) if rows[k - 1]["round"] >= 2 for c in CLASSES

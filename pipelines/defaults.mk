@@ -19,7 +19,7 @@ DATA_SEED ?= 1
 VAL_SEED ?= 2
 # The built-in detector looks forward (x in [0, 70.4]); the front half of the sweep is all it sees.
 SYNTH_FOV ?= 180
-# The synthetic world: kind (the original one, which the README's benchmarks measured) or street
+# The synthetic world: kind (the original one, which the early benchmarks measured) or street
 # (ignored vans/trucks/buses, parked rows, unlabeled bicycles and clutter, far objects, crowds).
 WORLD ?= kind
 
@@ -44,15 +44,16 @@ TRAIN_LR ?= 1.5e-3
 # would still be 37% the pretrained weights after round 1, so the default window is ~100 steps.
 EMA ?= 0.99
 # Which of a round's two detectors eval scores on VAL: the EMA teacher, the one the round hands on
-# (the next round mines with it), or the student. The teacher is the steadier one: two seeds of the
-# demo's round 2 gave students 1.6 / 8.8 / 0.7 Car / Ped / Cyc AP apart on 300 validation scenes, teachers
-# 0.5 / 1.3 / 0.8 (README, "Which detector a round is scored by"). make does not track this setting: after
+# (the next round mines with it), or the student. The teacher is the steadier one: two seeds of one
+# round put the students further apart than the teachers (bench/RESULTS.md, "Which detector a round
+# is scored by"). make does not track this setting: after
 # changing it, delete RUN/round-*/eval.json to rescore a run.
 EVAL_MODEL ?= teacher
 
 # Curation thresholds.
 SCORE_THRESH ?= 0.1
-# From the removal curve (make bench-removal): >= 98% of the missing objects' points removed, 4.4% of the background.
+# From the removal curve (make bench-removal, bench/RESULTS.md): >= 98% of the missing objects' points
+# removed at a small share of the background (the paper: 0.01 with no margin).
 TAU_LOW ?= 0.1
 MARGIN ?= 0.2
 MINE_MIN_SCORE ?= 0.1

@@ -282,7 +282,7 @@ def test_train_seconds_fall_back_to_the_log(run):
 
 @pytest.mark.slow
 def test_check_run_and_report_on_a_smoke_run(tmp_path):
-    """make smoke, then: sound; report with a quiet stderr; the issue's corruptions each caught."""
+    """make smoke, then: sound; report with a quiet stderr; the reported corruptions each caught."""
     if shutil.which("make") is None:
         pytest.skip("needs make")
     run = tmp_path / "smoke"

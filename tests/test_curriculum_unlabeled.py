@@ -1,4 +1,4 @@
-"""Issue 9, items 1, 5 and 8: pretraining on the labeled scenes only, the density curriculum
+"""Pretraining on the labeled scenes only, the density curriculum
 (settable T_down and d_min, floored d0, lambda_k never rising) and the uncapped no-NMS pass."""
 
 from __future__ import annotations

@@ -150,7 +150,7 @@ def test_sigkill_then_rerun_is_byte_identical(tmp_path):
 
 
 def test_changed_input_recomputes_never_reuses(tmp_path):
-    """The issue's repro: same folder names, new content (the Car labels gone) -> recomputed shards."""
+    """The reported repro: same folder names, new content (the Car labels gone) -> recomputed shards."""
     from conftest import toy_dataset
 
     scenes, boxes = toy_dataset(n_scenes=4)
@@ -367,7 +367,7 @@ KITTI_SAMPLES = REPO.parent / "shared" / "data" / "kitti-object-samples"
 
 @pytest.mark.skipif(not (KITTI_SAMPLES / "training").is_dir(), reason="KITTI samples absent")
 def test_kitti_relabelled_and_reingested_is_recomputed(tmp_path):
-    """The issue's repro through the CLI: ingest, sparsify, delete the Car labels, rm -rf, ingest, sparsify."""
+    """The reported repro through the CLI: ingest, sparsify, delete the Car labels, rm -rf, ingest, sparsify."""
     root = tmp_path / "kitti"
     for sub, ext in (("velodyne", "bin"), ("label_2", "txt"), ("calib", "txt")):
         (root / "training" / sub).mkdir(parents=True)

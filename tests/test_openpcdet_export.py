@@ -226,7 +226,7 @@ def _visible(table, r, calib) -> bool:
 
 
 def check_export(root: Path, dataset: Path, fov: str = "camera") -> dict:
-    """The checks of issue 11 on one export; returns what it measured."""
+    """The OpenPCDet compatibility checks on one export; returns what it measured."""
     exp = read_export(root)
     table = read_boxes(dataset)
     matched = match_rows(exp, table)

@@ -1,4 +1,4 @@
-"""Reliability corpus (issue 8): a corrupted value in any table is refused on read.
+"""Reliability corpus: a corrupted value in any table is refused on read.
 
 Each case corrupts one value of one table (or one KITTI point cloud) in a copy of a small valid
 workspace, runs one CLI command on it, and expects: exit code 2, exactly one line on stderr naming the
@@ -285,7 +285,7 @@ def fault_cases() -> Iterator[FaultCase]:
         for command in commands:
             yield FaultCase(f"{table}.{what}->{command}", kind, corrupt, COMMANDS[command], known_gap)
 
-    # The instance bank: every consumer (the issue's compose -> train case first).
+    # The instance bank: every consumer (the reported compose -> train case first).
     for kind, column, value in BOX_FAULTS:
         yield from case("bank", f"{column}={value}", kind, set_value("sparse/bank", column, value), ["compose", "train"])
     for kind, column, value in [("unknown source", "source", "bogus"), ("unknown label", "label", "Truck"),
@@ -317,7 +317,7 @@ def fault_cases() -> Iterator[FaultCase]:
     yield from case("boxes", "broken heading=10", "heading out of range", set_value("broken/boxes", "heading", 10.0, row=0), ["compose"])
     yield from case("gt_boxes", "dx=nan", "NaN", set_value("sparse/gt_boxes", "dx", NAN), ["eval"])
     yield from case("gt_boxes", "row twice", "duplicate key", duplicate_row("sparse/gt_boxes"), ["eval"])
-    # Predictions (the issue's scores of NaN or 2.0 for mine and init-density).
+    # Predictions (the reported scores of NaN or 2.0 for mine and init-density).
     for kind, column, value in BOX_FAULTS:
         yield from case("predictions", f"{column}={value}", kind, set_value("pred1/predictions", column, value), ["init-density"])
         yield from case("predictions", f"{column}={value}", kind, set_value("plain2/predictions", column, value), ["mine"])

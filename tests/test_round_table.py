@@ -1,4 +1,4 @@
-"""`make bench`'s per-round table and issue 9's targets (bench/round_table.py), on a made-up report."""
+"""`make bench`'s per-round table and its targets (bench/round_table.py), on a made-up report."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Each shard of break-background, mine and compose reads only its own rows (issue 8, bench-scale):
+"""Each shard of break-background, mine and compose reads only its own rows (what bench-scale needs):
 prepare checks whole folders from their key columns, a shard reads its own bank and predictions
 shards, and the outputs equal those made from a bank of another layout (read whole, filtered)."""
 

@@ -40,7 +40,7 @@ _GUARDS = "ss3dctl.mining.guards:GuardConfig"  # mine's clutter and weak-teacher
 
 
 def guard_options(fn):
-    """mine's guards (issue 9), passed on as ``guards`` (a GuardConfig): --no-clutter-guard, --clutter-z,
+    """mine's guards, passed on as ``guards`` (a GuardConfig): --no-clutter-guard, --clutter-z,
     --no-teacher-guard, --teacher-guard-score and one --min-teacher-recall-CLASS per class."""
     names = {c: f"min_teacher_recall_{c.lower()}" for c in _CLASS_NAMES}
 

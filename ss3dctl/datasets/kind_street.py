@@ -156,8 +156,8 @@ _CLUTTER_P = (0.28, 0.2, 0.24, 0.14, 0.1, 0.04)
 # Where objects are placed along the road (road frame x, ego starts at 0): with probability
 # _P_BEHIND behind the sensor, else in one of a few distance bands (lo, hi, probability) per class;
 # small things far away would mostly be unlabellable. Tuned, with the traffic settings below, for
-# roughly the 30/40/20/10 % easy/moderate/hard/ignored split (measured: ~31/38/18/13 %; the
-# ignored ones are mostly pedestrians hidden behind parked cars and cars behind other cars).
+# roughly the 30/40/20/10 % easy/moderate/hard/ignored split (the ignored ones are mostly
+# pedestrians hidden behind parked cars and cars behind other cars).
 _P_BEHIND = 0.02
 _X_BEHIND = (-15.0, 0.0)
 _X_BANDS = {

@@ -17,8 +17,8 @@ by construction the sampled size minus the label pad):
 - Cyclist: two thin wheel discs, frame box, handlebar, rider (legs, ellipsoid torso, arms, head).
 
 Worlds (``SynthConfig.world``, :mod:`ss3dctl.datasets.world`): the content above is the ``kind``
-world (the default; its output for a seed is unchanged byte for byte, and the README's benchmarks
-were measured on it). ``street`` (:mod:`ss3dctl.datasets.street`) adds ignored road users (Van,
+world (the default; its output for a seed is unchanged byte for byte, and the early benchmarks
+of bench/RESULTS.md were measured on it). ``street`` (:mod:`ss3dctl.datasets.street`) adds ignored road users (Van,
 Truck, Bus: labels with difficulty -1), parked rows, unlabeled bicycles and pedestrian-sized clutter,
 far objects and crowded sequences; the summary's ``world`` section counts the unlabeled confusers in
 the evaluated field of view per kind.

@@ -1,7 +1,7 @@
 """What a synthetic street holds (``ss3dctl synth --world kind|street``): one frozen config per world.
 
 - ``kind``: the original world (:mod:`ss3dctl.datasets.synth`): cars, pedestrians, cyclists and large
-  clutter (buildings, trees, bushes, bins, signs, trailers). The README's benchmarks were measured on
+  clutter (buildings, trees, bushes, bins, signs, trailers). The early benchmarks of bench/RESULTS.md were measured on
   it, and its output for a seed is kept byte for byte.
 - ``street``: a harder street (:mod:`ss3dctl.datasets.street`). Besides the kind world's content:
   ignored road users (Van, Truck, Bus: written as labels with difficulty -1, as in KITTI), parked rows

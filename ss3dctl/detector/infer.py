@@ -46,8 +46,8 @@ class PredictConfig:
     nms_iou: float | tuple[float, ...] = 0.1  # one value, or one per class (Car, Pedestrian, Cyclist)
     max_dets: int = 100  # per scene, with NMS
     # Per scene without NMS (highest scores first); None: no cap, every box above the threshold (tau_low).
-    # A cap of 500 bound on crowded scenes (issue 9: 492 boxes a scene on average), so the cap, not
-    # tau_low, decided what break-background deleted.
+    # A fixed cap binds on crowded scenes, and then the cap, not tau_low, decides what
+    # break-background deletes.
     nonms_max_dets: int | None = None
     augment_seed: int | None = None
     augment: AugmentConfig = AugmentConfig()

@@ -240,8 +240,8 @@ class PillarDetector(BaseDetector):
         self._set_relu_inplace()
 
     def _set_relu_inplace(self) -> None:
-        # On CPU an in-place ReLU on a bf16 tensor is ~3x slower than one that writes a new tensor
-        # (3.6 vs 1.2 ms on a 4x64x125x110 map here; ~10% of a training step); in fp32 in place wins.
+        # On CPU an in-place ReLU on a bf16 tensor is slower than one that writes a new tensor (a
+        # sizeable share of a training step); in fp32 in place wins.
         inplace = not (self.device == "cpu" and self.precision == "bf16")
         for m in self.module.modules():
             if isinstance(m, nn.ReLU):

@@ -47,7 +47,7 @@ def read_bank(dataset: Path) -> InstancePool | None:
 
     The one place training reads a bank: pretrain (DATASET/bank) and ``train --bank`` (the round's
     bank, TRAIN_SOURCE=broken+bank or both) both come through here. NOTE for the bank's storage
-    (issue 9 item 2, append-only with retired instances): whatever a round must no longer paste
+    (append-only, with retired instances): whatever a round must no longer paste
     (retired instances) has to be left out here, so training never pastes it: the resolved bank
     of :func:`ss3dctl.tables.bank.read_bank_table` is the active one."""
     from ss3dctl.tables.bank import read_bank_table

@@ -108,8 +108,8 @@ def write_parquet(path: Path, table: pa.Table, name: str, step: str, round_: int
     os.close(fd)
     options = {}
     if "points" in table.column_names:
-        # Point clouds: byte-stream-split floats compress better and write ~2x faster than the
-        # default dictionary encoding (measured on synthetic scenes: 16.8 -> 8.1 ms, 1.50 -> 1.22 MiB).
+        # Point clouds: byte-stream-split floats compress better and write faster than the default
+        # dictionary encoding, which finds almost no repeated values in float coordinates.
         others = [c for c in table.column_names if c != "points"]
         options = {"use_dictionary": others, "column_encoding": {"points.list.element.list.element": "BYTE_STREAM_SPLIT"}}
     try:

@@ -56,8 +56,8 @@ def _prepare_boxes(boxes):
     return offsets, ext, area, valid
 
 
-# inline="always" on the per-pair helpers: ~25% faster than real calls, which pay reference
-# counting on every array argument.
+# inline="always" on the per-pair helpers: real calls pay reference counting on every array
+# argument, and these run once per box pair.
 @njit(cache=True, inline="always")
 def _inter_area(off_a, off_b, shift_x, shift_y, buf_a, buf_b):
     """Intersection area of rectangle A (corners ``off_a (4, 2)``) and rectangle B (corners

@@ -1,4 +1,4 @@
-"""Label-free guards of ``mine`` (issue 9, items 3 and 4): pure functions and their typed config.
+"""Label-free guards of ``mine``: pure functions and their typed config.
 
 **Clutter guard.** The teacher can detect clutter consistently (a pole as a Pedestrian, a parked
 bicycle as a Cyclist): such candidates pass DLF and DCS. The guard learns a prior per class from the
@@ -31,8 +31,8 @@ thresholds it does not even reproduce those (a same-class plain prediction with 
 ``match_iou`` and classification loss below lambda_u), its new boxes are not to be trusted. Per
 class, when that recall is below ``min_teacher_recall`` the round mines nothing of the class (the
 bank carries over) and the decision with its numbers is recorded. That recall moves with lambda_u
-as well as with the teacher: on make bench's T = 10 run, Cyclist's lambda_u tightening from score
-0.79 to 0.89 took it from 65% to 35% while the recall at score >= 0.5 stayed at 81-86%. With
+as well as with the teacher: when lambda_u tightens over the rounds, the same teacher reproduces fewer
+of its annotated boxes below it while its recall at a fixed score holds (bench/RESULTS.md). With
 ``teacher_score`` set, the recall is taken at that fixed score instead (loss below -ln(score)).
 """
 

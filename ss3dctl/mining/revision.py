@@ -1,4 +1,4 @@
-"""Bank self-correction (issue 9, item 2): each mining round's teacher re-checks the mined instances.
+"""Bank self-correction: each mining round's teacher re-checks the mined instances.
 
 Every instance of the bank that was mined (``source`` is not the sparse annotation) is checked on
 its scene against the round's candidates, which are all of the teacher's plain predictions there

@@ -33,7 +33,7 @@ def fuse_with_twins(boxes: np.ndarray, twins: np.ndarray) -> np.ndarray:
     """The mean of each box ``(N, 7)`` and its back-mapped augmented twin ``(N, 7)``: centre and size
     averaged, heading half-way (the twin's heading taken modulo pi, so a flipped twin does not turn
     the box). Two views of one object by the same teacher err partly independently, so the mean
-    localizes a little better (README, Measured: the ``--fuse-twin`` bullet)."""
+    localizes a little better (bench/RESULTS.md, the ``--fuse-twin`` bullet)."""
     from ss3dctl.geometry.boxes import wrap_angle
 
     boxes = np.asarray(boxes, np.float64)

@@ -1,6 +1,6 @@
 """Box accuracy of an instance bank against the hidden truth: evaluation only (the steps never read truth).
 
-For the with/without ``refine-temporal`` measurement of issue 10: mean 3D IoU of the correct
+For the with/without ``refine-temporal`` measurement (``make bench-temporal``): mean 3D IoU of the correct
 instances, precision and recall, per class (``bench/bank_breakdown.py`` runs it on two banks).
 :func:`instance_kinds` sorts instances into correct / misplaced / other class / background (the
 report's breakdown of what a round mined, and of what it retired).

@@ -27,9 +27,10 @@ from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
 from ss3dctl.engine.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
-# Chosen from the removal curve (make bench-removal; README "Measured"): on this detector the paper's
-# 0.01 deletes a quarter of the background for 98.5% removal; 0.1 with a 0.2 m margin removes 98.8% of the
-# missing objects' points and 4.4% of the background, and trained better (round 1, moderate AP).
+# Chosen from the removal curve (make bench-removal; bench/RESULTS.md): at the paper's 0.01 the
+# built-in detector's no-NMS boxes cover a large share of the background for little more removal; a
+# higher tau_low with a margin around each box removes about as much of the missing objects' points,
+# keeps far more background, and trained better.
 TAU_LOW = 0.1
 
 

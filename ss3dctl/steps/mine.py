@@ -50,8 +50,8 @@ from ss3dctl.engine.shards import shard_name
 from ss3dctl.tables.common import boxes_from_table
 
 from ss3dctl.mining.curriculum import DEFAULT_D_MIN, DOWN_FRACTION, check_density_config  # the DCF defaults live there
-from ss3dctl.mining.guards import GuardConfig  # the clutter and weak-teacher guards (issue 9)
-from ss3dctl.mining.revision import count_retired, merge_counts, overlaps_known  # the bank's self-correction (issue 9)
+from ss3dctl.mining.guards import GuardConfig  # the clutter and weak-teacher guards
+from ss3dctl.mining.revision import count_retired, merge_counts, overlaps_known  # the bank's self-correction
 from ss3dctl.mining.twins import fuse_with_twins, paired_twins  # DCS's pairing with the augmented prediction
 
 

@@ -15,9 +15,9 @@ Beyond the paper: ``motion="linear"`` (the default) also puts each pseudo instan
 the track's constant-velocity line (weighted least squares over the world centres, through the
 annotation where there is one) and its heading on the track's axial mean (the annotation's), before
 the same fit to its points (reason ``moved_to_track`` where only that changed); ``motion="none"`` is
-the paper's algorithm. `make bench-temporal` (200 synthetic scenes in sequences of 10, the round-2
-mined bank of a 20-epoch teacher) measured mean 3D IoU of the correct mined instances +0.071 with
-it and +0.024 without (issue 10's target: +0.03), precision 84.5 -> 89.1% and -> 87.1%.
+the paper's algorithm. It is the default because a track without an annotation otherwise takes one
+detection's size and pose, as wrong as the others; `make bench-temporal` compares the two
+(bench/RESULTS.md).
 ``size_from="median"`` (off by default) gives a track without an annotation the score-weighted
 median size of its pseudo instances (one detection's size error is not every frame's).
 

@@ -412,9 +412,9 @@ def points_problem(points: np.ndarray) -> tuple[int, str] | None:
 
     Points are finite, coordinates within COORD_LIMIT_M and intensity in INTENSITY_RANGE. The common
     case costs a min and a max over the flat buffer (NaN propagates through both; the intensity range
-    lies inside the coordinate bound) and over a contiguous copy of the intensities: about 10% of
-    reading the shard (a per-axis ``max(axis=0)`` was 15x slower). Only a failing cloud is scanned
-    point by point."""
+    lies inside the coordinate bound) and over a contiguous copy of the intensities, a small share of
+    reading the shard (a per-axis ``max(axis=0)`` strides through memory and is far slower). Only a
+    failing cloud is scanned point by point."""
     low_i, high_i = INTENSITY_RANGE
     if len(points) == 0:
         return None

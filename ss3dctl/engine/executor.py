@@ -31,7 +31,8 @@ THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUM
 class ExecutorConfig:
     """Where a step's shards run. Never part of a result's identity: every executor writes the same rows.
     A worker bounds torch to its share of the cores, and an fp32 network's sums then run in another
-    order on some CPUs (an AVX2 one: 1e-13 in a box's x), so its floats can differ by rounding."""
+    order on some CPUs (bench/RESULTS.md, "Determinism across workers"), so its floats can differ by
+    rounding."""
 
     workers: int = 1
     kind: str = "local"

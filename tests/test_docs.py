@@ -114,3 +114,38 @@ def test_architecture_names_every_module_and_no_module_that_is_gone():
     assert len(listed) >= len(modules())
     gone = [m for m in listed if not (PACKAGE / m).is_file()]
     assert not gone, f"ARCHITECTURE.md lists modules that do not exist: {', '.join(gone)}"
+
+
+# ---------------------------------------------------------------- packaging next to a user's stack
+
+
+def _pyproject() -> dict:
+    tomllib = pytest.importorskip("tomllib")
+    return tomllib.loads((REPO / "pyproject.toml").read_text())
+
+
+def test_the_package_accepts_any_recent_torch_and_make_install_pins_the_cpu_build_first():
+    project = _pyproject()["project"]
+    torch = [d for d in project["dependencies"] if re.match(r"torch\b", d)]
+    assert torch == ["torch>=2.1"], torch
+    recipe = (REPO / "Makefile").read_text().split("\ninstall:", 1)[1].split("\n\n", 1)[0]
+    pins = [i for i, line in enumerate(recipe.splitlines()) if re.search(r"pip install .*torch==\d", line)]
+    package = [i for i, line in enumerate(recipe.splitlines()) if re.search(r"pip install .*-e '\.\[test\]'", line)]
+    assert pins and package and pins[0] < package[0], "make install must pin torch before installing the package"
+    assert project["license"] == "Apache-2.0" and (REPO / "LICENSE").read_text().lstrip().startswith("Apache License")
+    assert project.get("classifiers") and project.get("urls")
+
+
+def test_optional_packages_sit_in_extras_and_are_imported_only_through_optional_module():
+    project = _pyproject()["project"]
+    core = " ".join(project["dependencies"])
+    extras = project["optional-dependencies"]
+    for module, extra in (("trimesh", "mesh"), ("ray", "ray")):
+        assert module not in core and any(d.startswith(module) for d in extras[extra])
+        assert any(d.startswith(module) for d in extras["test"]), f"the tests need {module}: the test extra installs it"
+        direct = [f"{p.relative_to(REPO)}:{node.lineno}" for p in PACKAGE.rglob("*.py")
+                  for node in ast.walk(ast.parse(p.read_text()))
+                  if isinstance(node, (ast.Import, ast.ImportFrom))
+                  and any((a.name if isinstance(node, ast.Import) else (node.module or "")).split(".")[0] == module
+                          for a in node.names)]
+        assert not direct, f"import {module} through errors.optional_module (one line with the pip command): {direct}"

@@ -22,16 +22,16 @@ from pathlib import Path
 if __package__ in (None, ""):  # run as a script: make the repository root importable
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from ss3dctl.run.bank_quality import bank_accuracy  # noqa: E402
+from ss3dctl.run.bank_quality import box_accuracy  # noqa: E402
 from ss3dctl.tables.dataset import read_boxes  # noqa: E402
-from ss3dctl.tables.common import CLASSES  # noqa: E402
+from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO  # noqa: E402
 from ss3dctl.tables.bank import read_bank_table  # noqa: E402
 
 
 def measure(bank_dir: Path, sparse: Path) -> dict:
     gt = read_boxes(sparse, "gt_boxes")
     bank = read_bank_table(bank_dir)  # resolved: base chain followed, retired instances out
-    return {"bank": str(bank_dir), "mined": bank_accuracy(bank, gt, pseudo_only=True), "whole": bank_accuracy(bank, gt)}
+    return {"bank": str(bank_dir), "mined": box_accuracy(bank, gt, source=SOURCE_PSEUDO), "whole": box_accuracy(bank, gt)}
 
 
 CUTS = (("paired IoU", "consistency", (0.5, 0.6, 0.7, 0.8, 0.9)), ("score", "score", (0.5, 0.6, 0.7, 0.8, 0.9)),

@@ -173,10 +173,10 @@ def mine_config(run: Path, t: int):
 
 def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = None, variants=tuple(VARIANTS)) -> dict:
     from bench.bench_unlabeled import unlabeled_coverage
-    from ss3dctl.run.bank_quality import retired_errors
+    from ss3dctl.run.bank_quality import box_accuracy, retired_errors
     from ss3dctl.eval.entry import ground_truth_table
     from ss3dctl.run.layout import RunLayout
-    from ss3dctl.run.report import bank_quality, mined_errors
+    from ss3dctl.run.report import mined_errors
     from ss3dctl.steps.mine import mine
     from ss3dctl.tables.bank import read_bank_table
     from ss3dctl.tables.boxes import boxes_from_arrow
@@ -199,7 +199,7 @@ def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = Non
         folder = run / "bench-guards" / f"z{base.guards.clutter_z:g}" / r.folder.name / name.replace(" ", "-")
         summary = mine(sparse, bank, r.pred("plain"), r.pred("aug"), layout.d0, folder, config)
         table = read_bank_table(folder)  # resolved (base chain followed, retired out)
-        out[name] = {"mined": mined_errors(table, gt, t), "bank": bank_quality(table, gt), "guards": summary["guards"],
+        out[name] = {"mined": mined_errors(table, gt, t), "bank": box_accuracy(table, gt), "guards": summary["guards"],
                      "selected": summary["selected"], "retired": retired_errors(folder, gt, t)}
         if has_unlabeled:
             out[name]["unlabeled"] = unlabeled_coverage(sparse, folder)

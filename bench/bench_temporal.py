@@ -85,7 +85,7 @@ def best_truth(bank, gt) -> tuple[np.ndarray, np.ndarray]:
 
 def paired(before, after, refinement, gt) -> dict:
     """The same mined instances before and after refinement: mean 3D IoU and box errors."""
-    from ss3dctl.run.report import IOU_THRESH
+    from ss3dctl.run.bank_quality import IOU_THRESH
     from ss3dctl.tables.common import boxes_from_table
 
     ids_b = before.column("instance_id").to_pylist()
@@ -129,7 +129,7 @@ def paired(before, after, refinement, gt) -> dict:
 
 def measure(mined: Path, refined: Path, sparse: Path) -> dict:
     """The mined bank against the refined one made from it (both resolved: tables.bank)."""
-    from ss3dctl.run.bank_quality import bank_accuracy
+    from ss3dctl.run.bank_quality import box_accuracy
     from ss3dctl.tables.dataset import read_boxes
     from ss3dctl.engine.shards import read_table
     from ss3dctl.tables.bank import read_bank_table
@@ -139,8 +139,8 @@ def measure(mined: Path, refined: Path, sparse: Path) -> dict:
     refinement = read_table(refined, "refinement")
     summary = json.loads((refined / "summary.json").read_text()) if (refined / "summary.json").exists() else {}
     return {"refined_bank": str(refined),
-            "mined": {"mined": bank_accuracy(before, gt, pseudo_only=True), "whole": bank_accuracy(before, gt)},
-            "refined": {"mined": bank_accuracy(after, gt, pseudo_only=True), "whole": bank_accuracy(after, gt)},
+            "mined": {"mined": box_accuracy(before, gt, source=SOURCE_PSEUDO), "whole": box_accuracy(before, gt)},
+            "refined": {"mined": box_accuracy(after, gt, source=SOURCE_PSEUDO), "whole": box_accuracy(after, gt)},
             "paired": paired(before, after, refinement, gt),
             "refinement": {k: summary.get(k) for k in ("tracks", "tracks_longer_than_one", "tracks_with_annotation", "resized", "moved",
                                                         "instances", "pseudo_instances", "by_reason", "points_do_not_fit")}}

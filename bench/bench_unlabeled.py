@@ -79,7 +79,7 @@ def unlabeled_coverage(sparse: Path, bank_dir: Path) -> dict:
     """Per class: coverage and accuracy of the bank of ``bank_dir`` on the unlabeled scenes of ``sparse``
     (its ``split.json``): the share of their truth boxes with points that a bank instance matches, and
     the share of the bank's instances there that are correct."""
-    from ss3dctl.run.bank_quality import bank_accuracy
+    from ss3dctl.run.bank_quality import box_accuracy
     from ss3dctl.tables.dataset import read_boxes
     from ss3dctl.tables.bank import read_bank_table
     import pyarrow as pa
@@ -89,7 +89,7 @@ def unlabeled_coverage(sparse: Path, bank_dir: Path) -> dict:
     bank = bank.filter(pa.array(np.isin(np.asarray(bank.column("scene_id").to_pylist(), dtype=object), list(unlabeled))))
     gt = read_boxes(sparse, "gt_boxes")
     gt = gt.take(np.flatnonzero(np.isin(gt.scene_id, list(unlabeled))))
-    acc = bank_accuracy(bank, gt)
+    acc = box_accuracy(bank, gt)
     return {"bank": str(bank_dir), "unlabeled_scenes": len(unlabeled),
             **{c: {"instances": acc[c].get("instances"), "coverage": acc[c].get("recall"), "accuracy": acc[c].get("precision")} for c in CLASSES}}
 

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from ss3dctl.run.bank_quality import bank_accuracy
+from ss3dctl.run.bank_quality import box_accuracy
 from ss3dctl.tables.dataset import iter_scenes, read_boxes, write_dataset
 from ss3dctl.errors import InputError, StepOrderError
 from ss3dctl.geometry.boxes import points_to_box_frame
@@ -179,7 +179,7 @@ def test_refinement_brings_sizes_back_towards_the_truth(synthetic):
     # every mined instance, aligned to an annotation or to its track's most confident instance
     assert _iou(after, pseudo, known["truth"]).mean() > _iou(before, pseudo, known["truth"]).mean() + 0.03
     gt = read_boxes(root / "sparse", "gt_boxes")
-    acc_before, acc_after = bank_accuracy(before, gt, pseudo_only=True)["all"], bank_accuracy(after, gt, pseudo_only=True)["all"]
+    acc_before, acc_after = box_accuracy(before, gt, source=SOURCE_PSEUDO)["all"], box_accuracy(after, gt, source=SOURCE_PSEUDO)["all"]
     assert acc_after["precision"] > acc_before["precision"] and acc_after["mean_iou_correct"] > acc_before["mean_iou_correct"]
 
 

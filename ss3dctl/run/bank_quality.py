@@ -1,9 +1,11 @@
-"""Box accuracy of an instance bank against the hidden truth: evaluation only (the steps never read truth).
+"""Box accuracy of a box set against the hidden truth: evaluation only (the steps never read truth).
 
-For the with/without ``refine-temporal`` measurement of issue 10: mean 3D IoU of the correct
-instances, precision and recall, per class (``bench/bank_breakdown.py`` runs it on two banks).
-:func:`instance_kinds` sorts instances into correct / misplaced / other class / background (the
-report's breakdown of what a round mined, and of what it retired).
+:func:`box_accuracy` is the one matcher: precision, recall and mean 3D IoU of a set of boxes (a bank,
+a curated dataset, a part of either) per class, as ``report``, ``curate``'s summary and the benches
+count them. :func:`match_counts` gives its counts, which add up over disjoint sets of scenes
+(:func:`add_counts`), and :func:`accuracy` turns counts into those shares. :func:`instance_kinds`
+sorts instances into correct / misplaced / other class / background (the report's breakdown of what
+a round mined, and of what it retired).
 """
 
 from __future__ import annotations
@@ -11,55 +13,87 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO
+from ss3dctl.tables.common import CLASSES
+
+# 3D IoU at which a box is correct (KITTI's thresholds of the moderate benchmark).
+IOU_THRESH = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
+COUNTS = ("instances", "correct", "truth", "found", "iou_sum")
 
 
-def bank_accuracy(bank: pa.Table, gt, pseudo_only: bool = False) -> dict:
-    """Box accuracy of a bank against the hidden truth ``gt`` (``Boxes``), per class and over all.
+def _rows_by(values: np.ndarray) -> dict:
+    out: dict = {}
+    for i, v in enumerate(values.tolist()):
+        out.setdefault(v, []).append(i)
+    return {k: np.asarray(v, dtype=np.int64) for k, v in out.items()}
 
-    An instance is correct when its best 3D IoU with a truth box of its class in its scene reaches
-    the report's threshold (0.7 Car, 0.5 Pedestrian/Cyclist): ``mean_iou_correct`` is the mean of
-    those best IoUs, ``precision`` the share of correct instances, ``recall`` the share of truth
-    boxes with at least one point that some instance matches. ``pseudo_only`` scores the mined
-    instances alone (precision and mean IoU; recall then counts only what they found).
-    """
+
+def match_counts(table: pa.Table, gt, source: str | None = None) -> dict:
+    """Per class, the counts of a box set against the hidden truth ``gt`` (``Boxes``): ``instances``,
+    ``correct`` (best 3D IoU with a truth box of its class in its scene at least ``IOU_THRESH``),
+    ``truth`` (truth boxes of the class holding at least one point), ``found`` (those some box
+    matches at that IoU) and ``iou_sum`` (of the correct boxes' best IoUs). ``table``: scene_id, label
+    and the box columns (and ``source`` when ``source`` picks the rows of one source). Counts of
+    disjoint scene sets add up (:func:`add_counts`)."""
     from ss3dctl.geometry.iou import iou3d
-    from ss3dctl.run.report import IOU_THRESH
     from ss3dctl.tables.common import boxes_from_table
 
-    if pseudo_only:
-        src = np.asarray(bank.column("source").to_pylist(), dtype=object)
-        bank = bank.filter(pa.array(src == SOURCE_PSEUDO))
-    boxes = boxes_from_table(bank)
-    labels = np.asarray(bank.column("label").to_pylist(), dtype=object)
-    scenes = np.asarray(bank.column("scene_id").to_pylist(), dtype=object)
+    if source is not None:
+        table = table.filter(pa.array(np.asarray(table.column("source").to_pylist(), dtype=object) == source))
+    boxes = boxes_from_table(table)
+    labels = np.asarray(table.column("label").to_pylist(), dtype=object)
+    scenes = np.asarray(table.column("scene_id").to_pylist(), dtype=object)
     out = {}
-    all_ious: list[float] = []
-    all_n = all_correct = 0
     for c in CLASSES:
-        b_rows = np.nonzero(labels == c)[0]
-        g_rows = np.nonzero((gt.label == c) & (gt.num_points > 0))[0]
+        b_rows = np.flatnonzero(labels == c)
+        g_rows = np.flatnonzero((gt.label == c) & (gt.num_points > 0))
         best = np.zeros(len(b_rows))
         found = np.zeros(len(g_rows), dtype=bool)
-        for sid in set(scenes[b_rows].tolist()):
-            bi = np.nonzero(scenes[b_rows] == sid)[0]
-            gi = np.nonzero(gt.scene_id[g_rows] == sid)[0]
-            if len(gi) == 0:
+        truth_in = _rows_by(np.asarray(gt.scene_id[g_rows], dtype=object))
+        for sid, bi in _rows_by(scenes[b_rows]).items():
+            gi = truth_in.get(sid)
+            if gi is None:
                 continue
             iou = iou3d(boxes[b_rows[bi]], gt.boxes[g_rows[gi]].astype(np.float64))
             best[bi] = iou.max(axis=1)
             found[gi] |= iou.max(axis=0) >= IOU_THRESH[c]
         correct = best >= IOU_THRESH[c]
-        all_ious.extend(best[correct].tolist())
-        all_n += len(b_rows)
-        all_correct += int(correct.sum())
-        out[c] = {"instances": int(len(b_rows)), "correct": int(correct.sum()),
-                  "mean_iou_correct": float(best[correct].mean()) if correct.any() else None,
-                  "precision": float(correct.mean()) if len(b_rows) else None,
-                  "recall": float(found.mean()) if len(g_rows) else None}
-    out["all"] = {"instances": all_n, "correct": all_correct, "mean_iou_correct": float(np.mean(all_ious)) if all_ious else None,
-                  "precision": (all_correct / all_n) if all_n else None}
+        out[c] = {"instances": int(len(b_rows)), "correct": int(correct.sum()), "truth": int(len(g_rows)), "found": int(found.sum()),
+                  "iou_sum": float(best[correct].sum())}
     return out
+
+
+def add_counts(*parts: dict) -> dict:
+    """The per-class counts of several disjoint box sets (:func:`match_counts`) together."""
+    return {c: {k: sum(p[c][k] for p in parts) for k in COUNTS} for c in CLASSES}
+
+
+def accuracy(counts: dict) -> dict:
+    """Per class and over all (``all``): the counts with ``precision`` (the share of correct boxes),
+    ``recall`` (the share of truth boxes found) and ``mean_iou_correct``; None where the share has no
+    denominator."""
+
+    def shares(n: dict) -> dict:
+        return {"instances": n["instances"], "correct": n["correct"], "truth": n["truth"], "found": n["found"],
+                "mean_iou_correct": (n["iou_sum"] / n["correct"]) if n["correct"] else None,
+                "precision": (n["correct"] / n["instances"]) if n["instances"] else None,
+                "recall": (n["found"] / n["truth"]) if n["truth"] else None}
+
+    out = {c: shares(counts[c]) for c in CLASSES}
+    out["all"] = shares({k: sum(counts[c][k] for c in CLASSES) for k in COUNTS})
+    return out
+
+
+def box_accuracy(table: pa.Table, gt, source: str | None = None) -> dict:
+    """Precision, recall and mean 3D IoU of the correct boxes, per class and over all, of a box set
+    (a bank table, a boxes table; ``source``: only its rows of that source) against the truth ``gt``
+    (:func:`match_counts`, :func:`accuracy`)."""
+    return accuracy(match_counts(table, gt, source))
+
+
+def accuracy_by_source(table: pa.Table, gt, sources) -> dict:
+    """:func:`box_accuracy` of the whole set (``all``) and of each of ``sources`` (``by_source``): a
+    source's recall counts the truth boxes that its boxes alone find."""
+    return {"all": box_accuracy(table, gt), "by_source": {s: box_accuracy(table, gt, source=s) for s in sources}}
 
 
 KINDS = ("correct", "misplaced", "other_class", "background")
@@ -83,7 +117,6 @@ def instance_kind_list(table: pa.Table, gt) -> list:
     another label; background: overlaps no ground-truth box at all.
     """
     from ss3dctl.geometry.iou import bev_iou, iou3d
-    from ss3dctl.run.report import IOU_THRESH
     from ss3dctl.tables.common import boxes_from_table
 
     boxes = boxes_from_table(table)

@@ -34,48 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.run.bank_quality import KINDS, instance_kinds, retired_errors
+from ss3dctl.run.bank_quality import KINDS, box_accuracy, instance_kinds, retired_errors
 from ss3dctl.errors import InputError
 from ss3dctl.run.layout import PRED_PASSES, RunLayout, read_json
 from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE
-
-IOU_THRESH = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}
-
-
-def bank_quality(bank_table, gt) -> dict:
-    """Precision and recall of a bank against ground truth boxes (``Boxes``), per class."""
-    from ss3dctl.geometry.iou import iou3d
-    from ss3dctl.tables.common import boxes_from_table
-
-    bank_boxes = boxes_from_table(bank_table)
-    bank_labels = np.asarray(bank_table.column("label").to_pylist(), dtype=object)
-    bank_scenes = np.asarray(bank_table.column("scene_id").to_pylist(), dtype=object)
-    out = {}
-    for c in CLASSES:
-        thr = IOU_THRESH[c]
-        b_rows = np.nonzero(bank_labels == c)[0]
-        g_rows = np.nonzero((gt.label == c) & (gt.num_points > 0))[0]
-        correct = 0
-        found = np.zeros(len(g_rows), dtype=bool)
-        for sid in set(bank_scenes[b_rows]) | set(gt.scene_id[g_rows]):
-            bi = b_rows[bank_scenes[b_rows] == sid]
-            gi_mask = gt.scene_id[g_rows] == sid
-            gi = g_rows[gi_mask]
-            if len(bi) == 0 or len(gi) == 0:
-                continue
-            iou = iou3d(bank_boxes[bi], gt.boxes[gi])
-            correct += int((iou.max(axis=1) >= thr).sum())
-            found[np.nonzero(gi_mask)[0]] |= iou.max(axis=0) >= thr
-        out[c] = {
-            "instances": int(len(b_rows)),
-            "precision": (correct / len(b_rows)) if len(b_rows) else None,
-            "recall": float(found.mean()) if len(g_rows) else None,
-        }
-    total = sum(v["instances"] for v in out.values())
-    precise = sum((v["precision"] or 0.0) * v["instances"] for v in out.values())
-    out["all"] = {"instances": total, "precision": (precise / total) if total else None}
-    return out
-
 
 MINED_KINDS = KINDS  # correct / misplaced / other class / background (ss3dctl.run.bank_quality.instance_kinds)
 
@@ -176,9 +138,9 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
             bank_dir = sparse
         if bank_dir is not None:
             bank = read_bank_table(bank_dir)  # the resolved, active bank (tables.bank)
-            entry["bank"] = bank_quality(bank, gt)
+            entry["bank"] = box_accuracy(bank, gt)
             if bank_dir == r.refined and has_table(r.mined, "bank"):
-                entry["bank_before_refinement"] = bank_quality(read_bank_table(r.mined), gt)
+                entry["bank_before_refinement"] = box_accuracy(read_bank_table(r.mined), gt)
             if t >= 2 and (r.mined / "manifest.json").exists() and has_table(r.mined, "bank"):
                 entry["retired"] = retired_errors(r.mined, gt, t)  # what the round's teacher retired, against the truth
             if t >= 2 and bank_dir != sparse:

@@ -1,4 +1,4 @@
-"""The boxes table's instance_id column (schema version 2) and reading version-1 files."""
+"""The boxes table's instance_id column (schema version 2), the mining record of version 3, and reading older files."""
 
 from __future__ import annotations
 
@@ -24,7 +24,33 @@ def test_instance_id_round_trips_apart_from_track_id(tmp_path):
     back = boxes_from_arrow(read_shard(path, "boxes"))
     assert list(back.instance_id) == ["s0/0/r0", "s3/1/r2"]
     assert list(back.track_id) == ["seq/T1", None]
-    assert int(pq.ParquetFile(path).schema_arrow.metadata[b"ss3dctl.schema_version"]) == 2
+    assert int(pq.ParquetFile(path).schema_arrow.metadata[b"ss3dctl.schema_version"]) == 3
+
+
+def test_mining_record_of_a_curated_box_round_trips_with_nulls_where_unknown(tmp_path):
+    """round_added / cls_loss / consistency (schema version 3): -1 and NaN in Boxes are nulls in the file."""
+    path = tmp_path / "part-00000.parquet"
+    b = _boxes()
+    b.round_added, b.cls_loss, b.consistency = np.array([0, 3], np.int32), np.array([np.nan, 0.2], np.float32), np.array([np.nan, 0.8], np.float32)
+    write_parquet(path, boxes_to_table(b), "boxes", step="test")
+    table = read_shard(path, "boxes")
+    assert table.column("round_added").to_pylist() == [0, 3]
+    assert table.column("cls_loss").null_count == 1 and table.column("consistency").to_pylist()[1] == pytest.approx(0.8)
+    back = boxes_from_arrow(table)
+    assert list(back.round_added) == [0, 3] and np.isnan(back.cls_loss[0]) and back.cls_loss[1] == pytest.approx(0.2)
+    plain = boxes_from_arrow(read_shard(write_parquet(tmp_path / "p.parquet", boxes_to_table(_boxes()), "boxes", step="test"), "boxes"))
+    assert plain.round_added is None and plain.consistency is None  # no mining record: all null
+
+
+def test_version_2_boxes_read_with_the_mining_record_null(tmp_path):
+    path = tmp_path / "v2.parquet"
+    table = boxes_to_table(_boxes(["s0/0/r0", "s0/1/r0"])).drop_columns(["round_added", "cls_loss", "consistency"])
+    meta = schema.with_metadata(table.schema, "boxes", "test").metadata
+    meta[b"ss3dctl.schema_version"] = b"2"
+    pq.write_table(table.replace_schema_metadata(meta), path)
+    back = read_shard(path, "boxes")
+    assert back.column_names == [f.name for f in BOXES] and back.column("round_added").null_count == 2
+    assert boxes_from_arrow(back).instance_id.tolist() == ["s0/0/r0", "s0/1/r0"]
 
 
 def _version_1_file(tmp_path, version=1):

@@ -145,6 +145,15 @@ def table_dir(dataset: Path, table: str) -> Path:
     return folder
 
 
+def write_reference(out: Path, table: str, dataset: Path) -> Path:
+    """Make ``OUT/table`` a reference to ``dataset``'s table (no copy): ``OUT/table/_ref.json``, its
+    path relative to ``out``."""
+    target = Path(os.path.relpath(Path(dataset).resolve(), Path(out).resolve()))
+    path = Path(out) / table / REF_FILE
+    atomic_write_json(path, {"dataset": str(target)})
+    return path
+
+
 def list_shards(dataset: Path, table: str, required: bool = True) -> list[Path]:
     folder = table_dir(dataset, table)
     if not folder.is_dir():
@@ -318,8 +327,7 @@ class StepOutput:
 
     def reference(self, table: str, dataset: Path) -> None:
         """Make ``OUT/table`` a reference to ``dataset``'s table (no copy)."""
-        target = Path(os.path.relpath(Path(dataset).resolve(), self.out.resolve()))
-        self.write_json(f"{table}/{REF_FILE}", {"dataset": str(target)})
+        self.written.append(write_reference(self.out, table, dataset))
 
     def write_summary(self, summary: dict) -> Path:
         return self.write_json(SUMMARY, summary)

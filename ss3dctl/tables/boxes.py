@@ -1,6 +1,7 @@
 """The ``boxes`` table (and ``gt_boxes``, the hidden full truth, with the same columns): one row per
-3D box (key ``scene_id, box_index``); its schema (version 2 added ``instance_id``), value rules,
-:class:`Boxes` record, builder and reader."""
+3D box (key ``scene_id, box_index``); its schema (version 2 added ``instance_id``, version 3 the
+mining record ``round_added``, ``cls_loss`` and ``consistency`` that a curated dataset carries), value
+rules, :class:`Boxes` record, builder and reader."""
 
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from ss3dctl.tables.common import (
     BOX_RANGES,
     BOX_SOURCES,
     DIFFICULTY,
+    IOU,
     NON_NEGATIVE,
     OCCLUSION,
     SOURCE_GROUND_TRUTH,
@@ -25,8 +27,9 @@ from ss3dctl.tables.common import (
     check_unique,
 )
 
-VERSION = 2
-ADDED_COLUMNS = {"instance_id": 2}  # column -> the version that added it (older files read it as null)
+VERSION = 3
+# column -> the version that added it (older files read it as null)
+ADDED_COLUMNS = {"instance_id": 2, "round_added": 3, "cls_loss": 3, "consistency": 3}
 
 BOXES = pa.schema(
     [
@@ -42,13 +45,18 @@ BOXES = pa.schema(
         pa.field("truncation", pa.float32(), nullable=True),
         pa.field("occlusion", pa.int8(), nullable=True),
         pa.field("bbox_2d", pa.list_(pa.float32(), 4), nullable=True),  # KITTI image box, if any
-        pa.field("instance_id", pa.string(), nullable=True),  # the bank instance a box is (break-background, compose)
+        pa.field("instance_id", pa.string(), nullable=True),  # the bank instance a box is (break-background, compose, curate)
+        # How a curated box was found (curate; null elsewhere): the round it entered the bank (0 = the
+        # annotations) or whose teacher harvested it, and the mining criteria values it passed.
+        pa.field("round_added", pa.int32(), nullable=True),
+        pa.field("cls_loss", pa.float32(), nullable=True),  # DLF criterion value
+        pa.field("consistency", pa.float32(), nullable=True),  # DCS criterion value (paired IoU)
     ]
 )
 
 RULES = TableRules(
     ranges={**BOX_RANGES, "box_index": NON_NEGATIVE, "difficulty": DIFFICULTY, "num_points": NON_NEGATIVE,
-            "score": UNIT, "occlusion": OCCLUSION},
+            "score": UNIT, "occlusion": OCCLUSION, "round_added": NON_NEGATIVE, "cls_loss": NON_NEGATIVE, "consistency": IOU},
     allowed={"source": BOX_SOURCES},
     non_empty=("scene_id", "label"),
     key=("scene_id", "box_index"),
@@ -76,6 +84,9 @@ class Boxes:
     occlusion: np.ndarray | None = None
     bbox_2d: np.ndarray | None = None  # (N, 4)
     instance_id: np.ndarray | None = None  # (N,) str or None: the bank instance the box is
+    round_added: np.ndarray | None = None  # (N,) int32, -1 = none (written as null)
+    cls_loss: np.ndarray | None = None  # (N,) float32, NaN = none (written as null)
+    consistency: np.ndarray | None = None  # (N,) float32, NaN = none (written as null)
 
     def __len__(self) -> int:
         return len(self.scene_id)
@@ -89,7 +100,7 @@ class Boxes:
         kw = {}
         for name in ("scene_id", "label", "boxes", "difficulty", "num_points", "source", "score", "box_index"):
             kw[name] = getattr(self, name)[idx]
-        for name in ("track_id", "truncation", "occlusion", "bbox_2d", "instance_id"):
+        for name in OPTIONAL:
             value = getattr(self, name)
             kw[name] = None if value is None else value[idx]
         return Boxes(**kw)
@@ -109,6 +120,9 @@ def make_boxes(
     occlusion=None,
     bbox_2d=None,
     instance_id=None,
+    round_added=None,
+    cls_loss=None,
+    consistency=None,
 ) -> Boxes:
     """Build a :class:`Boxes` with defaults: difficulty 0, num_points 0, score 1, box_index 0..N-1."""
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
@@ -136,7 +150,16 @@ def make_boxes(
         occlusion=None if occlusion is None else np.asarray(occlusion, np.int8),
         bbox_2d=None if bbox_2d is None else np.asarray(bbox_2d, np.float32).reshape(-1, 4),
         instance_id=None if instance_id is None else np.asarray(instance_id, dtype=object),
+        round_added=None if round_added is None else full(round_added, np.int32, -1),
+        cls_loss=None if cls_loss is None else full(cls_loss, np.float32, np.nan),
+        consistency=None if consistency is None else full(consistency, np.float32, np.nan),
     )
+
+
+# The optional columns of Boxes and each one's fill for the rows of a part that lacks it (concat_boxes).
+OPTIONAL = ("track_id", "truncation", "occlusion", "bbox_2d", "instance_id", "round_added", "cls_loss", "consistency")
+_FILL = {"track_id": (None, object), "truncation": (np.nan, np.float32), "occlusion": (-1, np.float32), "bbox_2d": (np.nan, np.float32),
+         "instance_id": (None, object), "round_added": (-1, np.int32), "cls_loss": (np.nan, np.float32), "consistency": (np.nan, np.float32)}
 
 
 def concat_boxes(parts: Sequence[Boxes]) -> Boxes:
@@ -146,16 +169,17 @@ def concat_boxes(parts: Sequence[Boxes]) -> Boxes:
     kw = {}
     for name in ("scene_id", "label", "boxes", "difficulty", "num_points", "source", "score", "box_index"):
         kw[name] = np.concatenate([getattr(p, name) for p in parts])
-    for name, fill in (("track_id", None), ("truncation", np.nan), ("occlusion", -1), ("bbox_2d", np.nan), ("instance_id", None)):
+    for name in OPTIONAL:
         if all(getattr(p, name) is None for p in parts):
             kw[name] = None
             continue
+        fill, dtype = _FILL[name]
         cols = []
         for p in parts:
             value = getattr(p, name)
             if value is None:
                 shape = (len(p), 4) if name == "bbox_2d" else (len(p),)
-                value = np.full(shape, fill, dtype=object if name in ("track_id", "instance_id") else np.float32)
+                value = np.full(shape, fill, dtype=dtype)
             cols.append(value)
         kw[name] = np.concatenate(cols)
     return Boxes(**kw)
@@ -182,7 +206,18 @@ def boxes_to_table(b: Boxes) -> pa.Table:
     else:
         cols["bbox_2d"] = pa.nulls(len(b), pa.list_(pa.float32(), 4))
     cols["instance_id"] = pa.array(list(b.instance_id), pa.string()) if b.instance_id is not None else pa.nulls(len(b), pa.string())
+    cols["round_added"] = _masked(b.round_added, b.round_added < 0 if b.round_added is not None else None, pa.int32(), len(b))
+    for name in ("cls_loss", "consistency"):
+        value = getattr(b, name)
+        cols[name] = _masked(value, np.isnan(value) if value is not None else None, pa.float32(), len(b))
     return pa.table(cols)
+
+
+def _masked(values, missing, arrow_type, n: int) -> pa.Array:
+    """``values`` as an Arrow column with the ``missing`` rows null (all null for ``values`` None)."""
+    if values is None:
+        return pa.nulls(n, arrow_type)
+    return pa.array(values, arrow_type, mask=np.asarray(missing, dtype=bool))
 
 
 def boxes_from_arrow(table: pa.Table, where: str = "boxes table") -> Boxes:
@@ -217,7 +252,17 @@ def boxes_from_arrow(table: pa.Table, where: str = "boxes table") -> Boxes:
         occlusion=opt("occlusion", np.float32),
         bbox_2d=bbox,
         instance_id=opt("instance_id", object),
+        round_added=_filled(table, "round_added", -1, np.int32),
+        cls_loss=_filled(table, "cls_loss", np.nan, np.float32),
+        consistency=_filled(table, "consistency", np.nan, np.float32),
     )
+
+
+def _filled(table: pa.Table, name: str, fill, dtype) -> np.ndarray | None:
+    """A nullable numeric column with its nulls as ``fill``; None when absent or all null."""
+    if name not in table.column_names or table.column(name).null_count == table.num_rows:
+        return None
+    return np.asarray(table.column(name).fill_null(fill).to_numpy(zero_copy_only=False), dtype=dtype)
 
 
 def check_box_values(b: Boxes, where: str) -> None:

@@ -52,7 +52,12 @@ SOURCE_SPARSE = "sparse_annotation"
 SOURCE_PSEUDO = "pseudo"
 SOURCE_PREDICTION = "prediction"
 SOURCE_SAMPLED = "sampled"  # pasted by compose (GT-sampling) from the bank
-BOX_SOURCES = (SOURCE_GROUND_TRUTH, SOURCE_SPARSE, SOURCE_PSEUDO, SOURCE_PREDICTION, SOURCE_SAMPLED)
+# A curated dataset's boxes (curate): the annotations, the bank's mined instances, the final teacher's harvest.
+SOURCE_ANNOTATED = "annotated"
+SOURCE_MINED = "mined"
+SOURCE_HARVESTED = "harvested"
+CURATED_SOURCES = (SOURCE_ANNOTATED, SOURCE_MINED, SOURCE_HARVESTED)
+BOX_SOURCES = (SOURCE_GROUND_TRUTH, SOURCE_SPARSE, SOURCE_PSEUDO, SOURCE_PREDICTION, SOURCE_SAMPLED, *CURATED_SOURCES)
 
 # A point cloud column: list of [x, y, z, intensity] float32 rows.
 POINTS_TYPE = pa.list_(pa.list_(pa.float32(), 4))

@@ -92,6 +92,12 @@ CARS ?= 15
 PEDESTRIANS ?= 10
 CYCLISTS ?= 10
 
+# make curate (ss3dctl curate, the last step of make rounds): the bank of round CURATE_ROUND (empty: the
+# run's last finished round); HARVEST_SCORE=S also harvests the final teacher's predictions scoring >= S
+# that overlap no kept box (source harvested: recall bought with precision). Empty: no harvest.
+CURATE_ROUND ?=
+HARVEST_SCORE ?=
+
 # make stream (pipelines/stream.mk, `ss3dctl stream`): SS3D++ on streaming unlabeled scenes. The stream
 # starts from STREAM_INITIAL sparsely labeled scenes, then STREAM_BATCHES batches of STREAM_BATCH
 # unlabeled scenes arrive; each runs STREAM_ROUNDS rounds on the batch and the memory (at most

@@ -14,6 +14,7 @@
 #     compose (TRAIN_SOURCE composed, both) -> RUN/round-t/composed   (line 11)
 #     train (student + EMA teacher)     -> RUN/round-t/model          (lines 10-14; TRAIN_SOURCE says on what)
 #     eval on VAL (EVAL_MODEL: teacher) -> RUN/round-t/eval.json
+#   curate                              -> RUN/curated                (the run's scenes, every box found)
 #   report                              -> RUN/report
 
 $(if $(filter student teacher,$(EVAL_MODEL)),,$(error EVAL_MODEL must be student or teacher, not '$(EVAL_MODEL)'))
@@ -136,12 +137,19 @@ $(foreach n,$(ROUND_NUMBERS),$(eval $(call ROUND_RULES,$(n))))
 # The teacher of round 1 is the pretrained detector: pretrain writes student.pt and teacher.pt together.
 $(RUN)/round-00/model/teacher.pt: $(RUN)/round-00/model/student.pt
 
-.PHONY: pretrain-round rounds report
+.PHONY: pretrain-round rounds report curate
 pretrain-round: $(RUN)/round-00/eval.json
 
 rounds: $(RUN)/round-00/eval.json
 	@for n in $$(seq 1 $(T)); do $(MAKE) --no-print-directory round-$$n || exit $$?; done
+	@$(MAKE) --no-print-directory curate CURATE_ROUND=$(T)
 	$(SS3DCTL) report $(RUN)
+
+# The curated dataset of a run: its own scenes with every annotated box and the bank of round CURATE_ROUND
+# (empty: the last finished round), HARVEST_SCORE=S adding the final teacher's predictions that overlap
+# no kept box. Always called: the step reuses every shard whose inputs are unchanged.
+curate:
+	$(SS3DCTL) $(QUIET) curate $(RUN) $(ENGINE) --out $(RUN)/curated$(if $(CURATE_ROUND), --round $(CURATE_ROUND))$(if $(HARVEST_SCORE), --harvest-score $(HARVEST_SCORE))
 
 report:
 	$(SS3DCTL) report $(RUN)

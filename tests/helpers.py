@@ -56,3 +56,21 @@ def assert_mine_option_refused(tmp_path: Path, option: str, value: str) -> None:
                                        "--round", "2", "--rounds", "10", option, value])
     assert result.exit_code == 2 and option in result.output and "Traceback" not in result.output, result.output
     assert not out.exists()
+
+
+def foreign_sparse(folder: Path, n_scenes: int = 3, seed: int = 9) -> Path:
+    """The sparse split ``folder/sparse`` of a toy dataset ``folder/data`` whose scene ids (``other-...``)
+    no other toy dataset holds: a split a bank of another dataset does not belong to."""
+    from conftest import toy_dataset
+    from ss3dctl.steps.sparsify import sparsify
+    from ss3dctl.tables.dataset import write_dataset
+
+    scenes, boxes = toy_dataset(n_scenes, seed=seed)
+    for s in scenes:
+        s.scene_id = "other-" + s.scene_id
+    boxes.scene_id = np.array(["other-" + s for s in boxes.scene_id], dtype=object)
+    with StepOutput(Path(folder) / "data", "synth") as step:
+        write_dataset(step, scenes, boxes)
+        step.finish()
+    sparsify(Path(folder) / "data", Path(folder) / "sparse")
+    return Path(folder) / "sparse"

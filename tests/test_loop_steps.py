@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from helpers import predictions_table, write_predictions
+from helpers import foreign_sparse, predictions_table, write_predictions
 from ss3dctl.mining.curriculum import density_threshold, histogram_breakpoint, initial_density
 from ss3dctl.tables.dataset import iter_scenes, read_boxes
 from ss3dctl.errors import InputError, StepOrderError
@@ -99,20 +99,10 @@ def test_break_background_refuses_wrong_round_and_foreign_bank(tmp_path, sparse_
     with pytest.raises(InputError, match="round 2, expected round 1"):
         break_background(sparse_dir, pred, sparse_dir, tmp_path / "broken", BackgroundConfig(round=1))
     assert not (tmp_path / "broken").exists()
-    other_scenes, other_boxes = __import__("conftest").toy_dataset(3, seed=9)
-    for s in other_scenes:
-        s.scene_id = "other-" + s.scene_id
-    other_boxes.scene_id = np.array(["other-" + s for s in other_boxes.scene_id], dtype=object)
-    from ss3dctl.tables.dataset import write_dataset
-    from ss3dctl.engine.shards import StepOutput
-
-    with StepOutput(tmp_path / "other", "synth") as step:
-        write_dataset(step, other_scenes, other_boxes)
-        step.finish()
-    sparsify(tmp_path / "other", tmp_path / "other-sparse")
+    other = foreign_sparse(tmp_path / "other")
     pred1 = truth_predictions(sparse_dir, tmp_path, "nonms1", round_=1)
     with pytest.raises(InputError, match="not in this dataset"):
-        break_background(sparse_dir, pred1, tmp_path / "other-sparse", tmp_path / "broken", BackgroundConfig(round=1))
+        break_background(sparse_dir, pred1, other, tmp_path / "broken", BackgroundConfig(round=1))
     assert not (tmp_path / "broken").exists()
 
 

@@ -1,4 +1,4 @@
-"""Commands of the loop: init-density, mine, refine-temporal, break-background, compose, report, stream, check-run."""
+"""Commands of the loop: init-density, mine, refine-temporal, break-background, compose, report, curate, stream, check-run."""
 
 from __future__ import annotations
 
@@ -249,6 +249,29 @@ def report(run_dir, dataset):
     result = write_report(run_dir, dataset)
     click.echo(format_rounds(result))
     click.echo(f"wrote {run_dir}/report/report.json and {len(result['pictures'])} pictures")
+
+
+_CURATE = "ss3dctl.steps.curate:CurateConfig"  # curate's defaults
+
+
+@main.command(context_settings=CONTEXT)
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Output dataset folder (make curate: RUN/curated).")
+@click.option("--round", "round_", type=click.IntRange(1), default=ConfigDefault(_CURATE, "round"),
+              help="The round whose bank (and teacher) to take (default: the run's last finished round).")
+@click.option("--harvest-score", type=click.FloatRange(0, 1, max_open=True), default=ConfigDefault(_CURATE, "harvest_score"),
+              help="Also add the round's teacher's predictions scoring at least this that overlap no kept box (source harvested).")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="Where the harvest's teacher runs.")
+@quiet_option
+@reports_errors
+@engine_options
+def curate(run_dir, out, round_, harvest_score, device, executor, force):
+    """The run's curated dataset: its own scenes with every annotated box, the round's bank and, optionally, a harvest."""
+    from ss3dctl.steps.curate import CurateConfig, curate as run, format_curated
+
+    summary = run(run_dir, out, CurateConfig(round=round_, harvest_score=harvest_score), executor=executor, force=force, device=device)
+    if finished(summary):
+        click.echo(format_curated(summary))
 
 
 _STREAM = "ss3dctl.run.stream:StreamConfig"  # the stream's defaults

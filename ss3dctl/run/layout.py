@@ -16,6 +16,7 @@
     RUN/round-TT/composed                compose (not made with TRAIN_SOURCE=broken+bank)
     RUN/round-TT/model/{student,teacher}.pt   train
     RUN/round-TT/{val-pred, eval.json}   the round's student on VAL
+    RUN/curated                          curate: the sparse split's own scenes with every box the run found
     RUN/report                           report (report.json and PNGs)
 
 The bank of round t is the sparse annotations in round 1 (and in every round with ``MINE=0``),
@@ -35,6 +36,7 @@ from ss3dctl.errors import InputError
 
 RUN_JSON = "run.json"
 REPORT = "report"
+CURATED = "curated"
 PRED_PASSES = ("plain", "aug", "nonms")
 # The passes a round predicts: the augmented pass serves only mining, which starts in round 2.
 _ROUND_DIR = re.compile(r"round-(\d+)")
@@ -160,6 +162,10 @@ class RunLayout:
     @property
     def report(self) -> Path:
         return self.root / REPORT
+
+    @property
+    def curated(self) -> Path:
+        return self.root / CURATED
 
     @property
     def d0(self) -> Path:

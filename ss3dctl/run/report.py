@@ -14,13 +14,18 @@ Per round t:
   and the share of background points (outside every ground-truth box) removed; and, over a set that
   does not shrink as the bank grows, the share of the unannotated objects' points still trained as
   background (neither under a bank box nor removed);
+- the curated dataset of the round (``curate``): precision and recall per class, over all and per
+  source (annotated, mined), of the annotated boxes with the round's bank, as ``curate`` makes it
+  without a harvest (so over all the bank's figures); for the round ``RUN/curated`` was made from,
+  its own ``summary.json`` figures instead (with the harvested source, if it harvested);
 - the seconds each step of each round took: a step folder's ``manifest.json`` (or ``summary.json``)
   ``seconds``, training's ``train_summary.json``; else the gap between its file times and those of
   the artifact made before it (marked as estimated), else n/a.
 
 The run's folders are those of :mod:`ss3dctl.run.layout`.
 
-Writes ``RUN/report/report.json`` and PNGs: ``ap_rounds.png``, ``bank_quality.png``,
+Writes ``RUN/report/report.json`` and PNGs: ``ap_rounds.png``, ``bank_quality.png`` (with RUN/curated
+as stars at its round),
 ``stages.png`` (a scene before / after break-background / after compose) and copies nothing else:
 all of them or none (they are drawn in a hidden temp folder, then moved into place).
 """
@@ -113,6 +118,22 @@ def scored_model(val_pred: Path) -> str | None:
     return None if model is None else model.split(":")[0]
 
 
+def curated_of_round(layout: RunLayout, t: int, bank, gt) -> dict:
+    """Round ``t``'s curated dataset against the truth (``all``, ``by_source``): ``RUN/curated``'s own
+    figures if it was made from this round, else those of the annotated boxes and the bank as
+    ``curate`` makes them without a harvest (``dataset`` None)."""
+    from ss3dctl.run.bank_quality import accuracy_by_source
+    from ss3dctl.steps.curate import bank_as_curated
+    from ss3dctl.tables.common import SOURCE_ANNOTATED, SOURCE_MINED
+
+    summary_path = layout.curated / "summary.json"
+    if (layout.curated / "manifest.json").exists() and summary_path.exists():
+        summary = read_json(summary_path)
+        if isinstance(summary, dict) and summary.get("round") == t and isinstance(summary.get("truth"), dict):
+            return {**summary["truth"], "dataset": str(layout.curated), "harvest_score": summary.get("harvest_score")}
+    return {**accuracy_by_source(bank_as_curated(bank), gt, (SOURCE_ANNOTATED, SOURCE_MINED)), "dataset": None, "harvest_score": None}
+
+
 def build_report(run: Path, sparse: Path | None = None) -> dict:
     from ss3dctl.eval.entry import ground_truth_table
     from ss3dctl.tables.boxes import boxes_from_arrow
@@ -147,6 +168,7 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
                 entry["mined"] = mined_errors(bank, gt, t)
             if (r.broken / "manifest.json").exists():
                 entry["removal"] = removal_stats(sparse, r.broken, bank, gt)
+            entry["curated"] = curated_of_round(layout, t, bank, gt)
         if r.thresholds.exists():
             classes = read_json(r.thresholds).get("classes", {})
             entry["thresholds"] = {c: {k: v for k, v in classes[c].items() if k != "histogram"} for c in CLASSES if c in classes}
@@ -274,7 +296,26 @@ def format_rounds(report: dict) -> str:
             before, after = r["bank_before_refinement"], r["bank"]
             lines.append(f"{r['round']:5d} | " + "/".join(f(before.get(c, {}).get("precision")) for c in CLASSES) + " -> "
                          + "/".join(f(after.get(c, {}).get("precision")) for c in CLASSES))
-    return "\n".join(lines + format_guards(report) + format_seconds(report))
+    return "\n".join(lines + format_curated(report) + format_guards(report) + format_seconds(report))
+
+
+def format_curated(report: dict) -> list[str]:
+    """Per round and source: the curated dataset's precision / recall per class (``*``: RUN/curated's own figures)."""
+    rows = [r for r in report["rounds"] if r.get("curated")]
+    if not rows:
+        return []
+
+    def pct(v):
+        return "  -  " if v is None else f"{100 * v:5.1f}"
+
+    lines = ["", "curated dataset: precision / recall % (Car | Ped | Cyc); * = RUN/curated (else the annotated boxes and the bank)"]
+    for r in rows:
+        cur = r["curated"]
+        mark = "*" if cur.get("dataset") else " "
+        sources = [(n, acc) for n, acc in cur["by_source"].items() if n != "harvested" or cur.get("harvest_score") is not None]
+        for name, acc in (("all", cur["all"]), *sources):
+            lines.append(f"{r['round']:4d}{mark} | {name:9s} | " + " | ".join(f"{pct(acc[c]['precision'])}/{pct(acc[c]['recall'])}" for c in CLASSES))
+    return lines
 
 
 def format_guards(report: dict) -> list[str]:
@@ -377,6 +418,14 @@ def plot_rounds(report: dict, out: Path) -> None:
             ys = [100 * r["bank"][c][key] for r in rounds if r.get("bank", {}).get(c, {}).get(key) is not None]
             if xs:
                 ax.plot(xs, ys, "o-", color=CLASS_COLOURS[c], label=c)
+        # The curated dataset RUN/curated (with its harvest, if any) as stars at its round.
+        label = "RUN/curated"
+        for r in rounds:
+            if (r.get("curated") or {}).get("dataset"):
+                for c in CLASSES:
+                    if (v := r["curated"]["all"][c][key]) is not None:
+                        ax.plot([r["round"]], [100 * v], "*", color=CLASS_COLOURS[c], markersize=12, markeredgecolor="black", label=label)
+                        label = None
         ax.set_xlabel("round")
         ax.set_ylabel(f"bank {key} (%)")
         ax.set_ylim(0, 105)

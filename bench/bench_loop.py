@@ -7,7 +7,8 @@
 The default is issue 9's `make bench`: the paper's KITTI schedule (T = 10) on the street world.
 Everything runs through the Makefile (pipelines/loop.mk) into runs/bench/, so an interrupted bench
 resumes where it stopped. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
-bank precision and wall time, then SS3D++'s per-round table (bench/round_table.py: AP per class, bank
+bank precision and wall time, the headline rows (the final AP beside the curated dataset RUN/curated's
+precision and recall per class, against the target recall >= 85% at precision >= 95%), then SS3D++'s per-round table (bench/round_table.py: AP per class, bank
 precision / recall per class, retirements, removal recall, seconds) with issue 9's targets, and the
 full-label reference's AP by round with both detectors' optimizer steps. The reference is pretrained
 like round 0, then continued ``--full-rounds`` rounds of the same loop with every box annotated and
@@ -79,6 +80,16 @@ def print_table(rows: list[tuple[str, dict, dict]]) -> str:
         p = extra.get("bank_precision")
         lines.append(f"{name:28s}| {('%.3f' % p) if p is not None else '  -  ':>20s} | {str(extra.get('bank_size', '-')):>9s} | {extra.get('seconds', 0):.0f}")
     return "\n".join(lines)
+
+
+def moderate_of(ap: dict | None) -> dict:
+    return {c: round_table.moderate(ap, c) for c in CLASSES}
+
+
+def read_curated(run: Path) -> dict | None:
+    """``RUN/curated/summary.json`` (make rounds' last step), None where the run has none."""
+    path = RunLayout(run).curated / "summary.json"
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -174,11 +185,14 @@ def main() -> int:
                                                "bank_size": rep.get("bank", {}).get("all", {}).get("instances"), "seconds": time.time() - t0}))
     table = print_table(rows)
     print(table)
+    curated_summary = read_curated(out / "ss3d")
+    curated = round_table.curated_rows(curated_summary)
+    print("\n" + round_table.format_headline(f"SS3D++ ({args.rounds} rounds)", moderate_of(last["val_ap"]), curated, curated_summary) + "\n")
     total = time.time() - bench_start
     print(f"whole bench (this call, steps already done are skipped): {total:.0f} s")
     per_round = round_table.round_rows(report)
     print("\n" + round_table.format_rounds(per_round))
-    moderate = lambda ap: {c: round_table.moderate(ap, c) for c in CLASSES}  # noqa: E731
+    moderate = moderate_of
     full_curve = [(t, moderate(ap_row(out / "full" / f"round-{t:02d}" / "eval.json"))) for t in range(args.full_rounds + 1)]
     steps = {"ss3d": round_table.run_steps(out / "ss3d", args.rounds), "full": round_table.run_steps(out / "full", args.full_rounds)}
     print("\n" + round_table.format_curve("full-label reference", full_curve, steps["full"]))
@@ -190,11 +204,11 @@ def main() -> int:
     recorded = round_table.recorded_seconds(ss3d_seconds_by_round, step_seconds(RunLayout(out / "full")))
     print(f"both runs' steps by their own records: {recorded:.0f} s")
     targets = round_table.check_targets(per_round, best_full, moderate(ap_row(out / "ss3d" / "round-00" / "eval.json")),
-                                        max(total, recorded) / 60.0)
+                                        max(total, recorded) / 60.0) + round_table.curated_targets(curated)
     print("\nissue 9 targets (time: this call or the steps' records, the longer):\n" + round_table.format_targets(targets))
     (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "seconds": total, "recorded_seconds": recorded, "rows": [
         {"name": n, "ap": ap, **extra} for n, ap, extra in rows], "per_round": per_round, "full_curve": full_curve,
-        "optimizer_steps": steps, "targets": [{"target": n, "met": ok, "numbers": v} for n, ok, v in targets]}, indent=2))
+        "optimizer_steps": steps, "curated": curated, "targets": [{"target": n, "met": ok, "numbers": v} for n, ok, v in targets]}, indent=2))
     return 0
 
 

@@ -1,4 +1,6 @@
-"""The per-round table of `make bench` (issue 9) and its targets, from a run's ``report/report.json``.
+"""The per-round table of `make bench` (issue 9) and its targets, from a run's ``report/report.json``;
+the headline rows: the final AP beside the curated dataset's precision and recall per class (from
+``RUN/curated/summary.json``) against the mining issue's target.
 
 One row per round: moderate 3D AP R40 per class, bank precision / recall per class, instances retired
 that round per class, break-background's removal recall of the missing-annotated objects' points,
@@ -21,6 +23,8 @@ MAX_FALL = 1.0  # moderate 3D AP points, from round 2 on, round to round
 SHARE_OF_FULL = {"Car": 0.97, "Pedestrian": 0.90, "Cyclist": 0.90}
 ABOVE_SPARSE = 10.0  # points above one box per scene
 BANK_PRECISION, BANK_RECALL = 0.95, 0.85
+# The mining issue's target for the curated dataset (RUN/curated), per class.
+CURATED_PRECISION, CURATED_RECALL = 0.95, 0.85
 REMOVAL = 0.98
 BENCH_MINUTES = 150.0
 
@@ -128,6 +132,46 @@ def check_targets(rows: list[dict], full_ap: dict, sparse_ap: dict, minutes: flo
                 None if low is None else low[1] >= REMOVAL, "not measured" if low is None else f"lowest {100 * low[1]:.2f}% (round {low[0]})"))
     out.append((f"the whole bench within {BENCH_MINUTES:g} minutes", None if minutes is None else minutes <= BENCH_MINUTES,
                 "not measured" if minutes is None else f"{minutes:.1f} min"))
+    return out
+
+
+def curated_rows(summary: dict | None) -> dict | None:
+    """Per class, the curated dataset's boxes, precision and recall against the hidden truth, from
+    ``RUN/curated/summary.json`` (None without one, or where the split holds no truth)."""
+    truth = (summary or {}).get("truth")
+    if not truth:
+        return None
+    return {c: {"boxes": (summary["boxes"].get("all") or {}).get(c), "precision": truth["all"][c]["precision"],
+                "recall": truth["all"][c]["recall"]} for c in CLASSES}
+
+
+def format_headline(name: str, ap: dict, curated: dict | None, summary: dict | None = None) -> str:
+    """The headline rows: per class the final round's moderate 3D AP R40 beside the curated
+    dataset's precision and recall, and whether it meets the target (recall >= 85% at precision >= 95%)."""
+    pct = lambda v: "    -" if v is None else f"{100 * v:5.1f}"  # noqa: E731
+    where = "" if not summary else f" (RUN/curated: round {summary.get('round')}" + (
+        f", harvest >= {summary['harvest_score']:g})" if summary.get("harvest_score") is not None else ")")
+    lines = [f"headline: {name}, moderate 3D AP R40 and the curated dataset{where}",
+             f"{'class':10s} | AP R40 | curated P % | curated R % | boxes | target: R >= {100 * CURATED_RECALL:.0f}% at P >= {100 * CURATED_PRECISION:.0f}%"]
+    for c in CLASSES:
+        row = (curated or {}).get(c) or {}
+        ok = None if row.get("precision") is None or row.get("recall") is None else (
+            row["precision"] >= CURATED_PRECISION and row["recall"] >= CURATED_RECALL)
+        verdict = {True: "met", False: "MISSED", None: "not measured"}[ok]
+        lines.append(f"{c:10s} | {_cell(ap.get(c))} | {pct(row.get('precision')):>11s} | {pct(row.get('recall')):>11s} | "
+                     f"{str(row.get('boxes', '-')):>5s} | {verdict}")
+    return "\n".join(lines)
+
+
+def curated_targets(curated: dict | None) -> list[tuple[str, bool | None, str]]:
+    """The curated dataset's target per class, in :func:`check_targets`' form."""
+    out = []
+    for c in CLASSES:
+        row = (curated or {}).get(c) or {}
+        p, r = row.get("precision"), row.get("recall")
+        out.append((f"{c}: curated dataset recall >= {100 * CURATED_RECALL:.0f}% at precision >= {100 * CURATED_PRECISION:.0f}%",
+                    None if p is None or r is None else (p >= CURATED_PRECISION and r >= CURATED_RECALL),
+                    "not measured" if p is None or r is None else f"precision {100 * p:.1f}%, recall {100 * r:.1f}%"))
     return out
 
 

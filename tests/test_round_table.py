@@ -109,3 +109,24 @@ def test_the_full_label_reference_trains_ss3d_budget_by_default():
     assert bench_loop.parse_args([]).full_rounds == 10
     assert bench_loop.parse_args(["--rounds", "3"]).full_rounds == 3
     assert bench_loop.parse_args(["--rounds", "3", "--full-rounds", "0"]).full_rounds == 0
+
+
+def test_headline_rows_put_the_curated_datasets_precision_and_recall_beside_ap(rt):
+    """`make bench`'s headline: the final AP and RUN/curated/summary.json's precision / recall per class,
+    against the target recall >= 85% at precision >= 95%."""
+    truth = {"all": {"Car": {"precision": 0.97, "recall": 0.9}, "Pedestrian": {"precision": 0.96, "recall": 0.6},
+                     "Cyclist": {"precision": 0.9, "recall": 0.95}}, "by_source": {}}
+    summary = {"round": 10, "harvest_score": 0.6, "truth": truth, "boxes": {"all": {"Car": 120, "Pedestrian": 30, "Cyclist": 12}}}
+    curated = rt.curated_rows(summary)
+    assert curated["Pedestrian"] == {"boxes": 30, "precision": 0.96, "recall": 0.6}
+    text = rt.format_headline("SS3D++ (10 rounds)", {"Car": 61.0, "Pedestrian": 40.5, "Cyclist": None}, curated, summary)
+    lines = text.splitlines()
+    assert "RUN/curated: round 10, harvest >= 0.6" in lines[0]
+    car, ped, cyc = lines[2:5]
+    assert car.split("|")[1].strip() == "61.00" and "97.0" in car and "90.0" in car and car.endswith("met")
+    assert ped.endswith("MISSED") and "60.0" in ped  # recall short
+    assert cyc.endswith("MISSED") and cyc.split("|")[1].strip() == "-"  # precision short; no AP measured
+    assert [ok for _, ok, _ in rt.curated_targets(curated)] == [True, False, False]
+    assert rt.curated_rows(None) is None and rt.curated_rows({"boxes": {}}) is None  # no RUN/curated, or no truth
+    assert [ok for _, ok, _ in rt.curated_targets(None)] == [None, None, None]
+    assert all(line.endswith("not measured") for line in rt.format_headline("x", {}, None).splitlines()[2:])

@@ -148,5 +148,6 @@ def main() -> None:
     """ss3dctl: curate a one-box-per-scene LiDAR dataset into fully-annotated training scenes (SS3D++).
 
     Steps read and write Parquet shards: ingest/synth -> sparsify -> pretrain -> rounds of
-    predict -> mine -> break-background -> compose -> train; eval and report measure the result.
+    predict -> mine -> break-background -> compose -> train; curate puts every box found on the
+    run's own scenes; eval and report measure the result.
     """

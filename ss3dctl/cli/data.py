@@ -69,14 +69,15 @@ def ingest_av2_cmd(roots, out, logs, keep_unlabeled, per_shard, executor, force)
 @click.option("--azimuth-fov", type=click.FloatRange(1, 360), default=360.0, show_default=True,
               help="Horizontal field of view in degrees, centred on +x (180 = the front half).")
 @click.option("--per-shard", type=click.IntRange(1), default=32, show_default=True, help="Scenes per shard.")
-@click.option("--world", type=click.Choice(["kind", "street"]), default="kind", show_default=True,
+@click.option("--world", type=click.Choice(["kind", "street", "yard", "yard-crowded"]), default="kind", show_default=True,
               help="kind = the original world; street = the harder one (ignored vans/trucks/buses, parked rows, "
-                   "unlabeled bicycles and pedestrian-sized clutter, far objects, crowded scenes).")
+                   "unlabeled bicycles and pedestrian-sized clutter, far objects, crowded scenes); yard = a suburban "
+                   "street with other clutter, class variants and a 32-beam sensor; yard-crowded = yard, 20-40 objects a scene.")
 @quiet_option
 @reports_errors
 @engine_options
 def synth(scenes, seed, out, frames_per_sequence, azimuth_fov, per_shard, world, executor, force):
-    """Generate synthetic LiDAR scenes with full ground truth (ray-cast, 64 beams)."""
+    """Generate synthetic LiDAR scenes with full ground truth (ray-cast; 64 beams, 32 in the yard worlds)."""
     from ss3dctl.datasets.synth import SynthConfig, synthesize
     from ss3dctl.datasets.world import world_named
 

@@ -312,6 +312,10 @@ def _sample_object(label: str, layout: _Layout, config: SynthConfig, rng: np.ran
 def _street(config: SynthConfig, j: int) -> _Street:
     """The street of sequence ``j``, drawn from ``default_rng([seed, j])`` by the world's layout."""
     rng = np.random.default_rng([int(config.seed), int(j)])
+    if config.world.layout == "yard":
+        from ss3dctl.datasets.yard import yard_street
+
+        return yard_street(config, j, rng)
     if config.world.layout == "street":
         from ss3dctl.datasets.street import street_objects
 
@@ -325,19 +329,25 @@ def _street(config: SynthConfig, j: int) -> _Street:
 
 def _street_start(config: SynthConfig, rng: np.random.Generator):
     """The layout, the ego trajectory, buildings and large clutter: (layout, placer, ego, rows)."""
-    F = int(config.frames_per_sequence)
     layout = _Layout(rng)
     placer = _Placer()
-    # Ego trajectory (road frame): forward with speed jitter, tiny lateral and yaw wobble.
+    ego = _ego_track(config, rng, placer)
+    rows: list = []
+    _structure(layout, rng, placer, rows)
+    _clutter(config, layout, rng, placer, rows)
+    return layout, placer, ego, rows
+
+
+def _ego_track(config: SynthConfig, rng: np.random.Generator, placer: _Placer) -> np.ndarray:
+    """The ego trajectory (F, 3) in the road frame: forward with speed jitter, tiny lateral and yaw
+    wobble; its footprint (with a margin) goes into the placer."""
+    F = int(config.frames_per_sequence)
     speed = float(config.ego_speed) * float(rng.uniform(0.7, 1.3))
     f = np.arange(F, dtype=np.float64)
     ego = np.stack([f * speed, rng.normal(0.0, 0.03, F).cumsum(), rng.normal(0.0, np.deg2rad(0.3), F)], 1)
     ego[0, 1:] = 0.0
     placer.add(np.stack([_footprint(e[0], e[1], _EGO_SIZE[0] + 1.5, _EGO_SIZE[1] + 0.6, e[2]) for e in ego]))
-    rows: list = []
-    _structure(layout, rng, placer, rows)
-    _clutter(config, layout, rng, placer, rows)
-    return layout, placer, ego, rows
+    return ego
 
 
 def _kind_objects(config: SynthConfig, layout: _Layout, rng: np.random.Generator, placer: _Placer) -> list[_Object]:

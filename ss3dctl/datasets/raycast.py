@@ -458,17 +458,11 @@ def primitive_bounds_local(kinds: np.ndarray, params: np.ndarray) -> np.ndarray:
     their centres and yaws are given in (tight for yaw multiples of pi/2, conservative otherwise)."""
     kinds = np.asarray(kinds).reshape(-1)
     params = np.asarray(params, np.float64).reshape(-1, 7)
-    out = np.empty((len(kinds), 6))
-    for p, (k, row) in enumerate(zip(kinds, params)):
-        cx, cy, cz, a, b, c, yaw = row
-        co, si = abs(np.cos(yaw)), abs(np.sin(yaw))
-        if k == BOX:
-            ex, ey, ez = co * a + si * b, si * a + co * b, c
-        elif k == VCYL:
-            ex, ey, ez = a, a, c
-        elif k == HCYL:
-            ex, ey, ez = co * a + si * b, si * a + co * b, a
-        else:
-            ex, ey, ez = co * a + si * b, si * a + co * b, c
-        out[p] = [cx - ex, cy - ey, cz - ez, cx + ex, cy + ey, cz + ez]
-    return out
+    cx, cy, cz, a, b, c, yaw = params.T
+    co, si = np.abs(np.cos(yaw)), np.abs(np.sin(yaw))
+    ex, ey, ez = co * a + si * b, si * a + co * b, c.copy()
+    vcyl = kinds == VCYL
+    ex[vcyl], ey[vcyl] = a[vcyl], a[vcyl]
+    hcyl = kinds == HCYL
+    ez[hcyl] = a[hcyl]
+    return np.stack([cx - ex, cy - ey, cz - ez, cx + ex, cy + ey, cz + ez], 1)

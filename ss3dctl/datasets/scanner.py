@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ss3dctl.datasets import raycast as rc
+from ss3dctl.datasets.sensors import apply_sensor
 from ss3dctl.datasets.shapes import Shape, class_shape
 from ss3dctl.datasets.synth_config import SynthConfig
 from ss3dctl.geometry.inside import count_points_in_boxes
@@ -134,6 +135,9 @@ def _scan_shapes(
         road_pose=road_pose,
         stripe_intensity=_LANE_MARK_INTENSITY,
     )
+    sensor = config.sensor_pattern()
+    if sensor is not None:  # a named beam pattern's range dropout and intensity response
+        pts, hit = apply_sensor(sensor, pts, hit, float(config.max_range), rng)
     owner_of_prim = owners_a[keep]
     obj_hit = hit.astype(np.int32)  # GROUND stays -2
     on_prim = hit >= 0

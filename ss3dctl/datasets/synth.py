@@ -21,7 +21,9 @@ world (the default; its output for a seed is unchanged byte for byte, and the ea
 of bench/RESULTS.md were measured on it). ``street`` (:mod:`ss3dctl.datasets.street`) adds ignored road users (Van,
 Truck, Bus: labels with difficulty -1), parked rows, unlabeled bicycles and pedestrian-sized clutter,
 far objects and crowded sequences; the summary's ``world`` section counts the unlabeled confusers in
-the evaluated field of view per kind.
+the evaluated field of view per kind. ``yard`` and ``yard-crowded`` (:mod:`ss3dctl.datasets.yard`) are a
+suburban street with its own clutter and class variants, scanned by a 32-beam pattern
+(:mod:`ss3dctl.datasets.sensors`).
 
 Sequences: scenes come in sequences of ``frames_per_sequence`` frames. A sequence is one street; the
 ego drives forward (about ``ego_speed`` m/frame along the road, small yaw jitter), ``ego_pose`` is
@@ -108,11 +110,18 @@ __all__ = [
 ]
 
 STEP = "synth"
-SENSOR = "synthetic-64"
+SENSOR = "synthetic-64"  # the scenes' sensor name, unless the world names a beam pattern (sensor_name)
 # The evaluation field of view (KITTI's point-cloud range of the front camera).
 EVAL_X = (0.0, 70.4)
 EVAL_Y = (-40.0, 40.0)
 _FRAME_DT_NS = 100_000_000  # 10 Hz
+
+
+def sensor_name(config: SynthConfig) -> str:
+    """What the scenes' ``sensor`` column says: ``synthetic-64``, or ``synthetic-<pattern>`` for a
+    world with a named beam pattern (:mod:`ss3dctl.datasets.sensors`)."""
+    pattern = config.sensor_pattern()
+    return SENSOR if pattern is None else f"synthetic-{pattern.name}"
 
 
 # ---------------------------------------------------------------- a frame of a street
@@ -188,7 +197,7 @@ def _render(config: SynthConfig, street: _Street, j: int, f: int, scene_index: i
         frame_index=int(f),
         timestamp_ns=street.timestamp0_ns + int(f) * _FRAME_DT_NS,
         ego_pose=_ego_pose(street, f, h_s),
-        sensor=SENSOR,
+        sensor=sensor_name(config),
         source=f"synth:seed={int(config.seed)}:scene={int(scene_index)}",
         calib=None,
     )
@@ -277,7 +286,7 @@ class SynthStep(PipelineStep):
         return {**shard_counts([len(s.points) for s in scenes], boxes), "world_stats": stats}
 
     def finalize(self, counts: list[dict]) -> dict:
-        head = {"step": STEP, "out": str(self.outs[0]), "seed": int(self.config.seed), "sensor": SENSOR}
+        head = {"step": STEP, "out": str(self.outs[0]), "seed": int(self.config.seed), "sensor": sensor_name(self.config)}
         summary = stats_of(counts).summary(**head)
         world = world_summary([st for c in counts for st in c.get("world_stats", [])])
         return {**summary, "world": {"layout": self.config.world.layout, **world}}

@@ -1,4 +1,8 @@
-"""Settings of ``ss3dctl synth`` (:class:`SynthConfig`): the sensor, the sequences and the world."""
+"""Settings of ``ss3dctl synth`` (:class:`SynthConfig`): the sensor, the sequences and the world.
+
+A world that names a sensor pattern (``WorldConfig.sensor``, :mod:`ss3dctl.datasets.sensors`) scans
+with it: the config's sensor fields take the pattern's values (a field set to anything else than its
+default or the pattern's value is refused), so ``to_dict`` records the sensor that made the scenes."""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ss3dctl.datasets.sensors import SensorPattern, sensor_named
 from ss3dctl.datasets.world import WORLDS, WorldConfig
 from ss3dctl.errors import ConfigError
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD
@@ -68,6 +73,26 @@ class SynthConfig:
             bad(f"world must be a WorldConfig, got {type(self.world).__name__}")
         if not self.ego_speed >= 0.0:
             bad(f"ego_speed must be >= 0, got {self.ego_speed}")
+        sensor = self.sensor_pattern()
+        if sensor is not None:
+            self._take_sensor(sensor)
+
+    def _take_sensor(self, sensor: SensorPattern) -> None:
+        """Set the sensor fields to the world's pattern (a frozen dataclass: object.__setattr__)."""
+        el = sensor.elevations_deg
+        values = {"beams": sensor.beams, "elevation_deg": (float(min(el)), float(max(el))),
+                  "azimuth_resolution_deg": sensor.azimuth_resolution_deg, "sensor_height": sensor.height,
+                  "range_noise": sensor.range_noise, "dropout": sensor.dropout}
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for name, value in values.items():
+            mine = getattr(self, name)
+            if mine != defaults[name] and mine != value:
+                raise ConfigError(f"synth config: world sensor {sensor.name} sets {name} = {value}, got {mine}")
+            object.__setattr__(self, name, value)
+
+    def sensor_pattern(self) -> SensorPattern | None:
+        """The world's named beam pattern, or None (the config's own evenly spaced beams)."""
+        return sensor_named(self.world.sensor) if self.world.sensor else None
 
     @property
     def n_columns(self) -> int:
@@ -78,6 +103,9 @@ class SynthConfig:
         return (int(self.scenes) + int(self.scenes_per_shard) - 1) // int(self.scenes_per_shard)
 
     def elevations(self) -> np.ndarray:
+        sensor = self.sensor_pattern()
+        if sensor is not None:
+            return sensor.elevations()
         return np.deg2rad(np.linspace(self.elevation_deg[0], self.elevation_deg[1], int(self.beams)))
 
     def to_dict(self) -> dict:

@@ -8,6 +8,14 @@
   of cars (occlusion), unlabeled confusers of pedestrian and cyclist size (parked bicycles, bicycles
   walked or held by a pedestrian, short poles, sign posts, tree trunks, bins, mailboxes), objects far
   away with few points, and a share of crowded sequences (about 30 objects a scene).
+- ``yard``: a suburban street (:mod:`ss3dctl.datasets.yard`) built to differ from the street world
+  where it matters: front yards behind hedges, picket fences and low walls, houses, driveways,
+  overhanging tree canopies and shrubs with scattered low-intensity returns; street furniture the
+  street world never makes (bollards, shopping trolleys, benches, traffic cones, retro-reflective
+  signs); trailers, caravans, skip bins, containers, trampolines; hatchbacks, SUVs and estates as
+  Car, Van and Person_sitting as ignored labels, children, people with umbrellas or bags, cargo and
+  children's bikes; denser scenes; scanned by a 32-beam pattern (``sensor = "vlp32c"``).
+- ``yard-crowded``: the yard world with every sequence crowded (20-40 labelled objects a scene).
 
 Counts are inclusive ``(min, max)`` ranges per sequence street; shares are probabilities.
 """
@@ -23,11 +31,19 @@ from ss3dctl.errors import ConfigError
 
 __all__ = ["LAYOUTS", "WorldConfig", "WORLDS", "world_named", "world_summary"]
 
-LAYOUTS = ("kind", "street")
-# The counted fields that only the street layout reads (the kind layout must leave them at zero).
-_STREET_RANGES = ("vans", "trucks", "buses", "parked_bicycles", "bike_walkers", "small_clutter",
-                  "crowded_cars", "crowded_pedestrians", "crowded_cyclists")
-_STREET_SHARES = ("parked_row", "far", "crowded")
+LAYOUTS = ("kind", "street", "yard")
+_CROWD = ("crowded_cars", "crowded_pedestrians", "crowded_cyclists")
+_RANGES = ("vans", "trucks", "buses", "parked_bicycles", "bike_walkers", "small_clutter", "sitting", "pushers") + _CROWD
+_SHARES = ("parked_row", "far", "crowded")
+# The counted fields and shares each layout reads; the others must stay at zero.
+_USED = {
+    "kind": (),
+    "street": ("vans", "trucks", "buses", "parked_bicycles", "bike_walkers", "small_clutter") + _CROWD + _SHARES,
+    "yard": ("vans", "small_clutter", "sitting", "pushers") + _CROWD + _SHARES,
+}
+# Fields added after datasets were made with the kind and street worlds: to_dict leaves them out at
+# their defaults, so those worlds' settings (and the reuse of their shards) stay as they were.
+_ADDED = {"sensor": "", "sitting": (0, 0), "pushers": (0, 0)}
 
 
 @dataclass(frozen=True)
@@ -52,6 +68,11 @@ class WorldConfig:
     crowded_cars: tuple[int, int] = (0, 0)
     crowded_pedestrians: tuple[int, int] = (0, 0)
     crowded_cyclists: tuple[int, int] = (0, 0)
+    # Yard layout only.
+    sitting: tuple[int, int] = (0, 0)  # Person_sitting on benches (ignored labels, difficulty -1)
+    pushers: tuple[int, int] = (0, 0)  # a Pedestrian pushing an unlabeled shopping trolley or pram
+    # Any layout: a named beam pattern of ss3dctl.datasets.sensors ("" = SynthConfig's own sensor).
+    sensor: str = ""
 
     def __post_init__(self) -> None:
         def bad(msg: str):
@@ -59,22 +80,28 @@ class WorldConfig:
 
         if self.layout not in LAYOUTS:
             bad(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
-        for name in ("cars", "pedestrians", "cyclists") + _STREET_RANGES:
+        for name in ("cars", "pedestrians", "cyclists") + _RANGES:
             a, b = getattr(self, name)
             if not 0 <= int(a) <= int(b):
                 bad(f"{name} must be a (min, max) pair with 0 <= min <= max, got {(a, b)}")
         if int(self.clutter) < 0:
             bad(f"clutter must be >= 0, got {self.clutter}")
-        for name in _STREET_SHARES:
+        for name in _SHARES:
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 bad(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.layout == "kind":
-            used = [n for n in _STREET_RANGES if tuple(getattr(self, n)) != (0, 0)] + [n for n in _STREET_SHARES if getattr(self, n)]
-            if used:
-                bad(f"the kind layout has no {', '.join(used)} (use layout 'street')")
+        unused = [n for n in _RANGES if n not in _USED[self.layout] and tuple(getattr(self, n)) != (0, 0)]
+        unused += [n for n in _SHARES if n not in _USED[self.layout] and getattr(self, n)]
+        if unused:
+            reads = [k for k in LAYOUTS if set(unused) <= set(_USED[k])]
+            bad(f"the {self.layout} layout has no {', '.join(unused)}" + (f" (use layout '{reads[0]}')" if reads else ""))
+        if self.sensor:
+            from ss3dctl.datasets.sensors import sensor_named
+
+            sensor_named(self.sensor)
 
     def to_dict(self) -> dict:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
+                if not (k in _ADDED and v == _ADDED[k])}
 
 
 WORLDS: dict[str, WorldConfig] = {
@@ -98,7 +125,27 @@ WORLDS: dict[str, WorldConfig] = {
         crowded_pedestrians=(6, 10),
         crowded_cyclists=(3, 6),
     ),
+    # Counts per sequence street; the yard's own placement (ss3dctl.datasets.yard) says where.
+    "yard": WorldConfig(
+        layout="yard",
+        cars=(6, 12),
+        pedestrians=(3, 9),
+        cyclists=(1, 5),
+        clutter=5,  # trailers, caravans, skip bins, containers, trampolines
+        vans=(0, 2),
+        small_clutter=(14, 26),  # bollards, trolleys, benches, cones, A-frame and reflective signs, hoops
+        sitting=(0, 2),
+        pushers=(0, 2),
+        parked_row=0.5,
+        far=0.12,
+        crowded=0.2,
+        crowded_cars=(9, 15),
+        crowded_pedestrians=(7, 16),
+        crowded_cyclists=(4, 9),
+        sensor="vlp32c",
+    ),
 }
+WORLDS["yard-crowded"] = dataclasses.replace(WORLDS["yard"], crowded=1.0)
 
 
 def world_named(name: str) -> WorldConfig:

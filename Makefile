@@ -76,10 +76,13 @@ BENCH_REMOVAL_ARGS ?=
 bench-removal:
 	$(PYTHON) bench/bench_removal.py $(BENCH_REMOVAL_ARGS)
 
-# The main bench: T=10 on 500/200 street-world scenes; prints the per-round table and the targets
+# The main bench: T=10 on 500 training / 1,000 validation street-world scenes, the whole experiment
+# run with two run seeds (their spread is the noise it prints); prints the per-round table and the targets
 # (bench/round_table.py), and the full-label reference continued as many rounds as SS3D++ runs, so it
 # trains the same optimizer steps (FULL_ROUNDS=N: N rounds, its AP curve; after 2 it had not plateaued).
-# E.g. make bench BENCH_ARGS="--world kind --rounds 3"
+# The same settings on the second world: BENCH_ARGS="--world yard" (or yard-crowded). E.g. make bench
+# BENCH_ARGS="--world kind --rounds 3 --seeds 1". Quick check: BENCH_ARGS="--train-scenes 8 --val-scenes 4
+# --rounds 1 --size micro --pretrain-epochs 1 --train-epochs 1 --seeds 2 --out runs/bench-tiny"
 BENCH_ARGS ?=
 FULL_ROUNDS ?=
 FULL_ROUNDS_ARG = $(if $(FULL_ROUNDS),--full-rounds $(FULL_ROUNDS))

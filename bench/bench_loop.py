@@ -1,12 +1,18 @@
 """The paper's table on our data: full labels vs sparse labels vs SS3D++ (and the ablations).
 
-    python bench/bench_loop.py [--world street --train-scenes 500 --val-scenes 200 --rounds 10 --size small]
+    python bench/bench_loop.py [--world street --train-scenes 500 --val-scenes 1000 --rounds 10 --size small --seeds 2]
+    python bench/bench_loop.py --world yard          # the same settings on the second world (runs/bench-yard)
+    python bench/bench_loop.py --world yard-crowded  # and on its crowded variant (runs/bench-yard-crowded)
     python bench/bench_loop.py --ablation      # adds RBMM only, CMIM only, DLF/DCS/DCF off, revision and guards off
     python bench/bench_loop.py --ablation --ablation-rounds 3   # the ablations compared at round 3
 
-The default is `make bench`: the paper's KITTI schedule (T = 10) on the street world.
-Everything runs through the Makefile (pipelines/loop.mk) into runs/bench/, so an interrupted bench
-resumes where it stopped. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
+The default is `make bench`: the paper's KITTI schedule (T = 10) on the street world, 1,000
+validation scenes, two run seeds. Everything runs through the Makefile (pipelines/loop.mk) into
+runs/bench/ (runs/bench-<world>/ for another world), so an interrupted bench resumes where it
+stopped. ``--seeds N`` repeats the whole experiment (SS3D++ and the full-label reference, all their
+rounds) with RUN_SEED 1 .. N-1 on the same data and sparse split (bench/seed_noise.py says why),
+adds those runs' final rows to the table and prints the spread per class: the noise a change must
+exceed. The time target is checked on the first seed's runs. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
 bank precision and wall time, then SS3D++'s per-round table (bench/round_table.py: AP per class, bank
 precision / recall per class, retirements, removal recall, seconds) with its targets, and the
 full-label reference's AP by round with both detectors' optimizer steps. The reference is pretrained
@@ -30,7 +36,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bench import round_table  # noqa: E402
+from bench import round_table, seed_noise  # noqa: E402
+from ss3dctl.datasets.world import WORLDS  # noqa: E402
 from ss3dctl.run.layout import RunLayout  # noqa: E402
 from ss3dctl.run.report import step_seconds  # noqa: E402
 
@@ -83,8 +90,12 @@ def print_table(rows: list[tuple[str, dict, dict]]) -> str:
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train-scenes", type=int, default=500)
-    parser.add_argument("--val-scenes", type=int, default=200)
-    parser.add_argument("--world", default="street", choices=("kind", "street"))
+    parser.add_argument("--val-scenes", type=int, default=1000,
+                        help="validation scenes (prediction is cheap next to training; 200 could not tell 1 AP point from noise)")
+    parser.add_argument("--world", default="street", choices=tuple(WORLDS),
+                        help="the synthetic world; settings are the street world's whatever the world")
+    parser.add_argument("--seeds", type=int, default=2,
+                        help="run seeds: the whole experiment repeated with RUN_SEED 1 .. N-1, the spread printed (1 = no repeat)")
     parser.add_argument("--rounds", type=int, default=10)
     parser.add_argument("--full-rounds", type=int, default=None,
                         help="rounds the full-label reference continues (MINE=0); default --rounds: the same optimizer steps as SS3D++")
@@ -92,7 +103,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--pretrain-epochs", type=int, default=20)
     parser.add_argument("--train-epochs", type=int, default=4)
     parser.add_argument("--variants", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench")
+    parser.add_argument("--out", type=Path, default=None, help="default runs/bench, runs/bench-<world> for another world")
     parser.add_argument("--ablation", action="store_true")
     parser.add_argument("--ablation-rounds", type=int, default=None, help="run the ablations up to this round (default: all)")
     # Sharing work with `make bench-detector` (same data, same sparsify and TrainConfig): point at its
@@ -106,7 +117,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.full_rounds is None:  # the reference's default budget: SS3D++'s optimizer steps
         args = argparse.Namespace(**{**vars(args), "full_rounds": args.rounds})
+    if args.out is None:  # one folder per world: make reuses a dataset by its path alone
+        args = argparse.Namespace(**{**vars(args), "out": REPO / "runs" / ("bench" if args.world == "street" else f"bench-{args.world}")})
+    if args.seeds < 1:
+        parser.error("--seeds must be >= 1")
     return args
+
+
+def check_world(data: Path, world: str) -> None:
+    """Refuse (one line, exit 2) a dataset folder synthesised for another world: make would reuse it."""
+    manifest = Path(data) / "manifest.json"
+    if not manifest.exists():
+        return
+    made = json.loads(manifest.read_text()).get("synth", {}).get("world")
+    if made is not None and made != WORLDS[world].to_dict():
+        print(f"error: {data} was synthesised for another world than {world!r}; use another --out", file=sys.stderr)
+        sys.exit(2)
 
 
 def main() -> int:
@@ -117,6 +143,8 @@ def main() -> int:
     data = dict(WORLD=args.world, DATA=args.data or out / "data" / "train", VAL=args.val or out / "data" / "val", TRAIN_SCENES=args.train_scenes,
                 VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
                 TRAIN_EPOCHS=args.train_epochs, VARIANTS=args.variants, T=args.rounds)
+    for folder in (data["DATA"], data["VAL"]):
+        check_world(folder, args.world)
     full_extra = {"SPARSE": args.full_sparse} if args.full_sparse else {}
     ss3d_extra = {"SPARSE": args.sparse} if args.sparse else {}
     seed_round0(args.pretrained_full, out / "full")
@@ -138,6 +166,7 @@ def main() -> int:
     last = report["rounds"][-1]
     rows.append((f"SS3D++ ({args.rounds} rounds)", last["val_ap"],
                  {"bank_precision": last["bank"]["all"]["precision"], "bank_size": last["bank"]["all"]["instances"], "seconds": ss3d_seconds}))
+    n_main = len(rows)  # the other seeds' rows go here, beside the first seed's
     if args.ablation:
         upto = args.ablation_rounds or args.rounds
         main_round = report["rounds"][upto]
@@ -171,6 +200,25 @@ def main() -> int:
             rep = json.loads((run / "report" / "report.json").read_text())["rounds"][upto]
             rows.append((name, rep["val_ap"], {"bank_precision": rep.get("bank", {}).get("all", {}).get("precision"),
                                                "bank_size": rep.get("bank", {}).get("all", {}).get("instances"), "seconds": time.time() - t0}))
+    first_seed_seconds = time.time() - bench_start
+    # The same experiment with other run seeds (same data, validation and sparse split): the noise.
+    per_seed = [seed_noise.final_numbers(report, ap_row(out / "full" / f"round-{args.full_rounds:02d}" / "eval.json"))]
+    for k in range(1, args.seeds):
+        seeded = {**data, "RUN_SEED": k}
+        make("rounds", RUN=out / f"ss3d-seed{k}", SPARSE=args.sparse or out / "ss3d" / "sparse", **seeded)
+        full_run = out / f"full-seed{k}"
+        full_args = dict(RUN=full_run, PER_SCENE=100000, SPARSE=args.full_sparse or out / "full" / "sparse")
+        make("pretrain-round", **full_args, **seeded)
+        if args.full_rounds > 0:
+            make("rounds", MINE=0, **full_args, **{**seeded, "T": args.full_rounds})
+        rep_k = json.loads((out / f"ss3d-seed{k}" / "report" / "report.json").read_text())
+        full_k = ap_row(full_run / f"round-{args.full_rounds:02d}" / "eval.json")
+        last_k = rep_k["rounds"][-1]
+        rows[n_main:n_main] = [(f"full labels, {args.full_rounds} more rounds, seed {k}", full_k, {}),
+                               (f"SS3D++ ({args.rounds} rounds), seed {k}", last_k["val_ap"],
+                                {"bank_precision": last_k["bank"]["all"]["precision"], "bank_size": last_k["bank"]["all"]["instances"]})]
+        n_main += 2
+        per_seed.append(seed_noise.final_numbers(rep_k, full_k))
     table = print_table(rows)
     print(table)
     total = time.time() - bench_start
@@ -189,11 +237,14 @@ def main() -> int:
     recorded = round_table.recorded_seconds(ss3d_seconds_by_round, step_seconds(RunLayout(out / "full")))
     print(f"both runs' steps by their own records: {recorded:.0f} s")
     targets = round_table.check_targets(per_round, best_full, moderate(ap_row(out / "ss3d" / "round-00" / "eval.json")),
-                                        max(total, recorded) / 60.0)
-    print("\ntargets (time: this call or the steps' records, the longer):\n" + round_table.format_targets(targets))
+                                        max(first_seed_seconds, recorded) / 60.0)
+    if args.seeds > 1:
+        print("\n" + seed_noise.format_noise(per_seed, list(range(args.seeds))))
+    print("\ntargets (time: the first seed's part of this call or its steps' records, the longer):\n" + round_table.format_targets(targets))
     (out / "bench.json").write_text(json.dumps({"settings": {k: str(v) for k, v in data.items()}, "seconds": total, "recorded_seconds": recorded, "rows": [
         {"name": n, "ap": ap, **extra} for n, ap, extra in rows], "per_round": per_round, "full_curve": full_curve,
-        "optimizer_steps": steps, "targets": [{"target": n, "met": ok, "numbers": v} for n, ok, v in targets]}, indent=2))
+        "optimizer_steps": steps, "targets": [{"target": n, "met": ok, "numbers": v} for n, ok, v in targets],
+        "seeds": per_seed, "noise": seed_noise.spread(per_seed) if args.seeds > 1 else None}, indent=2))
     return 0
 
 

@@ -32,6 +32,12 @@ LABELED_FRACTION ?= 1.0
 NOISE_RATIO ?= 0.0
 SPARSE_SEED ?= 0
 
+# The run's own randomness: pretraining's initial weights and order, each round's augmented pass,
+# compose's variants and training (round t uses seed t + 1000 * RUN_SEED; 0 = the seeds as before).
+# The data, the validation scenes and the sparse split keep their own seeds above, so two runs that
+# differ only in RUN_SEED measure the run-to-run noise of one experiment (make bench --seeds 2).
+RUN_SEED ?= 0
+
 # Rounds and the detector.
 T ?= 10
 SIZE ?= small

@@ -21,6 +21,8 @@ $(if $(filter student teacher,$(EVAL_MODEL)),,$(error EVAL_MODEL must be student
 # eval --json and init-density --out refuse to replace a file unless --force: make remakes those
 # targets only when they are out of date, so here replacing is what is wanted.
 pad = $(shell printf '%02d' $(1))
+# The seed of round $(1)'s random draws (RUN_SEED, pipelines/defaults.mk).
+seed_of = $(if $(filter 0,$(RUN_SEED)),$(1),$(shell echo $$(( $(1) + 1000 * $(RUN_SEED) ))))
 prev = $(shell echo $$(( $(1) - 1 )))
 # The bank of round t: the sparse annotations in round 1, then what round t mined.
 # With MINE=0 (the "RBMM only" ablation) the bank stays the sparse annotations in every round.
@@ -52,7 +54,7 @@ $(RUN)/run.json: $(SPARSE)/manifest.json
 
 $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \
-	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
+	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR) --seed $(RUN_SEED)
 
 $(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
 	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_MODEL).pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
@@ -73,7 +75,7 @@ $$(R$(1))/pred/plain/manifest.json: | $$(M$(1))
 	$$(PLAIN_NONMS$(1))
 
 $$(R$(1))/pred/aug/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1)
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(call seed_of,$(1))
 
 # Made with the plain pass where a later step reads the plain one (init-density in round 1, mine);
 # the same command again (all shards reused) only if it went missing. Otherwise (MINE=0, t > 1) alone.
@@ -107,13 +109,13 @@ $$(R$(1))/broken/manifest.json: $$(R$(1))/pred/nonms/manifest.json $(call bank_o
 
 $$(R$(1))/composed/manifest.json: $$(R$(1))/broken/manifest.json
 	$(SS3DCTL) $(QUIET) compose $$(R$(1))/broken $(ENGINE) --bank $(call bank_of,$(1)) --out $$(R$(1))/composed --round $(1) \
-	  --variants $(VARIANTS) --seed $(1) --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
+	  --variants $(VARIANTS) --seed $(call seed_of,$(1)) --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
 TD$(1) := $(strip $(call train_data,$(RUN)/round-$(call pad,$(1))))
 TB$(1) := $(call train_bank,$(1))
 $$(R$(1))/model/student.pt: $$(addsuffix /manifest.json,$$(TD$(1)) $$(TB$(1)))
 	$(SS3DCTL) $(QUIET) train $$(TD$(1)) --init $$(I$(1)) --out $$(R$(1))/model --source $(TRAIN_SOURCE)$$(if $$(TB$(1)), --bank $$(TB$(1))) \
-	  --epochs $(TRAIN_EPOCHS) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1) \
+	  --epochs $(TRAIN_EPOCHS) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(call seed_of,$(1)) \
 	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json

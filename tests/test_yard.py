@@ -17,23 +17,15 @@ from ss3dctl.datasets.synth import SynthConfig, _generate, _render, _street, gen
 from ss3dctl.datasets.world import WORLDS, WorldConfig
 from ss3dctl.datasets.yard import IGNORED_LABELS
 from ss3dctl.datasets.yard_shapes import FURNITURE_KINDS, clutter_shape, object_shape, sitting_shape
-from ss3dctl.engine.progress import set_quiet
 from ss3dctl.errors import ConfigError
 from ss3dctl.geometry.inside import count_points_in_boxes, points_in_boxes
 from ss3dctl.geometry.iou import bev_iou
 from ss3dctl.tables.common import CLASSES
 from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_shards
-from tests.test_street import digest
+from tests.test_street import _quiet, digest  # noqa: F401 (_quiet: the autouse fixture, no progress bars)
 
 YARD = SynthConfig(scenes=40, seed=4, world=WORLDS["yard"], azimuth_fov_deg=180.0, scenes_per_shard=5)
 VLP = SENSORS["vlp32c"]
-
-
-@pytest.fixture(autouse=True)
-def _quiet():
-    set_quiet(True)
-    yield
-    set_quiet(False)
 
 
 @pytest.fixture(scope="module")

@@ -128,9 +128,9 @@ WORLDS: dict[str, WorldConfig] = {
     # Counts per sequence street; the yard's own placement (ss3dctl.datasets.yard) says where.
     "yard": WorldConfig(
         layout="yard",
-        cars=(6, 12),
-        pedestrians=(3, 9),
-        cyclists=(1, 5),
+        cars=(9, 16),  # denser than the street world (there about 25 labelled objects a scene in all)
+        pedestrians=(6, 13),
+        cyclists=(2, 7),
         clutter=5,  # trailers, caravans, skip bins, containers, trampolines
         vans=(0, 2),
         small_clutter=(14, 26),  # bollards, trolleys, benches, cones, A-frame and reflective signs, hoops
@@ -138,7 +138,7 @@ WORLDS: dict[str, WorldConfig] = {
         pushers=(0, 2),
         parked_row=0.5,
         far=0.12,
-        crowded=0.2,
+        crowded=0.3,
         crowded_cars=(9, 15),
         crowded_pedestrians=(7, 16),
         crowded_cyclists=(4, 9),

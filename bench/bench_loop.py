@@ -124,14 +124,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def check_world(data: Path, world: str) -> None:
-    """Refuse (one line, exit 2) a dataset folder synthesised for another world: make would reuse it."""
+def check_world(data: Path, world: str, scenes: int) -> None:
+    """Refuse (one line, exit 2) a dataset folder synthesised with another world or scene count: make
+    would reuse it by its path alone."""
     manifest = Path(data) / "manifest.json"
     if not manifest.exists():
         return
-    made = json.loads(manifest.read_text()).get("synth", {}).get("world")
-    if made is not None and made != WORLDS[world].to_dict():
-        print(f"error: {data} was synthesised for another world than {world!r}; use another --out", file=sys.stderr)
+    made = json.loads(manifest.read_text()).get("synth")
+    if made is not None and (made.get("world") != WORLDS[world].to_dict() or int(made.get("scenes", -1)) != int(scenes)):
+        print(f"error: {data} was synthesised with other settings than --world {world} with {scenes} scenes; use another --out",
+              file=sys.stderr)
         sys.exit(2)
 
 
@@ -143,8 +145,10 @@ def main() -> int:
     data = dict(WORLD=args.world, DATA=args.data or out / "data" / "train", VAL=args.val or out / "data" / "val", TRAIN_SCENES=args.train_scenes,
                 VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
                 TRAIN_EPOCHS=args.train_epochs, VARIANTS=args.variants, T=args.rounds)
-    for folder in (data["DATA"], data["VAL"]):
-        check_world(folder, args.world)
+    if args.data is None:
+        check_world(data["DATA"], args.world, args.train_scenes)
+    if args.val is None:
+        check_world(data["VAL"], args.world, args.val_scenes)
     full_extra = {"SPARSE": args.full_sparse} if args.full_sparse else {}
     ss3d_extra = {"SPARSE": args.sparse} if args.sparse else {}
     seed_round0(args.pretrained_full, out / "full")
@@ -205,18 +209,19 @@ def main() -> int:
     per_seed = [seed_noise.final_numbers(report, ap_row(out / "full" / f"round-{args.full_rounds:02d}" / "eval.json"))]
     for k in range(1, args.seeds):
         seeded = {**data, "RUN_SEED": k}
-        make("rounds", RUN=out / f"ss3d-seed{k}", SPARSE=args.sparse or out / "ss3d" / "sparse", **seeded)
+        t_ss3d = make("rounds", RUN=out / f"ss3d-seed{k}", SPARSE=args.sparse or out / "ss3d" / "sparse", **seeded)
         full_run = out / f"full-seed{k}"
         full_args = dict(RUN=full_run, PER_SCENE=100000, SPARSE=args.full_sparse or out / "full" / "sparse")
-        make("pretrain-round", **full_args, **seeded)
+        t_full = make("pretrain-round", **full_args, **seeded)
         if args.full_rounds > 0:
-            make("rounds", MINE=0, **full_args, **{**seeded, "T": args.full_rounds})
+            t_full += make("rounds", MINE=0, **full_args, **{**seeded, "T": args.full_rounds})
         rep_k = json.loads((out / f"ss3d-seed{k}" / "report" / "report.json").read_text())
         full_k = ap_row(full_run / f"round-{args.full_rounds:02d}" / "eval.json")
         last_k = rep_k["rounds"][-1]
-        rows[n_main:n_main] = [(f"full labels, {args.full_rounds} more rounds, seed {k}", full_k, {}),
+        rows[n_main:n_main] = [(f"full +{args.full_rounds} rounds, seed {k}", full_k, {"seconds": t_full}),
                                (f"SS3D++ ({args.rounds} rounds), seed {k}", last_k["val_ap"],
-                                {"bank_precision": last_k["bank"]["all"]["precision"], "bank_size": last_k["bank"]["all"]["instances"]})]
+                                {"bank_precision": last_k["bank"]["all"]["precision"], "bank_size": last_k["bank"]["all"]["instances"],
+                                 "seconds": t_ss3d})]
         n_main += 2
         per_seed.append(seed_noise.final_numbers(rep_k, full_k))
     table = print_table(rows)

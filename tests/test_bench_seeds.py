@@ -32,17 +32,18 @@ def test_bench_defaults_measure_on_1000_scenes_with_two_seeds(bench_loop):
         bench_loop.parse_args(["--world", "city"])
 
 
-def test_a_dataset_of_another_world_is_refused(bench_loop, tmp_path, capsys):
+def test_a_dataset_of_another_world_or_size_is_refused(bench_loop, tmp_path, capsys):
     data = tmp_path / "train"
     data.mkdir()
-    manifest = json.dumps({"step": "synth", "synth": {"world": WORLDS["street"].to_dict()}})
+    manifest = json.dumps({"step": "synth", "synth": {"world": WORLDS["street"].to_dict(), "scenes": 8}})
     (data / "manifest.json").write_text(manifest)
-    bench_loop.check_world(data, "street")  # the same world: reused
-    bench_loop.check_world(tmp_path / "missing", "yard")  # not made yet: synthesised
-    with pytest.raises(SystemExit) as e:
-        bench_loop.check_world(data, "yard")
-    err = capsys.readouterr().err.strip()
-    assert e.value.code == 2 and len(err.splitlines()) == 1 and str(data) in err and "'yard'" in err
+    bench_loop.check_world(data, "street", 8)  # the same settings: reused
+    bench_loop.check_world(tmp_path / "missing", "yard", 8)  # not made yet: synthesised
+    for world, scenes in (("yard", 8), ("street", 500)):
+        with pytest.raises(SystemExit) as e:
+            bench_loop.check_world(data, world, scenes)
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2 and len(err.splitlines()) == 1 and str(data) in err and f"--world {world} with {scenes}" in err
     assert (data / "manifest.json").read_text() == manifest  # nothing touched
 
 

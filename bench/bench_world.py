@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bench.bench_loop import CLASSES, ap_row, make  # noqa: E402
+from bench.bench_loop import CLASSES, ap_row, check_world, make  # noqa: E402
 from bench.world_profile import format_profile, profile  # noqa: E402
 from ss3dctl.datasets.world import WORLDS  # noqa: E402
 
@@ -54,6 +54,8 @@ def run_world(world: str, args) -> dict:
     out = args.out / world
     data = dict(WORLD=world, DATA=out / "data" / "train", VAL=out / "data" / "val", TRAIN_SCENES=args.train_scenes,
                 VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs, BATCH=args.batch)
+    check_world(data["DATA"], world, args.train_scenes)
+    check_world(data["VAL"], world, args.val_scenes)
     seconds = {}
     if args.profile_only:
         make(str(data["DATA"] / "manifest.json"), **data)

@@ -14,8 +14,9 @@ sides), in driveways, on sidewalks and verges, crossing anywhere, in front yards
 pedestrians pushing shopping trolleys (``pushers``; the trolley is unlabeled); Van (difficulty -1,
 KITTI's neighbour of Car) in traffic and parked; Person_sitting (difficulty -1, the neighbour of
 Pedestrian) on benches (``sitting``); a share ``far`` of the classes far ahead. A crowded sequence
-(share ``crowded``) draws the ``crowded_*`` counts; every class object drawn is placed (up to
-:data:`_ATTEMPTS` tries each), so a scene holds the drawn count.
+(share ``crowded``) draws the ``crowded_*`` counts. Each class object drawn gets up to
+:data:`_ATTEMPTS` placements (other modes, other spots), so a scene holds the drawn count unless
+the street is full; up to half the Cars drawn go into the parked rows.
 
 Unlabeled (scanned as clutter, counted per kind in synth's summary): street furniture
 (``small_clutter``: bollards with reflective bands, shopping trolleys, benches, traffic cones,

@@ -3,10 +3,11 @@
     python bench/bench_loop.py [--world street --train-scenes 500 --val-scenes 200 --rounds 10 --size small]
     python bench/bench_loop.py --ablation      # adds RBMM only, CMIM only, DLF/DCS/DCF off, revision and guards off
     python bench/bench_loop.py --ablation --ablation-rounds 3   # the ablations compared at round 3
+    python bench/bench_loop.py --preset paper   # the paper's Algorithms 1-3 exactly, into runs/bench-paper
 
 The default is issue 9's `make bench`: the paper's KITTI schedule (T = 10) on the street world.
 Everything runs through the Makefile (pipelines/loop.mk) into runs/bench/, so an interrupted bench
-resumes where it stopped. Prints 3D and BEV AP R40 per class and difficulty for each row, the final
+resumes where it stopped (`make bench ARGS=...`, `make bench-ablation`). Prints 3D and BEV AP R40 per class and difficulty for each row, the final
 bank precision and wall time, then SS3D++'s per-round table (bench/round_table.py: AP per class, bank
 precision / recall per class, retirements, removal recall, seconds) with issue 9's targets, and the
 full-label reference's AP by round with both detectors' optimizer steps. The reference is pretrained
@@ -93,7 +94,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--pretrain-epochs", type=int, default=20)
     parser.add_argument("--train-epochs", type=int, default=4)
     parser.add_argument("--variants", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench")
+    parser.add_argument("--preset", default="default", choices=("default", "paper"),
+                        help="the loop's preset (PRESET); paper: Algorithms 1-3 as written, default --out runs/bench-paper")
+    parser.add_argument("--out", type=Path, default=None, help="default: runs/bench (runs/bench-PRESET for another preset)")
     parser.add_argument("--ablation", action="store_true")
     parser.add_argument("--ablation-rounds", type=int, default=None, help="run the ablations up to this round (default: all)")
     # Sharing work with `make bench-detector` (same data, same sparsify and TrainConfig): point at its
@@ -107,6 +110,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.full_rounds is None:  # the reference's default budget: SS3D++'s optimizer steps
         args = argparse.Namespace(**{**vars(args), "full_rounds": args.rounds})
+    if args.out is None:
+        args.out = REPO / "runs" / ("bench" if args.preset == "default" else f"bench-{args.preset}")
     return args
 
 
@@ -115,9 +120,9 @@ def main() -> int:
 
     bench_start = time.time()
     out = args.out
-    data = dict(WORLD=args.world, DATA=args.data or out / "data" / "train", VAL=args.val or out / "data" / "val", TRAIN_SCENES=args.train_scenes,
-                VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
-                TRAIN_EPOCHS=args.train_epochs, VARIANTS=args.variants, T=args.rounds)
+    data = dict(WORLD=args.world, DATA=args.data or f"synth:{args.train_scenes}", VAL=args.val or f"synth:{args.val_scenes}",
+                SYNTH_DIR=out / "data", SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs,
+                TRAIN_EPOCHS=args.train_epochs, VARIANTS=args.variants, T=args.rounds, PRESET=args.preset)
     full_extra = {"SPARSE": args.full_sparse} if args.full_sparse else {}
     ss3d_extra = {"SPARSE": args.sparse} if args.sparse else {}
     seed_round0(args.pretrained_full, out / "full")
@@ -154,6 +159,8 @@ def main() -> int:
                      ("SS3D++, teacher guard at score 0.5", {"MINE_FLAGS": "--teacher-guard-score 0.5"}, True),
                      ("SS3D++, retire after 2 unsupported rounds", {"MINE_FLAGS": "--retire-after 2"}, True),
                      ("CMIM only (no RBMM)", {"BREAK_FLAGS": "--keep-points"}, False)]
+        if args.preset == "default":  # this project's additions all off together, the paper's thresholds: from round 1 on
+            ablations.append(("paper, exact", {"PRESET": "paper"}, False))
         for name, extra, shares_round1 in ablations:
             tag = "-".join(f"{k}{v}" for k, v in extra.items()).replace("--", "").replace(" ", "").lower()
             run = out / f"abl-{tag}"
@@ -161,13 +168,15 @@ def main() -> int:
                 run.mkdir(parents=True, exist_ok=True)
                 shutil.copytree(out / "ss3d" / "round-00", run / "round-00", copy_function=shutil.copy2)
                 shutil.copy2(out / "ss3d" / "run.json", run / "run.json")
+                if "PRESET" in extra:  # d0 is made in round 1 with the preset's own d0_min_score
+                    (run / "round-00" / "d0.json").unlink(missing_ok=True)
                 if shares_round1:
                     shutil.copytree(out / "ss3d" / "round-01", run / "round-01", copy_function=shutil.copy2)
                     if upto >= 2:
                         shutil.copytree(out / "ss3d" / "round-02" / "pred", run / "round-02" / "pred", copy_function=shutil.copy2)
             t0 = time.time()
             for n in range(1, upto + 1):
-                make(f"round-{n}", RUN=run, SPARSE=args.sparse or out / "ss3d" / "sparse", **data, **extra)
+                make(f"round-{n}", RUN=run, SPARSE=args.sparse or out / "ss3d" / "sparse", **{**data, **extra})
             make("report", RUN=run)
             rep = json.loads((run / "report" / "report.json").read_text())["rounds"][upto]
             rows.append((name, rep["val_ap"], {"bank_precision": rep.get("bank", {}).get("all", {}).get("precision"),

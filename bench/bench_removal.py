@@ -3,7 +3,7 @@
     python bench/bench_removal.py          # the full run: 500 street-world scenes, small detector, 20 pretraining epochs
     python bench/bench_removal.py --train-scenes 16 --size micro --pretrain-epochs 1 --out runs/bench-removal-tiny
     python bench/bench_removal.py --sparse runs/bench-world/street/sparse/sparse --pretrained runs/bench-world/street/sparse/round-00/model
-    make bench-removal BENCH_REMOVAL_ARGS="..."
+    make bench-removal ARGS="..."
 
 The teacher is the detector pretrained on the sparse split (the teacher of round 1: the weakest
 teacher break-background works with) and the bank is the sparse annotations. One no-NMS pass at the
@@ -52,8 +52,8 @@ def prepare(args) -> tuple[Path, Path]:
         return args.sparse, args.pretrained / "teacher.pt"
     out = args.out.resolve()
     run = out / "run"
-    settings = dict(WORLD=args.world, DATA=out / "data" / "train", TRAIN_SCENES=args.train_scenes, RUN=run, SIZE=args.size,
-                    PRETRAIN_EPOCHS=args.pretrain_epochs, BATCH=args.batch, VAL=out / "data" / "val")
+    settings = dict(WORLD=args.world, DATA=f"synth:{args.train_scenes}", SYNTH_DIR=out / "data", RUN=run, SIZE=args.size,
+                    PRETRAIN_EPOCHS=args.pretrain_epochs, BATCH=args.batch)
     make(str(run / "round-00" / "model" / "student.pt"), **settings)
     return run / "sparse", run / "round-00" / "model" / "teacher.pt"
 
@@ -241,7 +241,7 @@ def main() -> int:
           f"(Car/Ped/Cyc {' / '.join(pct(chosen['removal_per_class'][c]).strip() for c in CLASSES)}), background removed "
           f"{pct(chosen['background_removed'])} %; target removal >= {100 * args.target:g}% {'reached' if reached else 'NOT reached'}, "
           f"background <= {100 * args.max_background:g}% {'yes' if cheap else 'NO'}")
-    print("defaults live in ss3dctl/steps/break_background.py (TAU_LOW, BackgroundConfig.margin) and pipelines/defaults.mk (TAU_LOW, MARGIN)")
+    print("defaults live in ss3dctl/steps/break_background.py (TAU_LOW, BackgroundConfig.margin) and the loop's settings (ss3dctl/run/settings.py: tau_low, margin)")
     (args.out / "bench_removal.json").write_text(json.dumps(result, indent=2))
     plot(result, taus, margins, args.target, chosen, args.out / "removal_curve.png")
     print(f"wrote {args.out / 'bench_removal.json'} and {args.out / 'removal_curve.png'} ({result['seconds']:.0f} s)")

@@ -6,7 +6,7 @@
     python bench/bench_round.py --train-source composed broken+bank both   # the round with each TRAIN_SOURCE
 
 Everything runs through the Makefile (``make pretrain-round round-1 round-2`` of pipelines/loop.mk)
-into ``--out``/run, with the settings of pipelines/defaults.mk unless given here, so an interrupted
+into ``--out``/run, with the loop's default settings unless given here, so an interrupted
 bench resumes where it stopped (and a finished one only prints). Round 2 is the one measured: it is
 a full round (it mines, round 1 does not). Prints the seconds of each step of round 2 (from each
 step folder's manifest ``seconds``, else from file times), the training speed and the moderate 3D
@@ -19,7 +19,7 @@ broken+bank: the broken scenes GT-sampled from the bank at every step, no compos
 source: round 0's teacher, the sparse bank). Round 2 is measured in full for every source. Prints
 each source's table, then one line per source: round-2 seconds, train seconds, optimizer steps,
 seconds per step, and moderate AP after rounds 1 and 2. Without the option: one run in
-``--out``/run with defaults.mk's TRAIN_SOURCE.
+``--out``/run with the loop's default TRAIN_SOURCE.
 """
 
 from __future__ import annotations
@@ -157,21 +157,21 @@ def main() -> int:
     parser.add_argument("--train-scenes", type=int, default=500)
     parser.add_argument("--val-scenes", type=int, default=200)
     parser.add_argument("--size", default="small")
-    parser.add_argument("--pretrain-epochs", type=int, help="default: PRETRAIN_EPOCHS of pipelines/defaults.mk")
-    parser.add_argument("--train-epochs", type=int, help="default: TRAIN_EPOCHS of pipelines/defaults.mk")
-    parser.add_argument("--workers", type=int, help="WORKERS for the sharded steps (default: defaults.mk)")
+    parser.add_argument("--pretrain-epochs", type=int, help="default: the loop's pretrain_epochs (ss3dctl loop --print-config)")
+    parser.add_argument("--train-epochs", type=int, help="default: the loop's train_epochs")
+    parser.add_argument("--workers", type=int, help="WORKERS for the sharded steps (default: the loop's)")
     parser.add_argument("--train-source", nargs="+", choices=SOURCES,
-                        help="run the round once per TRAIN_SOURCE (in OUT/run-SOURCE, pretraining shared); default: one run, defaults.mk's")
+                        help="run the round once per TRAIN_SOURCE (in OUT/run-SOURCE, pretraining shared); default: one run, the loop's")
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench-round")
     parser.add_argument("--data", type=Path, help="existing training dataset (default: synthesise into OUT/data/train)")
     parser.add_argument("--val", type=Path, help="existing validation dataset (default: synthesise into OUT/data/val)")
     parser.add_argument("--pretrained", type=Path, help="run folder of a detector pretrained on this sparse split: seeds round 0")
-    parser.add_argument("--ss3dctl", help="the command make runs as SS3DCTL (default: defaults.mk's), e.g. another checkout's")
+    parser.add_argument("--ss3dctl", help="the command make runs as SS3DCTL (default: this checkout's), e.g. another checkout's")
     args = parser.parse_args()
 
     out = args.out.resolve()
-    settings = {"DATA": args.data or out / "data" / "train", "VAL": args.val or out / "data" / "val",
-                "TRAIN_SCENES": args.train_scenes, "VAL_SCENES": args.val_scenes, "SIZE": args.size, "T": 2}
+    settings = {"DATA": args.data or f"synth:{args.train_scenes}", "VAL": args.val or f"synth:{args.val_scenes}", "SYNTH_DIR": out / "data",
+                "SIZE": args.size, "T": 2}
     for key, value in (("PRETRAIN_EPOCHS", args.pretrain_epochs), ("TRAIN_EPOCHS", args.train_epochs), ("WORKERS", args.workers),
                        ("SS3DCTL", args.ss3dctl)):
         if value is not None:

@@ -37,7 +37,6 @@ import argparse
 import importlib.util
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -46,6 +45,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: the checkout's ss3dctl (its loop settings)
+    sys.path.insert(0, str(REPO))
 ROUND = 2  # the first round that mines: every step of a round runs
 TARGETS = {"time": 1.15, "rss": 1.20, "speedup": 1.7, "ray": 1.20}
 STEPS = ("sparsify", "predict", "predict-aug", "init-density", "mine", "break-background", "compose")
@@ -53,12 +54,10 @@ PARALLEL_STEPS = ("sparsify", "predict", "init-density", "mine", "break-backgrou
 
 
 def loop_default(name: str) -> str:
-    """A setting of pipelines/defaults.mk (the loop's one source of it)."""
-    text = (REPO / "pipelines" / "defaults.mk").read_text()
-    match = re.search(rf"^{name} \?= (\S+)", text, re.M)
-    if match is None:
-        raise SystemExit(f"pipelines/defaults.mk: no setting {name}")
-    return match.group(1)
+    """The default of the loop setting with make name ``name`` (ss3dctl/run/settings.py, its one source)."""
+    from ss3dctl.run.settings import defaults, lookup, make_text
+
+    return make_text(defaults()[lookup(name, "bench_scale").key])
 
 
 def cli(*args) -> list[str]:

@@ -59,7 +59,7 @@ def main() -> int:
         args.val_scenes, args.size, args.pretrain_epochs, args.train_epochs = 4, "micro", 1, 1
     settings = {"STREAM_RUN": args.out, "STREAM_INITIAL": args.initial, "STREAM_BATCH": args.batch, "STREAM_MEMORY": args.memory,
                 "STREAM_BATCHES": args.batches, "STREAM_ROUNDS": args.rounds, "STREAM_INITIAL_ROUNDS": args.initial_rounds,
-                "STREAM_OFFLINE_ROUNDS": args.offline_rounds, "VAL_SCENES": args.val_scenes, "SIZE": args.size,
+                "STREAM_OFFLINE_ROUNDS": args.offline_rounds, "VAL": f"synth:{args.val_scenes}", "SIZE": args.size,
                 "PRETRAIN_EPOCHS": args.pretrain_epochs, "TRAIN_EPOCHS": args.train_epochs}
     if args.tiny:
         settings.update({"VARIANTS": 1, "BATCH": 2})

@@ -233,7 +233,7 @@ def main(argv=None) -> int:
     start = time.time()
     synth(data, args.train_scenes, 1, args.frames_per_sequence, python)
     synth(val, args.val_scenes, 2, args.frames_per_sequence, python)
-    settings = dict(RUN=run, DATA=data, VAL=val, TRAIN_SCENES=args.train_scenes, VAL_SCENES=args.val_scenes, SIZE=args.size,
+    settings = dict(RUN=run, DATA=data, VAL=val, SIZE=args.size,
                     PRETRAIN_EPOCHS=args.pretrain_epochs, TRAIN_EPOCHS=args.train_epochs, T=t, WORKERS=args.workers)
     seconds = {"round 0-1 and round 2's mine": make(run / "round-02" / "mined" / "manifest.json", **settings)}
     seconds["refine-temporal"] = make(run / "round-02" / "refined" / "manifest.json", **settings)

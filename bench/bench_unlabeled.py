@@ -121,12 +121,12 @@ def main() -> int:
 
     start = time.time()
     out = args.out
-    common = dict(WORLD=args.world, VAL=out / "data" / "val", VAL_SCENES=args.val_scenes, SIZE=args.size,
+    common = dict(WORLD=args.world, VAL=f"synth:{args.val_scenes}", SYNTH_DIR=out / "data", SIZE=args.size,
                   PRETRAIN_EPOCHS=args.pretrain_epochs, TRAIN_EPOCHS=args.train_epochs, T=args.rounds)
-    seconds = {"with_unlabeled": make("rounds", RUN=out / "mixed", DATA=out / "data" / "train", TRAIN_SCENES=args.train_scenes,
+    seconds = {"with_unlabeled": make("rounds", RUN=out / "mixed", DATA=f"synth:{args.train_scenes}",
                                       LABELED_FRACTION=args.labeled_fraction, **common)}
     n_labeled = labeled_subset(out / "data" / "train", out / "mixed" / "sparse" / "split.json", out / "data" / "labeled")
-    seconds["labeled_only"] = make("rounds", RUN=out / "labeled", DATA=out / "data" / "labeled", TRAIN_SCENES=n_labeled, **common)
+    seconds["labeled_only"] = make("rounds", RUN=out / "labeled", DATA=out / "data" / "labeled", **common)
 
     same = same_annotations(out / "mixed" / "sparse", out / "labeled" / "sparse")
     if not same:

@@ -2,7 +2,7 @@
 
     python bench/bench_world.py [--world street] [--train-scenes 500 --val-scenes 200 --size small]
     python bench/bench_world.py --world kind street      # both worlds, one table each
-    make bench-world BENCH_WORLD_ARGS="--world kind street"
+    make bench-world ARGS="--world kind street"
 
 For each world: synthesise the training and validation scenes (``synth --world W``), pretrain the
 detector on full labels (every box: the full-label reference of bench/bench_loop.py) and on the
@@ -47,8 +47,8 @@ def world_table(world: str, full: dict, sparse: dict) -> str:
 
 def run_world(world: str, args) -> dict:
     out = args.out / world
-    data = dict(WORLD=world, DATA=out / "data" / "train", VAL=out / "data" / "val", TRAIN_SCENES=args.train_scenes,
-                VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs, BATCH=args.batch)
+    data = dict(WORLD=world, DATA=f"synth:{args.train_scenes}", VAL=f"synth:{args.val_scenes}", SYNTH_DIR=out / "data", SIZE=args.size,
+                PRETRAIN_EPOCHS=args.pretrain_epochs, BATCH=args.batch)
     seconds = {}
     # The full-label reference of bench_loop (every annotatable box kept), then one box per scene.
     seconds["full"] = make("pretrain-round", RUN=out / "full", PER_SCENE=100000, **data)

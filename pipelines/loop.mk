@@ -15,8 +15,40 @@
 #     train (student + EMA teacher)     -> RUN/round-t/model          (lines 10-14; TRAIN_SOURCE says on what)
 #     eval on VAL (EVAL_MODEL: teacher) -> RUN/round-t/eval.json
 #   report                              -> RUN/report
+#
+# The settings (RUN, DATA, T, ...) are those of ss3dctl/run/settings.py: `ss3dctl loop` passes every one
+# on the make command line; the checkout's Makefile includes their defaults (`?=` lines made from it).
 
 $(if $(filter student teacher,$(EVAL_MODEL)),,$(error EVAL_MODEL must be student or teacher, not '$(EVAL_MODEL)'))
+
+# ---- made from the settings
+# The CLI through the interpreter make was given (the checkout's venv, or the one `ss3dctl loop` runs in).
+PYTHON ?= python3
+SS3DCTL ?= $(PYTHON) -m ss3dctl
+QUIET ?= --quiet
+# A recursive make reads the makefile this make was started with (the checkout's Makefile, or the
+# packaged loop.mk), so the loop's own sub-makes work the same from a checkout and from the package.
+override MAKE := $(MAKE) -f $(firstword $(MAKEFILE_LIST))
+ENGINE = --workers $(WORKERS) --executor $(EXECUTOR)$(if $(RAY_ADDRESS), --ray-address $(RAY_ADDRESS))
+D_MIN_FLAGS = --d-min-car $(D_MIN_CAR) --d-min-pedestrian $(D_MIN_PEDESTRIAN) --d-min-cyclist $(D_MIN_CYCLIST)
+# mine's switches (MINE_FLAGS, after them, can still change any of them).
+MINE_SWITCHES = $(if $(filter 1,$(REVISE)),--revise,--no-revise) --retire-after $(RETIRE_AFTER) $(if $(filter 1,$(FUSE_TWIN)),--fuse-twin,--no-fuse-twin) \
+  $(if $(filter 0,$(CLUTTER_GUARD)),--no-clutter-guard) $(if $(filter 0,$(TEACHER_GUARD)),--no-teacher-guard)
+
+# DATA and VAL: a dataset folder, or synth:N, N synthetic scenes made in SYNTH_DIR/train and SYNTH_DIR/val.
+# From here on DATA and VAL are the folders. Data is synthesised only for synth:N: a folder that does
+# not hold a dataset is an error, never a place to make one.
+synth_count = $(patsubst synth:%,%,$(filter synth:%,$(1)))
+SYNTH_TRAIN_SCENES := $(call synth_count,$(DATA))
+SYNTH_VAL_SCENES := $(call synth_count,$(VAL))
+$(foreach n,$(SYNTH_TRAIN_SCENES) $(SYNTH_VAL_SCENES),$(if $(shell echo '$(n)' | grep -Ex '[1-9][0-9]*'),,$(error synth:$(n): expected synth:N with N >= 1 scenes)))
+override DATA := $(if $(SYNTH_TRAIN_SCENES),$(SYNTH_DIR)/train,$(DATA))
+override VAL := $(if $(SYNTH_VAL_SCENES),$(SYNTH_DIR)/val,$(VAL))
+$(if $(filter command line environment,$(origin TRAIN_SCENES) $(origin VAL_SCENES)),$(error TRAIN_SCENES and VAL_SCENES are gone: DATA=synth:N and VAL=synth:N say how many scenes to synthesise))
+missing_data = $(foreach v,DATA VAL,$(if $(or $(SYNTH_$(if $(filter DATA,$(v)),TRAIN,VAL)_SCENES),$(wildcard $($(v))/manifest.json)),,$(v)))
+ifneq ($(filter rounds pretrain-round round-%,$(MAKECMDGOALS)),)
+$(foreach v,$(missing_data),$(error $(v)=$($(v)): no dataset there (no manifest.json); give a dataset folder, or $(v)=synth:N for N synthetic scenes))
+endif
 
 # eval --json and init-density --out refuse to replace a file unless --force: make remakes those
 # targets only when they are out of date, so here replacing is what is wanted.
@@ -36,11 +68,18 @@ endif
 train_data = $(if $(filter-out broken+bank,$(TRAIN_SOURCE)),$(1)/composed) $(if $(filter-out composed,$(TRAIN_SOURCE)),$(1)/broken)
 train_bank = $(if $(filter-out composed,$(TRAIN_SOURCE)),$(call bank_of,$(1)))
 
+ifneq ($(SYNTH_TRAIN_SCENES),)
 $(DATA)/manifest.json:
-	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
+	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(SYNTH_TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
+endif
 
+ifneq ($(SYNTH_VAL_SCENES),)
 $(VAL)/manifest.json:
-	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(VAL_SCENES) --seed $(VAL_SEED) --out $(VAL) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
+	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(SYNTH_VAL_SCENES) --seed $(VAL_SEED) --out $(VAL) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
+endif
+
+# A dataset folder that is not there (a goal above the check, or a file target): the same line.
+$(foreach v,$(missing_data),$(eval $$($(v))/manifest.json: ; @echo "error: $(v)=$$(@D): no dataset there (no manifest.json); give a dataset folder, or $(v)=synth:N for N synthetic scenes" >&2; exit 2))
 
 $(SPARSE)/manifest.json: $(DATA)/manifest.json
 	$(SS3DCTL) $(QUIET) sparsify $(DATA) $(ENGINE) --out $(SPARSE) --per-scene $(PER_SCENE) --strategy $(STRATEGY) \
@@ -52,10 +91,10 @@ $(RUN)/run.json: $(SPARSE)/manifest.json
 
 $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \
-	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
+	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR) --device $(DEVICE)
 
 $(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_MODEL).pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_MODEL).pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH) --device $(DEVICE)
 	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $(RUN)/round-00/val-pred --json $@ --force
 
 # The rules of round t ($(1)), made for t = 1..T.
@@ -67,13 +106,13 @@ I$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model
 
 # One forward pass writes the plain and the no-NMS predictions (they differ only after the network).
 PLAIN_NONMS$(1) = $(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/plain --round $(1) \
-	  --score-thresh $(SCORE_THRESH) --no-nms-out $$(R$(1))/pred/nonms --no-nms-score-thresh $(TAU_LOW)
+	  --score-thresh $(SCORE_THRESH) --no-nms-out $$(R$(1))/pred/nonms --no-nms-score-thresh $(TAU_LOW) --device $(DEVICE)
 
 $$(R$(1))/pred/plain/manifest.json: | $$(M$(1))
 	$$(PLAIN_NONMS$(1))
 
 $$(R$(1))/pred/aug/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1)
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1) --device $(DEVICE)
 
 # Made with the plain pass where a later step reads the plain one (init-density in round 1, mine);
 # the same command again (all shards reused) only if it went missing. Otherwise (MINE=0, t > 1) alone.
@@ -82,23 +121,23 @@ $$(R$(1))/pred/nonms/manifest.json: $$(R$(1))/pred/plain/manifest.json
 	$$(PLAIN_NONMS$(1))
 ,
 $$(R$(1))/pred/nonms/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/nonms --round $(1) --no-nms --score-thresh $(TAU_LOW)
+	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/nonms --round $(1) --no-nms --score-thresh $(TAU_LOW) --device $(DEVICE)
 )
 
 $(if $(filter 1,$(1)),
 $(RUN)/round-00/d0.json: $$(R1)/pred/plain/manifest.json
-	$(SS3DCTL) $(QUIET) init-density $$(R1)/pred/plain $(ENGINE) --dataset $(SPARSE) --out $$@ --round 1 --force $(D_MIN_FLAGS)
+	$(SS3DCTL) $(QUIET) init-density $$(R1)/pred/plain $(ENGINE) --dataset $(SPARSE) --out $$@ --round 1 --force $(D_MIN_FLAGS) --min-score $(D0_MIN_SCORE)
 ,
 $$(R$(1))/mined/manifest.json: $$(R$(1))/pred/plain/manifest.json $$(R$(1))/pred/aug/manifest.json $(RUN)/round-00/d0.json | $(call bank_of,$(call prev,$(1)))/manifest.json
 	$(SS3DCTL) $(QUIET) mine $(SPARSE) $(ENGINE) --bank $(call bank_of,$(call prev,$(1))) --plain $$(R$(1))/pred/plain --aug $$(R$(1))/pred/aug \
 	  --d0 $(RUN)/round-00/d0.json --out $$(R$(1))/mined --round $(1) --rounds $(T) --min-score $(MINE_MIN_SCORE) \
-	  --max-cls-loss $(MAX_CLS_LOSS) --max-reg-loss $(MAX_REG_LOSS) --teacher $$(M$(1)) --down-fraction $(DOWN_FRACTION) $(D_MIN_FLAGS) --revise-iou $(REVISE_IOU) $(MINE_FLAGS)
+	  --max-cls-loss $(MAX_CLS_LOSS) --max-reg-loss $(MAX_REG_LOSS) --teacher $$(M$(1)) --down-fraction $(DOWN_FRACTION) $(D_MIN_FLAGS) --revise-iou $(REVISE_IOU) $(MINE_SWITCHES) $(MINE_FLAGS)
 )
 
 # The round's mined bank refined along the sequences (a rule wherever the round mines; TEMPORAL=1 reads it).
 $(if $(and $(filter-out 1,$(1)),$(filter-out 0,$(MINE))),
 $$(R$(1))/refined/manifest.json: $$(R$(1))/mined/manifest.json
-	$(SS3DCTL) $(QUIET) refine-temporal $(SPARSE) $(ENGINE) --bank $$(R$(1))/mined --out $$(R$(1))/refined --round $(1) $(REFINE_FLAGS)
+	$(SS3DCTL) $(QUIET) refine-temporal $(SPARSE) $(ENGINE) --bank $$(R$(1))/mined --out $$(R$(1))/refined --round $(1) --motion $(MOTION) $(REFINE_FLAGS)
 )
 
 $$(R$(1))/broken/manifest.json: $$(R$(1))/pred/nonms/manifest.json $(call bank_of,$(1))/manifest.json $(if $(filter 1,$(1)),$(RUN)/round-00/d0.json)
@@ -114,10 +153,10 @@ TB$(1) := $(call train_bank,$(1))
 $$(R$(1))/model/student.pt: $$(addsuffix /manifest.json,$$(TD$(1)) $$(TB$(1)))
 	$(SS3DCTL) $(QUIET) train $$(TD$(1)) --init $$(I$(1)) --out $$(R$(1))/model --source $(TRAIN_SOURCE)$$(if $$(TB$(1)), --bank $$(TB$(1))) \
 	  --epochs $(TRAIN_EPOCHS) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1) \
-	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
+	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS) --device $(DEVICE)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/$(EVAL_MODEL).pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
+	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/$(EVAL_MODEL).pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH) --device $(DEVICE)
 	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $$(R$(1))/val-pred --json $$@ --force
 
 $$(R$(1))/model/teacher.pt: $$(R$(1))/model/student.pt

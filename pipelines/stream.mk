@@ -1,9 +1,10 @@
 # SS3D++ on streaming unlabeled scenes (paper Sec. "online manner", appendix Algorithm "stream_input";
-# `ss3dctl stream`, ss3dctl/run/stream.py). Settings: pipelines/defaults.mk (STREAM_*); the loop's own
-# settings (SIZE, PRETRAIN_EPOCHS, TRAIN_EPOCHS, ...) reach every batch's rounds from the make command line.
+# `ss3dctl stream`, ss3dctl/run/stream.py). Settings: ss3dctl/run/settings.py (STREAM_*); the loop's own
+# settings (SIZE, PRETRAIN_EPOCHS, TRAIN_EPOCHS, ...) reach every batch's rounds (LOOP_STREAM_SETTINGS).
 #
-#   make stream-data     STREAM_RUN/data/{train,val}: STREAM_INITIAL + STREAM_BATCHES * STREAM_BATCH
-#                        synthetic scenes, and STREAM_RUN/sparse: their sparse split with exactly
+#   make stream-data     STREAM_RUN/data/train: STREAM_INITIAL + STREAM_BATCHES * STREAM_BATCH synthetic
+#                        scenes, STREAM_RUN/data/val: VAL's N with VAL=synth:N (else VAL itself is the
+#                        validation dataset), and STREAM_RUN/sparse: their sparse split with exactly
 #                        STREAM_INITIAL labeled scenes (the rest unlabeled: the stream)
 #   make stream-offline  the offline comparison: `make rounds` on the whole split (STREAM_OFFLINE_ROUNDS
 #                        rounds) into STREAM_RUN/offline
@@ -11,7 +12,7 @@
 #                        draws the offline result as the dashed line when stream-offline has run
 
 STREAM_DATA = $(STREAM_RUN)/data/train
-STREAM_VAL = $(STREAM_RUN)/data/val
+STREAM_VAL = $(if $(SYNTH_VAL_SCENES),$(STREAM_RUN)/data/val,$(VAL))
 STREAM_SPARSE = $(STREAM_RUN)/sparse
 STREAM_SCENES = $(shell echo $$(( $(STREAM_INITIAL) + $(STREAM_BATCHES) * $(STREAM_BATCH) )))
 # The labeled share that leaves exactly STREAM_INITIAL labeled scenes (sparsify keeps round(f * n)).
@@ -28,7 +29,7 @@ endif
 
 ifeq ($(call stream_own,$(STREAM_VAL)),yes)
 $(STREAM_VAL)/manifest.json:
-	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(VAL_SCENES) --seed $(VAL_SEED) --out $(STREAM_VAL) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
+	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(SYNTH_VAL_SCENES) --seed $(VAL_SEED) --out $(STREAM_VAL) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
 endif
 
 ifeq ($(call stream_own,$(STREAM_SPARSE)),yes)
@@ -45,7 +46,9 @@ stream-offline: stream-data
 	  T=$(STREAM_OFFLINE_ROUNDS)
 
 # The offline eval.json is looked up when the recipe runs (stream-offline may have run in this make).
+# Every loop setting goes to the batches' rounds with --set (LOOP_STREAM_SETTINGS: their make names).
 stream: stream-data
 	$(SS3DCTL) $(QUIET) stream $(STREAM_SPARSE) --val $(STREAM_VAL) --out $(STREAM_RUN)/stream --initial $(STREAM_INITIAL) \
 	  --batch-size $(STREAM_BATCH) --memory $(STREAM_MEMORY) --rounds $(STREAM_ROUNDS) --initial-rounds $(STREAM_INITIAL_ROUNDS) \
-	  --seed $(STREAM_SEED) $$(test -f $(STREAM_OFFLINE_EVAL) && echo --offline $(STREAM_OFFLINE_EVAL))
+	  --seed $(STREAM_SEED) $$(test -f $(STREAM_OFFLINE_EVAL) && echo --offline $(STREAM_OFFLINE_EVAL)) \
+	  $(foreach v,$(LOOP_STREAM_SETTINGS),--set '$(v)=$($(v))')

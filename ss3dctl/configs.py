@@ -9,6 +9,22 @@ from typing import Mapping
 from ss3dctl.errors import ConfigError
 
 
+def config_value(target: str, field: str | None = None, key: str | None = None):
+    """A default read from a library config: ``"module:NAME"`` (a dataclass, or a typed instance of
+    one), its ``field`` (without one: the module constant itself), and with ``key`` that entry of the
+    field's (key, value) pairs. An enum comes back as its value. The CLI's ``ConfigDefault`` and the
+    loop's settings (ss3dctl.run.settings) both read their defaults through this, so the library
+    config stays the one place for each."""
+    import enum
+    import importlib
+
+    module, name = target.split(":")
+    value = getattr(importlib.import_module(module), name)
+    value = value if field is None else getattr(value, field)
+    value = value if key is None else dict(value)[key]
+    return value.value if isinstance(value, enum.Enum) else value
+
+
 def config_to_dict(config) -> dict:
     """A frozen dataclass config -> JSON-able dict (tuples become lists, nested dataclasses dicts)."""
     if not dataclasses.is_dataclass(config):

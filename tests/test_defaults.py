@@ -1,66 +1,60 @@
-"""One source of defaults: the CLI's defaults come from the library's config dataclasses, and
-pipelines/defaults.mk sets the same values (parsed from its ``X ?= v`` lines)."""
+"""One source of defaults: the CLI's defaults come from the library's config dataclasses, and so
+do the loop's settings (ss3dctl/run/settings.py), which the make rules read."""
 
 from __future__ import annotations
-
-import re
-from pathlib import Path
 
 import click
 import pytest
 
 from ss3dctl.cli import ConfigDefault, main
+from ss3dctl.run.settings import defaults
 
-REPO = Path(__file__).resolve().parents[1]
-
-# defaults.mk variable -> (command, option) whose default it must equal.
-MAKE_TO_CLI = {
-    "PER_SCENE": ("sparsify", "per_scene"),
-    "STRATEGY": ("sparsify", "strategy"),
-    "LABELED_FRACTION": ("sparsify", "labeled_fraction"),
-    "NOISE_RATIO": ("sparsify", "noise_ratio"),
-    "SPARSE_SEED": ("sparsify", "seed"),
-    "SIZE": ("pretrain", "detector_size"),
-    "PRETRAIN_EPOCHS": ("pretrain", "epochs"),
-    "PRETRAIN_LR": ("pretrain", "lr"),
-    "BATCH": ("pretrain", "batch_size"),
-    "TRAIN_EPOCHS": ("train", "epochs"),
-    "TRAIN_LR": ("train", "lr"),
-    "EMA": ("train", "ema_alpha"),
-    "TRAIN_SOURCE": ("train", "source"),
-    "SCORE_THRESH": ("predict", "score_thresh"),
-    "TAU_LOW": ("break-background", "score_thresh"),
-    "MARGIN": ("break-background", "margin"),
-    "MINE_MIN_SCORE": ("mine", "min_score"),
-    "MAX_CLS_LOSS": ("mine", "max_cls_loss"),
-    "MAX_REG_LOSS": ("mine", "max_reg_loss"),
-    "DOWN_FRACTION": ("mine", "down_fraction"),
-    "REVISE_IOU": ("mine", "revise_iou"),
-    "D_MIN_CAR": ("mine", "d_min_car"),
-    "D_MIN_PEDESTRIAN": ("mine", "d_min_pedestrian"),
-    "D_MIN_CYCLIST": ("mine", "d_min_cyclist"),
-    "VARIANTS": ("compose", "variants"),
-    "MIN_POINTS": ("compose", "min_points"),
-    "CARS": ("compose", "cars"),
-    "PEDESTRIANS": ("compose", "pedestrians"),
-    "CYCLISTS": ("compose", "cyclists"),
-    "STREAM_INITIAL": ("stream", "initial"),
-    "STREAM_BATCH": ("stream", "batch_size"),
-    "STREAM_MEMORY": ("stream", "memory"),
-    "STREAM_ROUNDS": ("stream", "rounds"),
-    "STREAM_INITIAL_ROUNDS": ("stream", "initial_rounds"),
-    "STREAM_SEED": ("stream", "seed"),
+# loop setting -> the (command, option) the loop passes it to: the setting reads the same config field.
+SETTING_TO_CLI = {
+    "per_scene": ("sparsify", "per_scene"),
+    "strategy": ("sparsify", "strategy"),
+    "labeled_fraction": ("sparsify", "labeled_fraction"),
+    "noise_ratio": ("sparsify", "noise_ratio"),
+    "sparse_seed": ("sparsify", "seed"),
+    "size": ("pretrain", "detector_size"),
+    "pretrain_epochs": ("pretrain", "epochs"),
+    "pretrain_lr": ("pretrain", "lr"),
+    "batch": ("pretrain", "batch_size"),
+    "device": ("pretrain", "device"),
+    "train_epochs": ("train", "epochs"),
+    "train_lr": ("train", "lr"),
+    "ema": ("train", "ema_alpha"),
+    "train_source": ("train", "source"),
+    "score_thresh": ("predict", "score_thresh"),
+    "tau_low": ("break-background", "score_thresh"),
+    "margin": ("break-background", "margin"),
+    "mine_min_score": ("mine", "min_score"),
+    "d0_min_score": ("init-density", "min_score"),
+    "max_cls_loss": ("mine", "max_cls_loss"),
+    "max_reg_loss": ("mine", "max_reg_loss"),
+    "down_fraction": ("mine", "down_fraction"),
+    "revise": ("mine", "revise"),
+    "revise_iou": ("mine", "revise_iou"),
+    "retire_after": ("mine", "retire_after"),
+    "fuse_twin": ("mine", "fuse_twin"),
+    "d_min_car": ("mine", "d_min_car"),
+    "d_min_pedestrian": ("mine", "d_min_pedestrian"),
+    "d_min_cyclist": ("mine", "d_min_cyclist"),
+    "motion": ("refine-temporal", "motion"),
+    "variants": ("compose", "variants"),
+    "min_points": ("compose", "min_points"),
+    "cars": ("compose", "cars"),
+    "pedestrians": ("compose", "pedestrians"),
+    "cyclists": ("compose", "cyclists"),
+    "stream_initial": ("stream", "initial"),
+    "stream_batch": ("stream", "batch_size"),
+    "stream_memory": ("stream", "memory"),
+    "stream_rounds": ("stream", "rounds"),
+    "stream_initial_rounds": ("stream", "initial_rounds"),
+    "stream_seed": ("stream", "seed"),
+    "workers": ("sparsify", "workers"),
+    "executor": ("sparsify", "executor_kind"),
 }
-
-
-def make_defaults() -> dict[str, str]:
-    pattern = re.compile(r"^([A-Z_][A-Z0-9_]*)\s*\?=\s*(.*?)\s*$")
-    found = {}
-    for line in (REPO / "pipelines" / "defaults.mk").read_text().splitlines():
-        m = pattern.match(line)
-        if m:
-            found[m.group(1)] = m.group(2)
-    return found
 
 
 def cli_default(command: str, option: str):
@@ -69,23 +63,10 @@ def cli_default(command: str, option: str):
     return value() if callable(value) else value
 
 
-def same(make_value: str, cli_value) -> bool:
-    if isinstance(cli_value, bool) or isinstance(cli_value, str):
-        return make_value == str(cli_value)
-    return float(make_value) == pytest.approx(float(cli_value), rel=1e-12, abs=0)
-
-
-def test_defaults_mk_parses():
-    found = make_defaults()
-    assert found["T"] == "10" and "EMA" in found  # the parser sees the file's settings
-
-
-@pytest.mark.parametrize("variable", sorted(MAKE_TO_CLI))
-def test_defaults_mk_agrees_with_the_cli(variable):
-    command, option = MAKE_TO_CLI[variable]
-    make_value = make_defaults()[variable]
-    cli_value = cli_default(command, option)
-    assert same(make_value, cli_value), f"defaults.mk {variable} = {make_value}, but `ss3dctl {command}` defaults to {cli_value}"
+@pytest.mark.parametrize("key", sorted(SETTING_TO_CLI))
+def test_loop_setting_reads_the_field_its_command_reads(key):
+    command, option = SETTING_TO_CLI[key]
+    assert defaults()[key] == cli_default(command, option), f"setting {key} = {defaults()[key]!r}, `ss3dctl {command}` defaults to {cli_default(command, option)!r}"
 
 
 def test_training_defaults_come_from_the_configs():

@@ -115,11 +115,11 @@ def test_layout_paths():
 
 @pytest.mark.parametrize("setting", [None, "student", "teacher"])
 def test_loop_scores_the_eval_model(tmp_path, setting):
-    """Each round's val predictions come from EVAL_MODEL's checkpoint (defaults.mk: the EMA teacher)."""
-    from test_defaults import make_defaults
+    """Each round's val predictions come from EVAL_MODEL's checkpoint (the loop's default: the EMA teacher)."""
+    from ss3dctl.run.settings import defaults
 
     layout = RunLayout(tmp_path / "run")
-    chosen = setting or make_defaults()["EVAL_MODEL"]
+    chosen = setting or defaults()["eval_model"]
     commands = loop_commands(layout.root, [layout.round(0).eval_json, layout.round(2).eval_json], **({"EVAL_MODEL": setting} if setting else {}))
     val_models = {int(option(a, "--round") or 0): option(a, "--model") for a in commands if a[0] == "predict" and a[1] == str(tmp_path / "val")}
     assert val_models == {t: str(layout.round(t).model / f"{chosen}.pt") for t in (0, 2)}
@@ -131,4 +131,4 @@ def test_loop_refuses_an_unknown_eval_model(tmp_path):
         pytest.skip("needs make")
     proc = subprocess.run(["make", "-n", "--no-print-directory", "-C", str(REPO), f"RUN={tmp_path / 'run'}", "EVAL_MODEL=best", "rounds"],
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "EVAL_MODEL must be student or teacher, not 'best'" in proc.stderr
+    assert proc.returncode != 0 and "EVAL_MODEL must be one of teacher, student, not 'best'" in proc.stderr

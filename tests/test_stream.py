@@ -52,8 +52,10 @@ def test_plan_takes_the_labeled_scenes_then_unlabeled_batches(split):
 
 
 def test_parse_settings():
+    """Loop settings for the rounds, by make name or config key, kept where they differ from the default."""
     assert parse_settings(["TRAIN_EPOCHS=3", "MINE_FLAGS=--no-dcf"]) == {"TRAIN_EPOCHS": "3", "MINE_FLAGS": "--no-dcf"}
-    for bad in ("RUN=x", "T=3", "train_epochs=3", "NOEQUALS"):
+    assert parse_settings(["train_epochs=3", "SIZE=small", "revise=false"]) == {"TRAIN_EPOCHS": "3", "REVISE": "0"}
+    for bad in ("RUN=x", "T=3", "rounds=3", "STREAM_MEMORY=4", "NOT_A_SETTING=1", "TRAIN_EPOCHS=three", "NOEQUALS"):
         with pytest.raises(ConfigError):
             parse_settings([bad])
 

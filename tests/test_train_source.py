@@ -147,7 +147,7 @@ def test_cli_defaults_come_from_the_config():
     assert cli_default("train", "source") == ROUND_INPUT.source.value
     choices = next(p for p in main.commands["train"].params if p.name == "source").type.choices
     assert tuple(choices) == tuple(s.value for s in TrainSource)
-    # defaults.mk's CARS/PEDESTRIANS/CYCLISTS/MIN_POINTS feed compose and train alike: same defaults.
+    # the loop's CARS/PEDESTRIANS/CYCLISTS/MIN_POINTS feed compose and train alike: same defaults.
     for option in ("cars", "pedestrians", "cyclists", "min_points"):
         assert cli_default("train", option) == cli_default("compose", option)
     assert dict(ROUND_TRAINING.gt_sampling)["Car"] == cli_default("train", "cars")
@@ -174,10 +174,10 @@ def test_loop_trains_on_the_source_and_skips_compose_for_broken_bank(tmp_path, s
     assert any(a[0] == "compose" for a in commands) == (source == "both")
 
 
-def test_loop_default_source_is_defaults_mk(tmp_path):
-    from test_defaults import make_defaults
+def test_loop_default_source_is_the_settings_default(tmp_path):
+    from ss3dctl.run.settings import defaults
 
-    source = TrainSource(make_defaults()["TRAIN_SOURCE"])
+    source = TrainSource(defaults()["train_source"])
     layout = RunLayout(tmp_path / "run")
     commands = loop_commands(layout.root, [layout.round(1).student])
     data, argv = train_argv(commands, 1)

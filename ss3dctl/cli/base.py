@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import enum
 import functools
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import click
 from ss3dctl import __version__
 
 _SAMPLING = "ss3dctl.mining.gt_sampling:SamplingConfig"  # train's and compose's GT-sampling defaults
+_EXECUTOR = "ss3dctl.engine.executor:ExecutorConfig"  # where a step's shards run
 CONTEXT = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 
 
@@ -66,13 +66,9 @@ class ConfigDefault:
         self.target, self.field, self.key = target, field, key
 
     def __call__(self):
-        import importlib
+        from ss3dctl.configs import config_value
 
-        module, name = self.target.split(":")
-        value = getattr(importlib.import_module(module), name)
-        value = value if self.field is None else getattr(value, self.field)
-        value = value if self.key is None else dict(value)[self.key]
-        return value.value if isinstance(value, enum.Enum) else value  # click compares a Choice default by its value
+        return config_value(self.target, self.field, self.key)  # an enum as its value: click compares a Choice default by it
 
     def __str__(self) -> str:  # what --help shows
         return str(self())
@@ -96,9 +92,9 @@ def engine_options(fn):
     """The step engine's options (every sharded step), passed on as ``executor`` (an ExecutorConfig)
     and ``force``. Goes below ``reports_errors`` so a bad combination is one line, exit 2."""
     options = [
-        click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True,
+        click.option("--workers", type=click.IntRange(1, 256), default=ConfigDefault(_EXECUTOR, "workers"), show_default=True,
                      help="Local worker processes; each gets cores/N torch, numba and BLAS threads."),
-        click.option("--executor", "executor_kind", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+        click.option("--executor", "executor_kind", type=click.Choice(["local", "ray"]), default=ConfigDefault(_EXECUTOR, "kind"), show_default=True,
                      help="Run shards here, or as Ray tasks (pip install -e '.[ray]')."),
         click.option("--ray-address", default=None, help="Ray cluster to join (default: start a local Ray)."),
         click.option("--rank", type=click.IntRange(0), default=0, show_default=True, help="Run only shards[rank::world-size]."),

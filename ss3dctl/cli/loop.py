@@ -1,4 +1,4 @@
-"""Commands of the loop: init-density, mine, refine-temporal, break-background, compose, report, stream, check-run."""
+"""Commands of the loop: init-density, mine, refine-temporal, break-background, compose, report, stream, loop, check-run."""
 
 from __future__ import annotations
 
@@ -75,7 +75,8 @@ def guard_options(fn):
 @click.argument("predictions", type=click.Path(path_type=Path))
 @click.option("--dataset", required=True, type=click.Path(path_type=Path), help="The sparse dataset the predictions are of.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="d0.json to write.")
-@click.option("--min-score", type=float, default=0.3, show_default=True, help="Boxes counted in the mean.")
+@click.option("--min-score", type=click.FloatRange(0, 1), default=ConfigDefault("ss3dctl.steps.init_density:MIN_SCORE"), show_default=True,
+              help="Boxes counted in the mean (0: every box of the predictions).")
 @click.option("--round", "round_", type=int, default=None, help="Require predictions of this round.")
 @click.option("--force", is_flag=True, help="Replace an existing --out file.")
 @click.option("--workers", type=click.IntRange(1, 256), default=1, show_default=True, help="Local worker processes (cores/N threads each).")
@@ -111,9 +112,9 @@ def init_density_cmd(predictions, dataset, out, min_score, round_, force, worker
 @click.option("--no-dcf", is_flag=True, help="Switch off density-aware curriculum filtering.")
 @click.option("--min-score", type=float, default=ConfigDefault("ss3dctl.steps.mine:MineConfig", "min_score"), show_default=True, help="Candidates need at least this score.")
 @click.option("--max-cls-loss", type=click.FloatRange(min=0, min_open=True), default=ConfigDefault("ss3dctl.steps.mine:MineConfig", "max_cls_loss"), show_default="0.693 = -ln 0.5",
-              help="Cap on the adaptive lambda_u.")
-@click.option("--max-reg-loss", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault("ss3dctl.steps.mine:MineConfig", "max_reg_loss"), show_default=True,
-              help="Cap on the adaptive lambda_v (1 - paired IoU).")
+              help="Cap on the adaptive lambda_u; inf: no cap (the paper).")
+@click.option("--max-reg-loss", type=click.FloatRange(min=0, min_open=True), default=ConfigDefault("ss3dctl.steps.mine:MineConfig", "max_reg_loss"), show_default=True,
+              help="Cap on the adaptive lambda_v (1 - paired IoU); inf: no cap (the paper).")
 @click.option("--teacher", type=click.Path(path_type=Path), default=None,
               help="The round's teacher checkpoint: refuse predictions another model made.")
 @click.option("--down-fraction", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault(_MINE, "down_fraction"), show_default=True,
@@ -266,7 +267,8 @@ _STREAM = "ss3dctl.run.stream:StreamConfig"  # the stream's defaults
 @click.option("--seed", type=int, default=ConfigDefault(_STREAM, "seed"), show_default=True, help="The memory's draws.")
 @click.option("--max-batches", type=click.IntRange(0), default=ConfigDefault(_STREAM, "max_batches"), show_default=True, help="0: all.")
 @click.option("--offline", type=click.Path(path_type=Path), help="eval.json of the offline run on the same split (the dashed line).")
-@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", help="A loop setting (pipelines/defaults.mk), e.g. TRAIN_EPOCHS=3.")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="A loop setting for the batches' rounds (ss3dctl loop --print-config lists them), e.g. TRAIN_EPOCHS=3.")
 @quiet_option
 @reports_errors
 def stream(sparse, val, out, initial, batch_size, memory, rounds, initial_rounds, seed, max_batches, offline, settings):
@@ -279,6 +281,33 @@ def stream(sparse, val, out, initial, batch_size, memory, rounds, initial_rounds
     run_stream(sparse, val, out, config, parse_settings(settings), offline, quiet=is_quiet(),
                progress=lambda entry: click.echo(format_entry(entry)))
     click.echo(f"wrote {out}/stream.json and {out}/stream.png")
+
+
+@main.command("loop", context_settings=CONTEXT)
+@click.argument("config", required=False, metavar="[CONFIG]")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="A setting over the config file's, e.g. --set rounds=3 (repeatable).")
+@click.option("--target", default="rounds", show_default=True, help="What to make: rounds, round-N, pretrain-round, curate, report or stream.")
+@click.option("--dry-run", is_flag=True, help="Print the commands make would run, and run nothing.")
+@click.option("--print-config", is_flag=True, help="Print the resolved settings with their defaults, and run nothing.")
+@click.option("--format", "fmt", type=click.Choice(["toml", "make", "make-args"]), default=None,
+              help="--print-config's format: toml (default: a config file), make (?= lines), make-args (what CONFIG and --set give).")
+@reports_errors
+def loop_cmd(config, sets, target, dry_run, print_config, fmt):
+    """Run the SS3D++ loop (the make rules shipped with ss3dctl) with the settings of one config file.
+
+    CONFIG is a TOML (or YAML) file of `key = value` settings, or the name of an example shipped with
+    the package: smoke, demo, kitti, av2. Paths are relative to the current folder. The run folder keeps
+    the resolved settings (RUN/config.toml); a later call with other settings is refused.
+    """
+    from ss3dctl.run.loop import FORMATS, config_path, resolve, run_loop
+
+    if fmt is not None and not print_config:
+        raise click.UsageError("--format goes with --print-config")
+    path = config_path(config)
+    if print_config:
+        click.echo(FORMATS[fmt or "toml"](resolve(path, sets)), nl=False)
+        return
+    run_loop(path, sets, target, dry_run)
 
 
 @main.command("check-run", context_settings=CONTEXT)

@@ -14,7 +14,7 @@ Pure functions, no I/O:
   never found: the annotated instances' mean density; none of those either: d_min; never below d_min).
 
 ``DEFAULT_D_MIN`` and ``DOWN_FRACTION`` are the one place of those defaults (mine's and
-init-density's; pipelines/defaults.mk sets D_MIN_* and DOWN_FRACTION to the same values).
+init-density's; the loop's settings read D_MIN_* and DOWN_FRACTION from here).
 """
 
 from __future__ import annotations

@@ -9,9 +9,10 @@ the detector, its unlabeled scenes arrive, in the dataset's order, in batches of
     batch t = 1..: stream-input S_t u M -> `rounds` SS3D++ rounds on it, starting from the detector
                    so far -> memory-t drawn from its fully-annotated scenes; the rest is deleted
 
-The rounds are the loop's own make rules (``pipelines/loop.mk``, run with ``RUN`` = the batch's work
-folder and ``SPARSE`` = its stream-input), so the stream runs exactly the rounds ``make rounds``
-runs, with the same settings (``--set KEY=VALUE`` or, under ``make stream``, the make command line).
+The rounds are the loop's own make rules (the packaged ``pipelines/loop.mk``, run with ``RUN`` = the
+batch's work folder and ``SPARSE`` = its stream-input), so the stream runs exactly the rounds ``make
+rounds`` runs, with every loop setting (ss3dctl.run.settings) at its default or as ``--set KEY=VALUE``
+gives it (``make stream`` passes the make command line's this way).
 The previous detector seeds the batch's round 0 (``round-00/model`` and its ``eval.json``, copied
 after the batch's input is made, so make sees round 0 as done). After a batch only its memory, its
 detector (``model-TT``) and its AP are kept: the work folder, the previous memory and the previous
@@ -39,7 +40,6 @@ from pathlib import Path
 from ss3dctl.errors import ConfigError, InputError, SS3DError
 from ss3dctl.tables.common import CLASSES
 
-REPO = Path(__file__).resolve().parents[1]
 STATE = "stream.json"
 CURVE = "stream.png"
 # Make variables the stream sets itself for each run of the loop.
@@ -93,28 +93,39 @@ def plan(sparse: Path, config: StreamConfig) -> tuple[list[str], list[list[str]]
 
 
 def parse_settings(pairs) -> dict[str, str]:
-    """``KEY=VALUE`` pairs for the loop's make rules (pipelines/defaults.mk names)."""
-    out = {}
-    for pair in pairs:
-        key, sep, value = str(pair).partition("=")
-        if not sep or not key.isidentifier() or key.upper() != key:
-            raise ConfigError(f"--set '{pair}': expected KEY=VALUE with a pipelines/defaults.mk name, e.g. TRAIN_EPOCHS=3")
-        if key in RESERVED:
-            raise ConfigError(f"--set {key}: the stream sets {', '.join(RESERVED)} itself")
-        out[key] = value
-    return out
+    """``KEY=VALUE`` loop settings for the batches' rounds (config keys or make names) -> the make
+    variables of those that differ from their defaults. An unknown key, a value of the wrong type, a
+    setting the stream sets itself: one line."""
+    from ss3dctl.run.loop import parse_set, resolve
+    from ss3dctl.run.settings import defaults, lookup, make_text
+
+    for key, _ in parse_set(pairs):
+        setting = lookup(key, "--set")
+        if setting.var in RESERVED or setting.group == "stream":
+            raise ConfigError(f"--set {key}: the stream sets {', '.join(RESERVED)} itself, and its own settings are its options")
+    resolved, base = resolve(sets=pairs), defaults()
+    return {setting.var: make_text(resolved.values[setting.key]) for setting in map(lambda k: lookup(k, "--set"), resolved.explicit)
+            if resolved.values[setting.key] != base[setting.key]}
+
+
+def loop_settings(settings: dict[str, str]) -> dict[str, str]:
+    """Every loop setting as make variables: the defaults, with ``settings`` (make names) over them."""
+    from ss3dctl.run.loop import resolve
+
+    return {k: v for k, v in resolve(sets=[f"{k}={v}" for k, v in settings.items()]).make_vars().items() if k not in RESERVED}
 
 
 def run_make(targets: list[str], variables: dict, quiet: bool) -> float:
-    """The loop's make rules, this interpreter's ss3dctl; returns the peak RSS (MiB) of the make and
-    every step it ran (wait4's usage of the child). A failure is one SS3DError line."""
+    """The packaged loop's make rules, this interpreter's ss3dctl; returns the peak RSS (MiB) of the
+    make and every step it ran (wait4's usage of the child). A failure is one SS3DError line."""
+    from ss3dctl.run.loop import make_env, pipelines_dir
+
     if shutil.which("make") is None:
-        raise ConfigError("stream runs the rounds through pipelines/loop.mk, and `make` is not on PATH")
-    if not (REPO / "Makefile").is_file():
-        raise ConfigError(f"{REPO}: no Makefile; stream runs the rounds through a checkout's pipelines/loop.mk")
-    args = ["make", "--no-print-directory", "-C", str(REPO), *targets, *(f"{k}={v}" for k, v in variables.items())]
+        raise ConfigError("stream runs the rounds through the loop's make rules, and `make` is not on PATH")
+    args = ["make", "--no-print-directory", "-f", str(pipelines_dir() / "loop.mk"), *targets,
+            *(f"{k}={str(v).replace('$', '$$')}" for k, v in variables.items())]
     with tempfile.TemporaryFile(mode="w+") as err:
-        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL if quiet else None, stderr=err if quiet else None)
+        proc = subprocess.Popen(args, stdout=subprocess.DEVNULL if quiet else None, stderr=err if quiet else None, env=make_env())
         _, status, usage = os.wait4(proc.pid, 0)
         proc.returncode = os.waitstatus_to_exitcode(status)
         err.seek(0)
@@ -197,7 +208,8 @@ class Stream:
         return {**state, "config": config}
 
     def loop_vars(self, run: Path, rounds: int) -> dict:
-        return {**self.settings, "PYTHON": sys.executable, "RUN": run, "SPARSE": run / "input", "DATA": self.sparse, "VAL": self.val, "T": rounds}
+        return {**loop_settings(self.settings), "PYTHON": sys.executable, "RUN": run, "SPARSE": run / "input", "DATA": self.sparse,
+                "VAL": self.val, "T": rounds}
 
     def stage(self, k: int, new_ids: list[str]) -> dict:
         """Batch ``k`` (0: the initial stage): input, rounds, memory-k, model-k, evals/batch-k.json."""

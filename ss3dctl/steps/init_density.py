@@ -21,6 +21,10 @@ from ss3dctl.engine.executor import ExecutorConfig, execute
 from ss3dctl.tables.common import CLASSES
 
 STEP = "init-density"
+# The boxes d0 averages over: the pretrained detector's boxes scoring at least this. Eq. (con:init)
+# averages over every box the detector outputs (0: all of the plain pass, already cut at predict's
+# score threshold), which is what the loop's paper preset uses.
+MIN_SCORE = 0.3
 
 
 @dataclass(frozen=True)
@@ -54,7 +58,7 @@ def shard_density(task: DensityTask) -> dict:
     return sums
 
 
-def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: float = 0.3, round_: int | None = None,
+def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: float = MIN_SCORE, round_: int | None = None,
                  executor: ExecutorConfig = ExecutorConfig(), d_min=DEFAULT_D_MIN) -> dict:
     """d0 per class: the mean points inside the pretrained detector's boxes (floored, see the module
     docstring); writes ``out_path``."""

@@ -3,7 +3,7 @@
 The step entry point: input folders are verified (manifests) and a run folder inside an input is
 refused before the training loop of :mod:`ss3dctl.detector.fit` runs. A round trains fewer
 epochs at a lower rate than pretraining: :data:`ROUND_TRAINING` holds those defaults (the CLI's and
-``pipelines/defaults.mk``'s), everything else is :class:`~ss3dctl.detector.fit.TrainConfig`'s.
+the loop's, ss3dctl.run.settings), everything else is :class:`~ss3dctl.detector.fit.TrainConfig`'s.
 
 What a round trains on is its :class:`RoundInput` ``source`` (a :class:`~ss3dctl.run.layout.TrainSource`,
 ``TRAIN_SOURCE`` of the loop):
@@ -42,7 +42,7 @@ _COMPOSE, _BROKEN = "compose", "break-background"
 
 @dataclass(frozen=True)
 class RoundInput:
-    """What a round's ``train`` reads (the CLI's ``--source`` and defaults.mk's ``TRAIN_SOURCE``)."""
+    """What a round's ``train`` reads (the CLI's ``--source`` and the loop's ``TRAIN_SOURCE``)."""
 
     source: TrainSource = TrainSource.COMPOSED
 

@@ -70,13 +70,10 @@ def _duplicate_keys(text: str) -> list[str]:
 
 def read_config_file(path: Path) -> dict:
     """A config file's top-level mapping (TOML, or YAML with PyYAML); one line when it cannot be read."""
+    from ss3dctl.errors import read_text_file
+
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such config file (or give an example: {', '.join(EXAMPLES)})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: cannot read the config file ({exc})") from None
+    text = read_text_file(path, f"config file (or an example: {', '.join(EXAMPLES)})")
     if path.suffix.lower() in (".yaml", ".yml"):
         data = _read_yaml(path, text)
     else:

@@ -94,6 +94,7 @@ schemas:
 #                   ARGS="--scenes 20 80 --per-shard 8 --size micro --pretrain-epochs 1 --out runs/bench-scale-tiny"
 #   bench-guards    mine's guards replayed on a run's round (bench/bench_guards.py --help)
 ARGS ?=
+$(foreach v,$(filter BENCH_%ARGS,$(.VARIABLES)),$(if $(filter command line,$(origin $(v))),$(error $(v) is gone: make bench-NAME ARGS="..." gives every bench its options)))
 bench-%:
 	@test -f bench/bench_$*.py || { echo "error: no benchmark bench/bench_$*.py (make bench-NAME runs bench/bench_NAME.py)" >&2; exit 2; }
 	$(PYTHON) bench/bench_$*.py $(ARGS)

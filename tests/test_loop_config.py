@@ -291,6 +291,8 @@ def test_one_pattern_rule_runs_every_bench():
     assert rc == 0 and "bench/bench_loop.py --preset paper" in out
     rc, out = dry("bench-ablation")
     assert rc == 0 and "bench/bench_loop.py --ablation --ablation-rounds 3" in out
+    rc, out = dry("bench-world", "BENCH_WORLD_ARGS=--world kind")  # the old per-bench variables would be ignored: refused
+    assert rc == 2 and "BENCH_WORLD_ARGS is gone" in out
     proc = subprocess.run(["make", "--no-print-directory", "-C", str(REPO), f"PYTHON={sys.executable}", "bench-nothing"],
                           capture_output=True, text=True, env=env(), timeout=300)
     assert proc.returncode == 2 and "no benchmark bench/bench_nothing.py" in proc.stderr

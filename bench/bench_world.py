@@ -3,7 +3,7 @@
     python bench/bench_world.py [--world street] [--train-scenes 500 --val-scenes 200 --size small]
     python bench/bench_world.py --world kind street      # both worlds, one table each
     python bench/bench_world.py --world street yard yard-crowded --profile-only   # what each world holds, no training
-    make bench-world BENCH_WORLD_ARGS="--world kind street"
+    make bench-world ARGS="--world kind street"
 
 For each world: synthesise the training and validation scenes (``synth --world W``), pretrain the
 detector on full labels (every box: the full-label reference of bench/bench_loop.py) and on the
@@ -52,14 +52,15 @@ def world_table(world: str, full: dict, sparse: dict) -> str:
 
 def run_world(world: str, args) -> dict:
     out = args.out / world
-    data = dict(WORLD=world, DATA=out / "data" / "train", VAL=out / "data" / "val", TRAIN_SCENES=args.train_scenes,
-                VAL_SCENES=args.val_scenes, SIZE=args.size, PRETRAIN_EPOCHS=args.pretrain_epochs, BATCH=args.batch)
-    check_world(data["DATA"], world, args.train_scenes)
-    check_world(data["VAL"], world, args.val_scenes)
+    data = dict(WORLD=world, DATA=f"synth:{args.train_scenes}", VAL=f"synth:{args.val_scenes}", SYNTH_DIR=out / "data", SIZE=args.size,
+                PRETRAIN_EPOCHS=args.pretrain_epochs, BATCH=args.batch)
+    train, val = out / "data" / "train", out / "data" / "val"  # where make synthesises DATA and VAL
+    check_world(train, world, args.train_scenes)
+    check_world(val, world, args.val_scenes)
     seconds = {}
     if args.profile_only:
-        make(str(data["DATA"] / "manifest.json"), **data)
-        result = {"world": world, "settings": {k: str(v) for k, v in data.items()}, "profile": profile(data["DATA"])}
+        make(str(train / "manifest.json"), **data)
+        result = {"world": world, "settings": {k: str(v) for k, v in data.items()}, "profile": profile(train)}
         (out / "bench_world.json").write_text(json.dumps(result, indent=2))
         return result
     # The full-label reference of bench_loop (every annotatable box kept), then one box per scene.
@@ -68,7 +69,7 @@ def run_world(world: str, args) -> dict:
     full = moderate_3d(out / "full" / "round-00" / "eval.json")
     sparse = moderate_3d(out / "sparse" / "round-00" / "eval.json")
     gaps = {c: None if full[c] is None or sparse[c] is None else round(full[c] - sparse[c], 2) for c in CLASSES}
-    result = {"world": world, "settings": {k: str(v) for k, v in data.items()}, "profile": profile(data["DATA"]),
+    result = {"world": world, "settings": {k: str(v) for k, v in data.items()}, "profile": profile(train),
               "full": full, "sparse": sparse, "gap": gaps,
               "target_met": all(g is not None and g >= TARGET_GAP for g in gaps.values()), "seconds": seconds}
     (out / "bench_world.json").write_text(json.dumps(result, indent=2))

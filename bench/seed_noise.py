@@ -1,7 +1,7 @@
 """Run-to-run noise of `make bench`: the final table's numbers for each run seed and their spread.
 
 ``bench_loop.py --seeds N`` repeats the whole experiment - SS3D++ for all its rounds and the
-full-label reference for its own - with ``RUN_SEED`` 1 .. N-1 (pipelines/defaults.mk: pretraining's
+full-label reference for its own - with ``RUN_SEED`` 1 .. N-1 (ss3dctl/run/settings.py: pretraining's
 initial weights and order, the augmented passes, compose and training), on the same training
 scenes, validation scenes and sparse split. That is what rerunning one experiment changes, and
 the errors a round makes feed the next round's mining, so the whole run is repeated rather than

@@ -80,6 +80,115 @@ def test_bank_mode_lists_no_missing_items():
     assert ranked(labels([0, 1, 2, 4]), detections(), missing=False) == []
 
 
+# ---------------------------------------------------------------- the evidence ranking
+
+
+def _cloud(boxes, per_box):
+    """Points: ``per_box[k]`` inside box k (uniform in its inner 90%), none elsewhere."""
+    rng = np.random.default_rng(0)
+    parts = []
+    for box, n in zip(boxes, per_box):
+        local = rng.uniform(-0.45, 0.45, (n, 3)) * box[3:6]
+        c, s = np.cos(box[6]), np.sin(box[6])
+        parts.append(np.stack([c * local[:, 0] - s * local[:, 1] + box[0], s * local[:, 0] + c * local[:, 1] + box[1], local[:, 2] + box[2]], 1))
+    xyz = np.concatenate(parts) if parts else np.zeros((0, 3))
+    return np.concatenate([xyz, np.zeros((len(xyz), 1))], 1).astype(np.float32)
+
+
+def _augmented(boxes, classes, scores=None):
+    """The augmented pass's predictions: ``boxes`` of P seen through one global augmentation."""
+    from ss3dctl.geometry.augment import GlobalAugment
+    from ss3dctl.tables.predictions import ScenePredictions
+
+    aug = GlobalAugment(flip_x=True, flip_y=False, scale=1.1, rotation=0.3)
+    n = len(boxes)
+    return ScenePredictions(aug.apply_boxes(np.asarray(boxes, float).reshape(-1, 7)), np.asarray(classes, object),
+                            np.full(n, 0.8) if scores is None else np.asarray(scores), np.zeros(n), augment=aug.to_dict())
+
+
+def weighed(scene_labels, dets, points, aug, **kw):
+    from ss3dctl.mining.evidence import weigh_items
+
+    config = ReviewConfig(**kw)
+    listed, left = weigh_items(review_scene(scene_labels, dets, config), scene_labels, dets, points, aug, config)
+    return items_table("s0", listed, scene_labels, dets, False).to_pylist(), left
+
+
+def test_a_confident_detection_on_a_handful_of_points_ranks_below_one_on_an_object():
+    dets = detections()  # labels 0, 1 kept; 3 (score 0.95) and 4 (0.75) deleted; 3 lies over 2 points, 4 over 200
+    points = _cloud(BOXES, [150, 150, 150, 2, 200])
+    both_seen = _augmented(BOXES, CLASSES)
+    rows, left = weighed(labels([0, 1, 2]), dets, points, both_seen, min_score=0.0)
+    assert [(r["reason"], r["det_x"], r["points"]) for r in rows] == [("missing", 25.0, 200), ("missing", 30.0, 2)]
+    assert rows[0]["score"] > rows[1]["score"] and rows[1]["rule_score"] == pytest.approx(0.95) and rows[0]["rule_score"] == pytest.approx(0.75)
+    assert all(r["det_points"] == r["points"] and r["twin_iou"] == pytest.approx(1.0, abs=1e-4) for r in rows)
+    assert rows[1]["score"] == pytest.approx(0.95 * (1 - np.exp(-2 / 3)), abs=1e-5)
+    rows, left = weighed(labels([0, 1, 2]), dets, points, both_seen)  # the default cut (0.6): 0.95 x 0.49 is not listed
+    assert [r["det_x"] for r in rows] == [25.0] and [it.reason for it in left] == ["missing"]
+
+
+def test_a_detection_the_augmented_pass_does_not_find_again_ranks_lower():
+    dets = detections()
+    points = _cloud(BOXES, [150] * 5)
+    only_four = _augmented(BOXES[[0, 1, 2, 4]], CLASSES[[0, 1, 2, 4]])  # label 3's detection has no twin
+    rows, _ = weighed(labels([0, 1, 2]), dets, points, only_four, min_score=0.0)
+    assert [r["det_x"] for r in rows] == [25.0, 30.0]  # 0.75 with a twin above 0.95 without
+    assert rows[1]["twin_iou"] == 0.0 and rows[1]["score"] == pytest.approx(0.95 * ReviewConfig().twin_floor, abs=1e-5)
+    rows, _ = weighed(labels([0, 1, 2]), dets, points, None, min_score=0.0)  # the pass found nothing at all
+    assert all(r["twin_iou"] == 0.0 for r in rows)
+
+
+def test_an_unsupported_label_that_the_augmented_pass_supports_is_weak():
+    dets = Dets(BOXES[:4], CLASSES[:4], SCORES[:4])  # pedestrian 4 not detected by the plain pass
+    points = _cloud(BOXES, [150] * 5)
+    rows, _ = weighed(labels(range(5), points=150), dets, points, _augmented(BOXES[:4], CLASSES[:4]), min_score=0.0)
+    assert [(r["reason"], r["twin_iou"]) for r in rows] == [("unsupported", 0.0)]
+    assert rows[0]["score"] == pytest.approx(rows[0]["rule_score"]) and rows[0]["points"] == 150
+    rows, _ = weighed(labels(range(5), points=150), dets, points, _augmented(BOXES, CLASSES), min_score=0.0)
+    assert rows[0]["twin_iou"] == pytest.approx(1.0, abs=1e-4) and rows[0]["score"] == pytest.approx(rows[0]["rule_score"] * ReviewConfig().twin_floor)
+    # listed by default only while the augmented pass misses it too: the cut is 0.6 of the most 'unsupported' scores (0.5)
+    rows, _ = weighed(labels(range(5), points=150), dets, points, _augmented(BOXES[:4], CLASSES[:4]))
+    assert [r["reason"] for r in rows] == ["unsupported"] and rows[0]["score"] == pytest.approx(0.5 * 150 / 180)
+    rows, left = weighed(labels(range(5), points=150), dets, points, _augmented(BOXES, CLASSES))
+    assert rows == [] and [it.reason for it in left] == ["unsupported"]
+
+
+def test_a_label_off_its_points_outranks_one_the_detection_only_jitters_around():
+    from ss3dctl.mining.evidence import points_apart
+
+    points = _cloud(BOXES, [150] * 5)
+    seen = _augmented(BOXES, CLASSES)
+    scored = {}
+    for shift in (1.1, 0.3):
+        drawn = BOXES.copy()
+        drawn[2, 0] += shift  # pedestrian 2 drawn off its object
+        (row,), _ = weighed(labels(range(5), boxes=drawn), detections(), points, seen, min_score=0.0)
+        assert row["reason"] == "misplaced" and row["det_points"] == 150 and row["shift_m"] == pytest.approx(shift, abs=1e-5)
+        apart = points_apart(row["points"], row["det_points"], row["shared_points"])
+        assert row["score"] == pytest.approx(row["rule_score"] * apart, abs=1e-5)
+        scored[shift] = row
+    off, jitter = scored[1.1], scored[0.3]
+    assert off["points"] == off["shared_points"] == 0 and jitter["shared_points"] > 0.3 * 150  # 0.3 m: most points shared
+    assert off["score"] > 2 * jitter["score"] and jitter["score"] < 0.5 * jitter["rule_score"]
+
+
+def test_score_ranking_is_the_rule_score_alone():
+    points = _cloud(BOXES, [150, 150, 150, 2, 200])
+    rows, left = weighed(labels([0, 1, 2]), detections(), points, None, ranking="score")
+    assert [(r["det_x"], r["points"], r["twin_iou"]) for r in rows] == [(30.0, 2, None), (25.0, 200, None)] and left == []
+    assert all(r["score"] == r["rule_score"] for r in rows)
+    assert not ReviewConfig(ranking="score").augmented and ReviewConfig().augmented
+    assert ReviewConfig(ranking="score").listed_from == 0.0 and ReviewConfig().listed_from == 0.6
+
+
+def test_bad_review_settings():
+    from ss3dctl.errors import ConfigError
+
+    for bad in ({"ranking": "votes"}, {"min_score": 1.5}, {"twin_floor": -0.1}, {"evidence_points_scale": 0}, {"twin_full_iou": 0}):
+        with pytest.raises(ConfigError, match="review: "):
+            ReviewConfig(**bad)
+
+
 def _simulated_queue(seed: int, n_scenes: int = 100, per_scene: int = 8):
     """Labels with 5% deleted and 2% shifted by 1-2 m, and a simulated detector (finds 90% of the
     true objects with 0.1 m jitter and scores 0.4-0.95; 0.3 false positives a scene, scores 0.1-0.6).
@@ -178,13 +287,16 @@ def test_review_page_table_and_rerun(trained, tmp_path):
 
     data, model = trained
     out = tmp_path / "rev"
-    summary = review(data, model, out, ReviewConfig(top=5, min_missing_score=0.1), device="cpu")
+    summary = review(data, model, out, ReviewConfig(top=5, min_missing_score=0.1, min_score=0.1), device="cpu")
     table = read_table(out, "review")
     assert table.num_rows == summary["items"] and table.num_rows > 0
     assert table.column("rank").to_pylist() == list(range(1, table.num_rows + 1))
     scores = table.column("score").to_pylist()
     assert scores == sorted(scores, reverse=True)
     assert sum(summary["by_reason"].values()) == summary["items"]
+    assert summary["ranking"] == "evidence" and summary["min_score"] == 0.1
+    assert all(r["points"] is not None and r["twin_iou"] is not None for r in table.to_pylist())  # 'missing' ones included
+    assert all(r["score"] <= r["rule_score"] + 1e-6 and r["score"] >= 0.1 * (0.5 if r["reason"] == "unsupported" else 1) for r in table.to_pylist())
     assert json.loads((out / "summary.json").read_text())["items"] == summary["items"]
     page = _Page()
     page.feed((out / "index.html").read_text())
@@ -195,10 +307,14 @@ def test_review_page_table_and_rerun(trained, tmp_path):
     assert sorted(p.name for p in (out / "items").iterdir()) == sorted(f"{i}.png" for i in top)
     assert not (out / "_candidates").exists() and b"ss3dctl.table" in pq.ParquetFile(out / "review" / "part-00000.parquet").schema_arrow.metadata
     verify_folder(out)  # manifest lists every file and agrees with it
-    again = review(data, model, out, ReviewConfig(top=5, min_missing_score=0.1), device="cpu")
+    again = review(data, model, out, ReviewConfig(top=5, min_missing_score=0.1, min_score=0.1), device="cpu")
     assert again["shards_written"] == 0 and again["items"] == summary["items"]
-    fewer = review(data, model, out, ReviewConfig(top=2, min_missing_score=0.1), device="cpu")
+    fewer = review(data, model, out, ReviewConfig(top=2, min_missing_score=0.1, min_score=0.1), device="cpu")
     assert fewer["shown"] == 2 and len(list((out / "items").iterdir())) == 2
+    plain = review(data, model, out, ReviewConfig(top=2, min_missing_score=0.1, ranking="score"), device="cpu")  # other settings: recomputed
+    rows = read_table(out, "review").to_pylist()
+    assert plain["shards_written"] > 0 and plain["items"] >= summary["items"] and all(r["twin_iou"] is None for r in rows)
+    assert all(r["score"] == r["rule_score"] and r["points"] is not None for r in rows)
 
 
 @pytest.mark.slow

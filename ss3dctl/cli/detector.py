@@ -150,17 +150,22 @@ def eval_cmd(gt, pred, fmt, split, pass_id, json_out, force):
 @click.option("--bank", type=click.Path(path_type=Path), default=None, help="Review this bank's instances (on DATASET's scenes) instead of the labels.")
 @click.option("--top", type=click.IntRange(1), default=None, help="Items on the page (default 200; the table holds all).")
 @click.option("--min-missing-score", type=click.FloatRange(0, 1), default=None, help="Detections listed as missing labels need this score (default 0.3).")
+@click.option("--ranking", type=click.Choice(["evidence", "score"]), default=ConfigDefault("ss3dctl.steps.review:ReviewConfig", "ranking"),
+              show_default=True, help="evidence: the detector's disagreement weighed by the points in the box and a second, augmented pass; "
+              "score: the disagreement alone (no second pass).")
+@click.option("--min-score", type=click.FloatRange(0, 1), default=None, help="List only items ranked at least this (default 0.2 under evidence, 0 under score).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when torch sees one.")
 @quiet_option
 @reports_errors
 @engine_options
-def review(dataset, model, out, bank, top, min_missing_score, device, executor, force):
+def review(dataset, model, out, bank, top, min_missing_score, ranking, min_score, device, executor, force):
     """Rank suspected label errors (missing labels, labels the detector does not support) into a table and an offline page."""
     from ss3dctl.steps.review import ReviewConfig, review as run
 
-    given = {k: v for k, v in {"top": top, "min_missing_score": min_missing_score}.items() if v is not None}
+    given = {k: v for k, v in {"top": top, "min_missing_score": min_missing_score, "min_score": min_score}.items() if v is not None}
+    given["ranking"] = ranking
     summary = run(dataset, model, out, ReviewConfig(**given), bank=bank, device=device, executor=executor, force=force)
     if not finished(summary):
         return
     click.echo(f"review: {summary['items']} items, top {summary['shown']} on {summary['page']}")
-    print_summary(summary, ["by_reason", "labels_reviewed", "labels_not_reviewed", "detections", "shards_reused"])
+    print_summary(summary, ["by_reason", "not_listed", "labels_reviewed", "labels_not_reviewed", "detections", "shards_reused"])

@@ -1,40 +1,53 @@
-"""``review``: a queue of suspected label errors, ranked by how strongly the detector disagrees.
+"""``review``: a queue of suspected label errors, ranked by the evidence for each.
 
 On a labeled dataset the built-in detector runs over every scene (the ``predict`` step's own
 per-shard inference, :class:`ss3dctl.detector.infer.PredictStep`), and :func:`review_scene` (a pure
-function of one scene's labels and detections) lists two kinds of item:
+function of one scene's labels and detections) lists two kinds of item, each with a rule score
+(how strongly the detector disagrees):
 
 - ``missing``: a detection with score >= ``min_missing_score`` whose BEV IoU with every label of the
   scene (any class; DontCare and ignored labels count) is below ``match_iou``: a suspected missing
-  label. Score: the detection's score.
+  label. Rule score: the detection's score.
 - a reviewed label (difficulty != -1, a detector class, centre inside the detector's range) that no
   detection supports. Detections are first matched one-to-one to labels of their class (3D IoU >=
   ``support_iou`` of the class, greedily by IoU; ignored labels take part so they absorb their
   detections). An unmatched label is then explained by an unmatched detection:
   - ``wrong_class``: one of another class overlaps it with 3D IoU >= that class's support IoU;
-    score: that detection's score;
+    rule score: that detection's score;
   - ``misplaced`` / ``mis_sized`` / ``misoriented``: the best unmatched detection of its class whose
     centre lies within ``neighbour_m`` (plus half the label's BEV diagonal) of the label's; the
     reason is the largest of centre shift / ``shift_tol_m``, worst log size ratio / ``size_tol``
-    and heading error (mod pi) / ``heading_tol``; score: ``detection score * disagreement`` with
-    :func:`disagreement` the larger of ``1 - IoU3D / support_iou`` and ``1 - exp(-(shift / 0.5 m)^2)``;
-  - ``unsupported``: no such detection; score: ``unsupported_weight * n / (n + points_half)`` with
-    ``n`` the label's points (a label over many points the detector calls nothing is suspect; an
-    absent detection is weaker evidence than a confident one elsewhere, hence the weight < 1).
+    and heading error (mod pi) / ``heading_tol``; rule score: ``detection score * disagreement``
+    with :func:`disagreement` the larger of ``1 - IoU3D / support_iou`` and ``1 - exp(-(shift / 0.5 m)^2)``;
+  - ``unsupported``: no such detection; rule score: ``unsupported_weight * n / (n + points_half)``
+    with ``n`` the label's points (a label over many points the detector calls nothing is suspect;
+    an absent detection is weaker evidence than a confident one elsewhere, hence the weight < 1).
   A detection that explains a label this way is not listed again as ``missing``.
+
+Ranking (``ranking``): ``evidence`` (the default) runs the detector a second time, on every scene
+under its own global augmentation A (``augment_seed``), and
+:func:`ss3dctl.mining.evidence.weigh_items` counts the points in
+each item's boxes; the ranking score is the rule score times the evidence terms of
+:mod:`ss3dctl.mining.evidence` (the detection's points ``n / (n + evidence_points_half)``, for a
+label the detection disagrees with the share of their points only one box holds, and the augmented
+pass's agreement, ``twin_floor`` for a detection it does not find again). ``score`` ranks by the rule
+score alone, without the second pass. Items ranked below ``min_score`` are not listed (counted by
+reason as ``not_listed``).
 
 With ``bank`` the reviewed labels are the instance bank's instances (every one, whatever its
 difficulty) and no ``missing`` items are listed. All scores lie in [0, 1]; rank 1 is the most suspect
 (ties by item id).
 
-Outputs: ``OUT/review/part-00000.parquet`` (every item, ranked), ``OUT/index.html`` and
+Outputs: ``OUT/review/part-00000.parquet`` (every listed item, ranked), ``OUT/index.html`` and
 ``OUT/items/<item_id>.png`` for the top ``top`` items (:mod:`ss3dctl.viz.review_page`), summary.json.
-Two phases on the step engine (like ``mine``): per scenes shard, inference and the shard's items
-(``OUT/_candidates``, ranked within each scene; removed at the end); then one task ranks them and draws the page.
+Two phases on the step engine (like ``mine``): per scenes shard, inference (both passes) and the
+shard's items (``OUT/_candidates``, ranked within each scene; removed at the end); then one task
+ranks them and draws the page.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import re
@@ -52,9 +65,13 @@ from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Ta
 from ss3dctl.tables.common import BOX_COLUMNS, CLASSES
 from ss3dctl.tables.review import REVIEW_REASONS
 from ss3dctl.engine.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
+from ss3dctl.mining.evidence import weigh_items
 
 STEP = "review"
+RANKINGS = ("evidence", "score")
+DEFAULT_MIN_SCORE = {"evidence": 0.6, "score": 0.0}
 RANKED = f"review/{shard_name(0)}"
+AUGMENTED = "augmented/predictions"  # under _candidates: the augmented pass's predictions
 PAGE = "index.html"
 
 
@@ -74,6 +91,16 @@ class ReviewConfig:
     min_range_share: float = 0.25  # refuse a checkpoint whose range holds fewer of the reviewed labels
     top: int = 200  # items on the page (the table holds all)
     batch_size: int = 4
+    # 'evidence': the rule's score times the points under the claim and the augmented pass's
+    # agreement (ss3dctl.mining.evidence); 'score': the rule's score alone, no augmented pass
+    ranking: str = "evidence"
+    augment_seed: int = 0  # draws each scene's A for the augmented pass (evidence ranking)
+    evidence_points_scale: float = 3.0  # points term 1 - exp(-n / scale): a handful of points is weak evidence
+    twin_full_iou: float = 0.5  # twin IoU at which the augmented pass counts as finding the box again (mine's pairing IoU)
+    twin_floor: float = 0.5  # the agreement term of a detection the augmented pass does not find again
+    # Items scoring less than min_score times the most their reason can score (ceiling) are not
+    # listed; None: DEFAULT_MIN_SCORE of the ranking
+    min_score: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "support_iou", tuple((str(k), float(v)) for k, v in dict(self.support_iou).items()))
@@ -86,6 +113,26 @@ class ReviewConfig:
             raise ConfigError("review: neighbour_m, shift_tol_m, size_tol, heading_tol and points_half must be > 0")
         if self.top < 1 or self.batch_size < 1:
             raise ConfigError("review: top and batch_size must be >= 1")
+        if self.ranking not in RANKINGS:
+            raise ConfigError(f"review: ranking must be one of {', '.join(RANKINGS)}, got {self.ranking!r}")
+        if self.evidence_points_scale <= 0 or not 0.0 <= self.twin_floor <= 1.0 or not 0.0 < self.twin_full_iou <= 1.0:
+            raise ConfigError("review: evidence_points_scale must be > 0, twin_floor in [0, 1] and twin_full_iou in (0, 1]")
+        if self.min_score is not None and not 0.0 <= self.min_score <= 1.0:
+            raise ConfigError(f"review: min_score must be in [0, 1], got {self.min_score}")
+
+    @property
+    def augmented(self) -> bool:
+        """Whether the detector also runs on the augmented scenes (the evidence ranking needs it)."""
+        return self.ranking == "evidence"
+
+    @property
+    def listed_from(self) -> float:
+        """The share of its reason's ceiling that an item's ranking score needs to be listed."""
+        return self.min_score if self.min_score is not None else DEFAULT_MIN_SCORE[self.ranking]
+
+    def ceiling(self, reason: str) -> float:
+        """The most an item of ``reason`` can score: 1, but ``unsupported_weight`` for 'unsupported'."""
+        return self.unsupported_weight if reason == "unsupported" else 1.0
 
     def support(self, label: str) -> float:
         return dict(self.support_iou).get(label, 0.7)
@@ -125,6 +172,11 @@ class Item:
     iou_bev: float | None = None
     shift_m: float | None = None
     extra: dict = field(default_factory=dict)
+    points: int = 0  # inside the item's box: the label's, or the detection's for 'missing'
+    det_points: int | None = None  # inside the detection's box
+    shared_points: int | None = None  # inside both (an item with a label and a detection)
+    twin_iou: float | None = None  # the augmented pass's agreement (ss3dctl.mining.evidence.twin_ious)
+    rule_score: float | None = None  # the rule's score, before the evidence weighs it (``score`` then ranks)
 
 
 def _finite_rows(boxes: np.ndarray) -> np.ndarray:
@@ -222,7 +274,8 @@ def items_table(scene_id: str, items: list[Item], labels: Labels, dets: Dets, ba
             tag = f"D{dj}"
         row = {"item_id": safe_id(f"{scene_id}-{tag}"), "scene_id": scene_id, "reason": it.reason, "score": it.score, "label": it.label,
                "source": None if li is None else str(labels.source[li]), "label_ref": None if li is None else str(labels.ref[li]),
-               "label_points": None if li is None else int(labels.num_points[li]),
+               "label_points": None if li is None else int(labels.num_points[li]), "points": it.points, "det_points": it.det_points, "shared_points": it.shared_points,
+               "twin_iou": it.twin_iou, "rule_score": it.score if it.rule_score is None else it.rule_score,
                "det_label": None if dj is None else str(dets.label[dj]), "det_score": None if dj is None else float(dets.score[dj]),
                "iou_3d": it.iou_3d, "iou_bev": it.iou_bev, "shift_m": it.shift_m}
         for k, c in enumerate(BOX_COLUMNS):
@@ -316,6 +369,11 @@ class ReviewStep(PipelineStep):
         predict_config = PredictConfig(score_thresh=self.config.score_thresh, batch_size=self.config.batch_size, pass_id="review")
         self.predictor = PredictStep(None, self.model, self.dataset, self.outs[0], predict_config, device=self.device)
         self.predictor.prepare()
+        self.aug_predictor = None
+        if self.config.augmented:  # the second look at every scene, on A(P), that the evidence ranking pairs with
+            aug_config = dataclasses.replace(predict_config, augment_seed=self.config.augment_seed, pass_id="review-aug")
+            self.aug_predictor = PredictStep(None, self.model, self.dataset, self.outs[0], aug_config, device=self.device)
+            self.aug_predictor.prepare()
         self.model_id = self.predictor.model_id
 
     def _check_fit(self, table: pa.Table) -> None:
@@ -340,19 +398,26 @@ class ReviewStep(PipelineStep):
         return {"config": config_to_dict(self.config), "model": sorted(self.input_files.values()), "bank": self.bank_digest}
 
     def candidate_tasks(self) -> list[Task]:
-        return [Task(i, ((0, f"{CANDIDATES}/predictions/{shard_name(i)}"), (0, f"{CANDIDATES}/{shard_name(i)}")),
+        aug = lambda i: ((0, f"{CANDIDATES}/{AUGMENTED}/{shard_name(i)}"),) if self.config.augmented else ()  # noqa: E731
+        return [Task(i, ((0, f"{CANDIDATES}/predictions/{shard_name(i)}"), (0, f"{CANDIDATES}/{shard_name(i)}"), *aug(i)),
                      inputs=(str(p), *(map(str, self.label_files[i]) if self.label_files else ())))
                 for i, p in enumerate(self.scene_files)]
 
     # phase 1
     def run_candidates(self, task: Task) -> dict:
+        from ss3dctl.tables.dataset import read_scenes
         from ss3dctl.tables.predictions import load_predictions
 
         shard = Path(task.inputs[0])
         sub = Task(task.index, (task.outputs[0],), inputs=(str(shard),))
         self.predictor.run_shard(sub)  # the predict step's own inference, into _candidates/predictions
         preds = load_predictions(self.outs[0], frame="original", shards=[self.outs[0] / task.outputs[0][1]])
-        ids = read_shard(shard, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+        aug_preds = {}
+        if self.aug_predictor is not None:
+            self.aug_predictor.run_shard(Task(task.index, (task.outputs[2],), inputs=(str(shard),)))
+            aug_preds = load_predictions(self.outs[0], frame="augmented", shards=[self.outs[0] / task.outputs[2][1]])
+        points = {s.scene_id: s.points for s in read_scenes(shard)}
+        ids = list(points)
         if self.bank:
             bank = cached(("review-bank", self.bank_digest), lambda: self.resolved.table(columns=[
                 "instance_id", "scene_id", "label", *BOX_COLUMNS, "source", "num_points", "difficulty"]))
@@ -361,12 +426,15 @@ class ReviewStep(PipelineStep):
         else:
             table = pa.concat_tables([read_shard(Path(p), "boxes") for p in task.inputs[1:]])
         by_scene = _labels_of(table, self.bank is not None, self.classes, self.point_range)
-        parts, counts = [], {"scenes": len(ids), "detections": 0, "labels_reviewed": 0, "labels_not_reviewed": 0}
+        parts, counts = [], {"scenes": len(ids), "detections": 0, "labels_reviewed": 0, "labels_not_reviewed": 0, "not_listed": {}}
         for sid in ids:
             p = preds.get(sid)
             dets = Dets(np.zeros((0, 7)), np.zeros(0, object), np.zeros(0)) if p is None else Dets(p.boxes, p.labels, p.scores)
             labels = by_scene.get(sid) or Labels(np.zeros((0, 7)), *(np.zeros(0, t) for t in (object, bool, int, object, object)))
             items = review_scene(labels, dets, self.config, missing=self.bank is None)
+            items, left = weigh_items(items, labels, dets, points[sid], aug_preds.get(sid), self.config)
+            for it in left:
+                counts["not_listed"][it.reason] = counts["not_listed"].get(it.reason, 0) + 1
             parts.append(items_table(sid, items, labels, dets, self.bank is not None))
             counts["detections"] += len(dets.score)
             counts["labels_reviewed"] += int(labels.reviewed.sum())
@@ -401,8 +469,10 @@ class ReviewStep(PipelineStep):
         write_page(self.outs[0], table.slice(0, self.config.top), task.payload or [], total=table.num_rows)
         phase1 = [json.loads(p.read_text())["counts"] for p in sorted((self.outs[0] / CANDIDATES).glob("part-*.json"))]
         reasons = table.column("reason").to_pylist()
+        not_listed = {r: sum(c["not_listed"].get(r, 0) for c in phase1) for r in REVIEW_REASONS}
         return {**{k: sum(c[k] for c in phase1) for k in ("scenes", "detections", "labels_reviewed", "labels_not_reviewed")},
-                "items": table.num_rows, "by_reason": {r: reasons.count(r) for r in REVIEW_REASONS}, "shown": min(self.config.top, table.num_rows)}
+                "items": table.num_rows, "by_reason": {r: reasons.count(r) for r in REVIEW_REASONS}, "shown": min(self.config.top, table.num_rows),
+                "ranking": self.config.ranking, "min_score": self.config.listed_from, "not_listed": not_listed}
 
     def finalize(self, counts: list[dict]) -> dict:
         keep = {p.name for p in (self.outs[0] / "items").glob("*.png")}

@@ -22,9 +22,12 @@ document.querySelectorAll('th').forEach(function (th, col) {
   th.addEventListener('click', function () {
     var body = th.closest('table').tBodies[0], rows = Array.from(body.rows);
     var dir = th.dataset.dir === 'asc' ? -1 : 1; th.dataset.dir = dir === 1 ? 'asc' : 'desc';
+    var key = function (r) { return r.cells[col].dataset.v; };
+    var numeric = rows.every(function (r) { return key(r) === '' || !isNaN(Number(key(r))); });
     rows.sort(function (a, b) {
-      var x = a.cells[col].dataset.v, y = b.cells[col].dataset.v, nx = parseFloat(x), ny = parseFloat(y);
-      return dir * (isNaN(nx) || isNaN(ny) ? x.localeCompare(y) : nx - ny);
+      var x = key(a), y = key(b);
+      if (x === '' || y === '') return (x === '') - (y === '');  // empty cells last, either direction
+      return dir * (numeric ? Number(x) - Number(y) : x.localeCompare(y));
     });
     rows.forEach(function (r) { body.appendChild(r); });
   });
@@ -54,7 +57,7 @@ def crop_png(path: Path, points: np.ndarray, row: dict) -> Path:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(3.2, 3.2), dpi=80)
     draw_bev(ax, points, layers, x_range=(centre[0] - half, centre[0] + half), y_range=(centre[1] - half, centre[1] + half))
-    ax.set_title(f"#{row['rank']} {row['reason']} {row['score']:.2f}", fontsize=8)
+    ax.set_title(f"#{row['rank']} {row['reason']} {row['score']:.2f}, {row['points']} points", fontsize=8)
     ax.tick_params(labelsize=6)
     ax.set_xlabel("")
     ax.set_ylabel("")
@@ -67,20 +70,26 @@ def _cell(value, text: str | None = None) -> str:
 
 
 def page_html(rows: Sequence[dict], total: int) -> str:
-    head = ["rank", "image", "reason", "score", "class", "scene", "label", "detection", "det. score", "IoU 3D", "shift (m)", "points"]
+    head = ["rank", "image", "reason", "score", "points", "det. points", "shared", "twin IoU", "rule score", "class", "scene", "label",
+            "detection", "det. score", "IoU 3D", "shift (m)"]
     lines = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8"><title>ss3dctl review</title>',
              f"<style>{_STYLE}</style></head><body>",
              f"<h1>Suspected label errors</h1><p>Top {len(rows)} of {total} items (all in review/part-00000.parquet). "
              f'Label <b style="color:{LABEL_COLOUR}">solid orange</b>, detection <b style="color:{DETECTION_COLOUR}">dashed magenta</b>. '
-             "Click a column to sort.</p>",
+             "Click a column to sort.</p><p><i>points</i>: inside the item's box (the detection's for a missing label); "
+             "<i>det. points</i>: inside the detection's box; <i>shared</i>: inside both; <i>twin IoU</i>: how well the detector's "
+             "second look, at the scene flipped, scaled and rotated, finds the same box again (for an unsupported label: finds the "
+             "label); <i>score</i> ranks: the <i>rule score</i> (how strongly the detector disagrees) weighed by those points and "
+             "that agreement.</p>",
              "<table><thead><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr></thead><tbody>"]
     for r in rows:
         src = f"items/{html.escape(r['item_id'])}.png"
         image = f'<a href="{src}"><img src="{src}" alt="{html.escape(r["item_id"])}"></a>'
         label = None if r["label_ref"] is None else f"{r['label_ref']} ({r['source']})"
         lines.append(f'<tr id="{html.escape(r["item_id"])}">' + "".join([
-            _cell(r["rank"]), _cell(r["item_id"], image), _cell(r["reason"]), _cell(r["score"]), _cell(r["label"]), _cell(r["scene_id"]),
-            _cell(label), _cell(r["det_label"]), _cell(r["det_score"]), _cell(r["iou_3d"]), _cell(r["shift_m"]), _cell(r["label_points"]),
+            _cell(r["rank"]), _cell(r["item_id"], image), _cell(r["reason"]), _cell(r["score"]), _cell(r["points"]), _cell(r["det_points"]),
+            _cell(r["shared_points"]), _cell(r["twin_iou"]), _cell(r["rule_score"]), _cell(r["label"]), _cell(r["scene_id"]), _cell(label), _cell(r["det_label"]),
+            _cell(r["det_score"]), _cell(r["iou_3d"]), _cell(r["shift_m"]),
         ]) + "</tr>")
     lines += ["</tbody></table>", f"<script>{_SORT_JS}</script>", "</body></html>"]
     return "\n".join(lines) + "\n"

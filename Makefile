@@ -58,7 +58,8 @@ bench-detector:
 bench-faults:
 	$(PYTHON) bench/bench_faults.py
 
-# review on 200 synthetic scenes with 5% of the labels deleted and 2% shifted (targets: precision@50 >= 80%, recall@200 >= 70%).
+# review on 200 synthetic scenes with 5% of the labels deleted and 2% shifted (targets: precision@50 >= 80%, recall@200 >= 70%),
+# and on the same scenes with complete labels (target: false alarms <= 20% of the top 50).
 bench-review:
 	$(PYTHON) bench/bench_review.py
 

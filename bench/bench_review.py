@@ -1,6 +1,6 @@
 """How well ``ss3dctl review`` finds label errors we made on purpose.
 
-    python bench/bench_review.py [--scenes 200 --epochs 20 --size small --out runs/bench-review]
+    python bench/bench_review.py [--scenes 200 --epochs 20 --size small --ranking evidence --out runs/bench-review]
 
 Synthesise front-half scenes (``synth --azimuth-fov 180``), train the detector on full labels
 (``sparsify --per-scene 100000`` keeps every box and puts every instance in the bank, as
@@ -8,7 +8,10 @@ bench_loop's full-label reference does, then ``pretrain``), then damage a seeded
 delete 5% of the reviewable Car/Pedestrian/Cyclist labels and shift 2% by 1-2 m in a random
 direction (their point counts recounted), recorded in ``OUT/damage.json``. Run ``review`` on the
 damaged copy and print precision among the top 50 and recall of the damaged labels within the top
-200 (targets: >= 80% and >= 70%); writes ``OUT/bench.json``.
+200 (targets: >= 80% and >= 70%). Run it also on the clean labels (the same scenes, complete
+labels: every item there is a false alarm) and print the false-alarm share of the top 50, the
+items listed there over 50 slots (target <= 20%); writes ``OUT/bench.json`` (``OUT/bench-RANKING-MIN.json``
+with ``--ranking``/``--min-score`` other than the defaults, beside ``OUT/review-RANKING-MIN``).
 
 An item is a hit when it names a shifted label, or is a 'missing' detection with BEV IoU >= 0.3 to
 the true box of a deleted (or shifted) label of its scene. A damaged label is recalled when a hit
@@ -114,6 +117,16 @@ def score(review_dir: Path, damaged: dict, top_precision: int = 50, top_recall: 
             "top50_reasons": {r: sum(1 for x in rows[:top_precision] if x["reason"] == r) for r in {x["reason"] for x in rows[:top_precision]}}}
 
 
+def clean_score(review_dir: Path, top: int = 50) -> dict:
+    """On complete labels every item is a false alarm: the share of the top ``top`` slots they fill."""
+    from ss3dctl.engine.shards import read_table
+
+    rows = read_table(review_dir, "review", columns=["reason"]).column("reason").to_pylist()
+    head = rows[:top]
+    return {"clean_items": len(rows), f"clean_false_alarm_share_top{top}": len(head) / top,
+            "clean_top50_reasons": {r: head.count(r) for r in sorted(set(head))}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", type=int, default=200)
@@ -123,6 +136,8 @@ def main() -> None:
     parser.add_argument("--delete", type=float, default=0.05)
     parser.add_argument("--shift", type=float, default=0.02)
     parser.add_argument("--device", default="auto")
+    parser.add_argument("--ranking", default="evidence", choices=["evidence", "score"])
+    parser.add_argument("--min-score", type=float, default=None, help="review --min-score (default: the ranking's own)")
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "bench-review")
     args = parser.parse_args()
     out = args.out.resolve()
@@ -135,16 +150,24 @@ def main() -> None:
         seconds["pretrain"] = ss3dctl("pretrain", out / "full", "--out", out / "model", "--epochs", args.epochs, "--detector-size", args.size,
                                       "--seed", args.seed, "--device", args.device, "-q")
     damaged = damage(out / "data", out / "damaged", args.seed, args.delete, args.shift)
-    seconds["review"] = ss3dctl("review", out / "damaged", "--model", out / "model" / "teacher.pt", "--out", out / "review",
-                                "--device", args.device, "-q")
-    result = {"settings": vars(args) | {"out": str(out)}, **score(out / "review", damaged), "seconds": seconds}
-    (out / "bench.json").write_text(json.dumps(result, indent=2, default=str))
+    ranking = ["--ranking", args.ranking, *(() if args.min_score is None else ("--min-score", args.min_score))]
+    suffix = "" if args.ranking == "evidence" and args.min_score is None else f"-{args.ranking}-{args.min_score}"
+    seconds["review"] = ss3dctl("review", out / "damaged", "--model", out / "model" / "teacher.pt", "--out", out / f"review{suffix}",
+                                "--device", args.device, *ranking, "-q")
+    seconds["review_clean"] = ss3dctl("review", out / "data", "--model", out / "model" / "teacher.pt", "--out", out / f"review-clean{suffix}",
+                                      "--device", args.device, *ranking, "-q")
+    result = {"settings": vars(args) | {"out": str(out)}, **score(out / f"review{suffix}", damaged), **clean_score(out / f"review-clean{suffix}"),
+              "seconds": seconds}
+    written = out / f"bench{suffix}.json"
+    written.write_text(json.dumps(result, indent=2, default=str))
     print(f"review bench: {args.scenes} scenes, {args.size} detector, {args.epochs} epochs; {result['damaged']} damaged labels "
           f"({len(damaged['deleted'])} deleted, {len(damaged['shifted'])} shifted) of {damaged['reviewable_labels']}")
     print(f"  precision among the top 50: {100 * result['precision_top50']:.1f}% (target >= 80%)")
     print(f"  recall within the top 200:  {100 * result['recall_top200']:.1f}% (target >= 70%; deleted {100 * result['recall_deleted']:.1f}%, "
           f"shifted {100 * result['recall_shifted']:.1f}%)")
-    print(f"  top-50 reasons: {result['top50_reasons']}; wrote {out / 'bench.json'}")
+    print(f"  clean labels (every item a false alarm): {result['clean_items']} items; false alarms in the top 50: "
+          f"{100 * result['clean_false_alarm_share_top50']:.1f}% (target <= 20%)")
+    print(f"  top-50 reasons: damaged {result['top50_reasons']}, clean {result['clean_top50_reasons']}; wrote {written}")
 
 
 if __name__ == "__main__":

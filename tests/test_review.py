@@ -145,7 +145,8 @@ def test_an_unsupported_label_that_the_augmented_pass_supports_is_weak():
     assert [(r["reason"], r["twin_iou"]) for r in rows] == [("unsupported", 0.0)]
     assert rows[0]["score"] == pytest.approx(rows[0]["rule_score"]) and rows[0]["points"] == 150
     rows, _ = weighed(labels(range(5), points=150), dets, points, _augmented(BOXES, CLASSES), min_score=0.0)
-    assert rows[0]["twin_iou"] == pytest.approx(1.0, abs=1e-4) and rows[0]["score"] == pytest.approx(rows[0]["rule_score"] * ReviewConfig().twin_floor)
+    assert rows[0]["twin_iou"] == pytest.approx(1.0, abs=1e-4)
+    assert rows[0]["score"] == pytest.approx(rows[0]["rule_score"] * ReviewConfig().twin_floor)
     # listed by default only while the augmented pass misses it too: the cut is 0.6 of the most 'unsupported' scores (0.5)
     rows, _ = weighed(labels(range(5), points=150), dets, points, _augmented(BOXES[:4], CLASSES[:4]))
     assert [r["reason"] for r in rows] == ["unsupported"] and rows[0]["score"] == pytest.approx(0.5 * 150 / 180)
@@ -165,11 +166,11 @@ def test_a_label_off_its_points_outranks_one_the_detection_only_jitters_around()
         (row,), _ = weighed(labels(range(5), boxes=drawn), detections(), points, seen, min_score=0.0)
         assert row["reason"] == "misplaced" and row["det_points"] == 150 and row["shift_m"] == pytest.approx(shift, abs=1e-5)
         apart = points_apart(row["points"], row["det_points"], row["shared_points"])
-        assert row["score"] == pytest.approx(row["rule_score"] * apart, abs=1e-5)
+        assert row["score"] == pytest.approx(row["rule_score"] * apart ** 0.5, abs=1e-5)
         scored[shift] = row
     off, jitter = scored[1.1], scored[0.3]
     assert off["points"] == off["shared_points"] == 0 and jitter["shared_points"] > 0.3 * 150  # 0.3 m: most points shared
-    assert off["score"] > 2 * jitter["score"] and jitter["score"] < 0.5 * jitter["rule_score"]
+    assert off["score"] > 3 * jitter["score"] and jitter["score"] < 0.7 * jitter["rule_score"]
 
 
 def test_score_ranking_is_the_rule_score_alone():
@@ -347,6 +348,13 @@ def test_missing_or_unreadable_checkpoint(toy_data_dir, tmp_path):
     junk.write_bytes(b"not a checkpoint")
     result = _cli(toy_data_dir, "--model", junk, "--out", out)
     assert result.exit_code == 2 and "junk.pt" in result.output and len(result.output.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_unknown_ranking_or_min_score_out_of_range(toy_data_dir, tmp_path):
+    out = tmp_path / "rev"
+    for bad, name in ((["--ranking", "votes"], "--ranking"), (["--min-score", "1.5"], "--min-score")):
+        result = _cli(toy_data_dir, "--model", tmp_path / "m.pt", "--out", out, *bad)
+        assert result.exit_code == 2 and name in result.output and not out.exists()
 
 
 def test_checkpoint_whose_weights_do_not_fit_its_config(toy_data_dir, tmp_path):

@@ -8,9 +8,10 @@ points above a real object. Independent evidence separates them:
   the detection's ``n`` points, so a box over a handful of points is weak evidence whatever its
   score, while beyond a dozen points the count says little more (the detector's score judges those);
 - for a label the detection disagrees with (misplaced, mis-sized, misoriented): the share of the
-  two boxes' points that only one of them holds, ``|L xor D| / |L or D|`` (:func:`points_apart`).
-  A label 1-2 m off its object holds few of the detection's points; a detection that merely
-  jitters around a right label holds the same points as the label, and shows a reviewer nothing;
+  two boxes' points that only one of them holds, ``|L xor D| / |L or D|`` (:func:`points_apart`),
+  taken as its square root. A detection that merely jitters around a right label holds the same
+  points as the label and shows a reviewer nothing; a label 1-2 m off its object holds few of the
+  detection's points, though a long car moved along its length still shares many (hence the root);
 - agreement of the augmented pass: the detector run once more on ``A(P)`` (the scene under its own
   global augmentation, :func:`ss3dctl.geometry.augment.scene_augment`), paired with the box the
   way ``mine`` pairs its twins (:func:`ss3dctl.mining.twins.paired_twins`). :func:`agreement_term`:
@@ -78,14 +79,14 @@ def evidence_score(reason: str, rule_score: float, n_label: int | None, n_det: i
                    full_iou: float, points_scale: float, floor: float) -> float:
     """The evidence ranking score of one item, in [0, 1] (module doc): the rule's score times the
     augmented pass's agreement (1 without that pass) times, for a detection-backed claim, the
-    detection's points term, and for a label the detection disagrees with, also the points apart.
+    detection's points term, and for a label the detection disagrees with, also the root of the points apart.
     ``unsupported`` takes no points term here: its rule score already grows with the label's points."""
     agree = 1.0 if twin_iou is None else agreement_term(twin_iou, full_iou, floor, against=reason not in DETECTION_BACKED)
     if reason not in DETECTION_BACKED:
         return rule_score * agree
     score = rule_score * points_term(n_det or 0, points_scale) * agree
     if reason in LABEL_VS_DETECTION:
-        score *= points_apart(n_label or 0, n_det or 0, n_both or 0)
+        score *= points_apart(n_label or 0, n_det or 0, n_both or 0) ** 0.5
     return score
 
 

@@ -24,15 +24,11 @@ function of one scene's labels and detections) lists two kinds of item, each wit
     an absent detection is weaker evidence than a confident one elsewhere, hence the weight < 1).
   A detection that explains a label this way is not listed again as ``missing``.
 
-Ranking (``ranking``): ``evidence`` (the default) runs the detector a second time, on every scene
-under its own global augmentation A (``augment_seed``), and
-:func:`ss3dctl.mining.evidence.weigh_items` counts the points in
-each item's boxes; the ranking score is the rule score times the evidence terms of
-:mod:`ss3dctl.mining.evidence` (the detection's points ``n / (n + evidence_points_half)``, for a
-label the detection disagrees with the share of their points only one box holds, and the augmented
-pass's agreement, ``twin_floor`` for a detection it does not find again). ``score`` ranks by the rule
-score alone, without the second pass. Items ranked below ``min_score`` are not listed (counted by
-reason as ``not_listed``).
+Ranking (``ranking``): ``evidence`` (the default) also runs the detector on every scene under its
+own global augmentation A (``augment_seed``) and weighs the rule score by the points under the claim
+and that pass's agreement (:mod:`ss3dctl.mining.evidence`); ``score`` ranks by the rule score alone.
+Items under ``min_score`` of their reason's ceiling (:meth:`ReviewConfig.ceiling`) are not listed
+(``not_listed`` counts them by reason).
 
 With ``bank`` the reviewed labels are the instance bank's instances (every one, whatever its
 difficulty) and no ``missing`` items are listed. All scores lie in [0, 1]; rank 1 is the most suspect
@@ -274,8 +270,8 @@ def items_table(scene_id: str, items: list[Item], labels: Labels, dets: Dets, ba
             tag = f"D{dj}"
         row = {"item_id": safe_id(f"{scene_id}-{tag}"), "scene_id": scene_id, "reason": it.reason, "score": it.score, "label": it.label,
                "source": None if li is None else str(labels.source[li]), "label_ref": None if li is None else str(labels.ref[li]),
-               "label_points": None if li is None else int(labels.num_points[li]), "points": it.points, "det_points": it.det_points, "shared_points": it.shared_points,
-               "twin_iou": it.twin_iou, "rule_score": it.score if it.rule_score is None else it.rule_score,
+               "label_points": None if li is None else int(labels.num_points[li]), "points": it.points, "det_points": it.det_points,
+               "shared_points": it.shared_points, "twin_iou": it.twin_iou, "rule_score": it.score if it.rule_score is None else it.rule_score,
                "det_label": None if dj is None else str(dets.label[dj]), "det_score": None if dj is None else float(dets.score[dj]),
                "iou_3d": it.iou_3d, "iou_bev": it.iou_bev, "shift_m": it.shift_m}
         for k, c in enumerate(BOX_COLUMNS):

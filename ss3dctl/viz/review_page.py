@@ -86,11 +86,10 @@ def page_html(rows: Sequence[dict], total: int) -> str:
         src = f"items/{html.escape(r['item_id'])}.png"
         image = f'<a href="{src}"><img src="{src}" alt="{html.escape(r["item_id"])}"></a>'
         label = None if r["label_ref"] is None else f"{r['label_ref']} ({r['source']})"
-        lines.append(f'<tr id="{html.escape(r["item_id"])}">' + "".join([
-            _cell(r["rank"]), _cell(r["item_id"], image), _cell(r["reason"]), _cell(r["score"]), _cell(r["points"]), _cell(r["det_points"]),
-            _cell(r["shared_points"]), _cell(r["twin_iou"]), _cell(r["rule_score"]), _cell(r["label"]), _cell(r["scene_id"]), _cell(label), _cell(r["det_label"]),
-            _cell(r["det_score"]), _cell(r["iou_3d"]), _cell(r["shift_m"]),
-        ]) + "</tr>")
+        cells = [_cell(r["rank"]), _cell(r["item_id"], image), _cell(r["reason"])]
+        cells += [_cell(r[k]) for k in ("score", "points", "det_points", "shared_points", "twin_iou", "rule_score", "label", "scene_id")]
+        cells += [_cell(label)] + [_cell(r[k]) for k in ("det_label", "det_score", "iou_3d", "shift_m")]
+        lines.append(f'<tr id="{html.escape(r["item_id"])}">' + "".join(cells) + "</tr>")
     lines += ["</tbody></table>", f"<script>{_SORT_JS}</script>", "</body></html>"]
     return "\n".join(lines) + "\n"
 

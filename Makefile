@@ -73,7 +73,8 @@ schemas:
 #   bench-kernels, bench-eval, bench-synth, bench-detector: component timings
 #   bench-faults    the reliability corpus (tests/test_reliability.py): per kind of corruption, cases tried and held
 #   bench-review    review on 200 synthetic scenes with 5% of the labels deleted and 2% shifted
-#                   (targets: precision@50 >= 80%, recall@200 >= 70%)
+#                   (targets: precision@50 >= 80%, recall@200 >= 70%), and on the same scenes with complete
+#                   labels (target: false alarms <= 20% of the top 50)
 #   bench-temporal  one mining round on synthetic sequences with and without refine-temporal (mean 3D IoU of the
 #                   mined boxes, precision); --final-ap also trains round 2 both ways. Quick check:
 #                   ARGS="--train-scenes 20 --val-scenes 10 --size micro --pretrain-epochs 2 --train-epochs 1 --out runs/bench-temporal-tiny"

@@ -20,7 +20,6 @@ import json
 import os
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ss3dctl import __version__
+from ss3dctl.engine.files import atomic_path, atomic_write_bytes, atomic_write_json, json_default as _json_default, remove_stale_temps  # noqa: F401
 from ss3dctl.errors import InputError, SS3DError
 from ss3dctl.tables.common import (
     check_file_schema,
@@ -51,51 +51,7 @@ def shard_name(index: int) -> str:
     return f"part-{index:05d}.parquet"
 
 
-# ---------------------------------------------------------------- atomic file writes
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    remove_stale_temps(path, keep=None)
-
-
-def remove_stale_temps(path: Path, keep: str | None = None) -> None:
-    """Delete temp files an earlier writer of ``path`` left when it was killed (``.NAME.*.tmp``)."""
-    path = Path(path)
-    for stale in path.parent.glob(f".{path.name}.*.tmp"):
-        if stale.name != keep:
-            try:
-                stale.unlink()
-            except FileNotFoundError:  # pragma: no cover - raced with another cleanup
-                pass
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n").encode())
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+# ---------------------------------------------------------------- writing (atomic: ss3dctl.engine.files)
 
 
 def write_parquet(path: Path, table: pa.Table, name: str, step: str, round_: int = -1) -> Path:
@@ -103,22 +59,14 @@ def write_parquet(path: Path, table: pa.Table, name: str, step: str, round_: int
     path = Path(path)
     table = conform(table, name)
     table = table.replace_schema_metadata(with_metadata(table.schema, name, step, round_).metadata)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
     options = {}
     if "points" in table.column_names:
         # Point clouds: byte-stream-split floats compress better and write ~2x faster than the
         # default dictionary encoding (measured on synthetic scenes: 16.8 -> 8.1 ms, 1.50 -> 1.22 MiB).
         others = [c for c in table.column_names if c != "points"]
         options = {"use_dictionary": others, "column_encoding": {"points.list.element.list.element": "BYTE_STREAM_SPLIT"}}
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", **options)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path
 
 

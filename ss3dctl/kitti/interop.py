@@ -48,7 +48,6 @@ This module holds the format (label lines, splits, ids); both commands run on th
 from __future__ import annotations
 
 import functools
-import os
 import re
 import zlib
 from dataclasses import dataclass, field
@@ -243,13 +242,6 @@ def fraction_split(scene_ids: list[str], sequence_ids: list[str], val_fraction: 
         n_val = min(max(n_val, 1), len(groups) - 1)  # both splits get a group
     val = set(groups[:n_val])
     return {sid: ("val" if group_of[sid] in val else "train") for sid in scene_ids}
-
-
-def umask_mode() -> int:
-    """``0o666 & ~umask``: the mode of a file written by ``open`` (atomic writes give 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
 
 
 def kitti_names(scene_ids: list[str]) -> tuple[dict[str, str], bool]:

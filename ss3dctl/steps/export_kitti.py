@@ -13,7 +13,7 @@ shards, and a changed input, a changed setting or a scene that moves between ``t
 ImageSets, so finalize writes the whole-step files from the current split every time:
 ``ImageSets/{train,val,test}.txt`` and ``scene_ids.txt``; it also removes KITTI files an earlier
 run wrote that no task writes now (a scene that left a folder) and killed writes' temp files.
-Every file then gets mode ``0o666 & ~umask``.
+Every file gets mode ``0o666 & ~umask`` (as every atomic write does, :mod:`ss3dctl.engine.files`).
 """
 
 from __future__ import annotations
@@ -36,9 +36,9 @@ from ss3dctl.kitti.interop import (
     kitti_names,
     read_split_file,
     scene_label_lines,
-    umask_mode,
 )
 from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
+from ss3dctl.engine.files import temp_writer_gone
 from ss3dctl.engine.shards import atomic_write_bytes, list_shards, read_shard, verify_folder
 
 STEP = "export-kitti"
@@ -142,7 +142,7 @@ class ExportKittiStep(PipelineStep):
         for folder in KITTI_FOLDERS:  # what an earlier run wrote that no task writes now, and killed writes' temp files
             for path in sorted((out / folder).glob("*/*")):
                 rel = str(path.relative_to(out))
-                if path.is_file() and (rel not in keep or path.name.startswith(".")):
+                if path.is_file() and (temp_writer_gone(path) if path.name.startswith(".") else rel not in keep):
                     path.unlink()
         for split in SPLITS:
             names = [self.name_of[s] for s in self.all_ids if self.split_of[s] == split]
@@ -169,9 +169,4 @@ def export_kitti(dataset: Path, out_root: Path, config: ExportConfig = ExportCon
     """Write ``dataset`` (its scenes and ``config.table`` boxes) as a KITTI object root; returns the summary."""
     config.validate()
     out_root = Path(out_root)
-    summary = run_step(ExportKittiStep(Path(dataset), out_root, config), executor or ExecutorConfig(), force=force)
-    mode = umask_mode()  # atomic writes go through mkstemp (0600): give every file the usual mode
-    for path in out_root.rglob("*"):
-        if path.is_file() and not path.is_symlink():
-            path.chmod(mode)
-    return summary
+    return run_step(ExportKittiStep(Path(dataset), out_root, config), executor or ExecutorConfig(), force=force)

@@ -37,13 +37,15 @@ def save_png(fig, path: Path) -> Path:
     """Lay out, write atomically (temp file, then rename) and close a matplotlib figure."""
     import matplotlib.pyplot as plt
 
+    from ss3dctl.engine.files import atomic_path
+
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png")
+    finally:
+        plt.close(fig)
     return path
 
 

@@ -21,6 +21,10 @@ class StaleBaseError(InputError):
     """A bank grew from a base bank that has changed since (its recorded content digest no longer matches)."""
 
 
+class OutputBusyError(InputError):
+    """Another run is writing the same output (it holds the output's lock, ss3dctl.engine.lock)."""
+
+
 class ConfigError(SS3DError):
     """A configuration value is invalid."""
 

@@ -288,18 +288,21 @@ def test_out_inside_an_input_is_refused(tmp_path, toy_data_dir):
 
 
 def test_foreign_out_needs_force(tmp_path, toy_data_dir):
+    """Another step's output is replaced only with --force; a folder ss3dctl did not make never is."""
     out = tmp_path / "out"
     out.mkdir()
     (out / "precious.txt").write_text("x")
-    result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out)])
-    assert result.exit_code == 2 and "--force" in result.output and (out / "precious.txt").exists()
+    for force in ([], ["--force"]):
+        result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out), *force])
+        assert result.exit_code == 2 and "did not make" in result.output and (out / "precious.txt").exists(), result.output
+        assert len(result.output.strip().splitlines()) == 1 and sorted(p.name for p in out.iterdir()) == ["precious.txt"]
     other = tmp_path / "other"
     sparsify(toy_data_dir, other, SparsifyConfig())
     result = CliRunner().invoke(main, ["synth", "--scenes", "1", "--out", str(other)])
-    assert result.exit_code == 2 and "output of step 'sparsify'" in result.output
-    result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out), "--force"])
+    assert result.exit_code == 2 and "output of step 'sparsify'" in result.output and "--force" in result.output
+    result = CliRunner().invoke(main, ["synth", "--scenes", "1", "--out", str(other), "--force"])
     assert result.exit_code == 0, result.output
-    assert not (out / "precious.txt").exists() and (out / "manifest.json").exists()
+    assert json.loads((other / "manifest.json").read_text())["step"] == "synth" and not (other / "split.json").exists()
 
 
 def test_failed_run_leaves_nothing(tmp_path, toy_data_dir):

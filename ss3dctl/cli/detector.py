@@ -125,22 +125,20 @@ def predict(dataset, model, out, no_nms, score_thresh, augment_seed, round_, pas
 @reports_errors
 def eval_cmd(gt, pred, fmt, split, pass_id, json_out, force):
     """KITTI-protocol AP (3D and BEV, R40 and R11, easy/moderate/hard) for Car, Pedestrian, Cyclist."""
+    import contextlib
+
     from ss3dctl.eval.entry import evaluate_kitti_dirs, evaluate_dataset
     from ss3dctl.eval.ap import format_table
-    from ss3dctl.engine.outputs import check_file_output
+    from ss3dctl.engine.outputs import file_output
 
-    if json_out:
-        check_file_output(json_out, force)
-    if fmt == "kitti":
-        results = evaluate_kitti_dirs(gt, pred, split)
-    else:
-        results = evaluate_dataset(gt, pred, pass_id=pass_id)
-    click.echo(format_table(results))
-    if json_out:
-        from ss3dctl.engine.shards import atomic_write_json
+    with file_output(json_out, force) if json_out else contextlib.nullcontext():
+        results = evaluate_kitti_dirs(gt, pred, split) if fmt == "kitti" else evaluate_dataset(gt, pred, pass_id=pass_id)
+        click.echo(format_table(results))
+        if json_out:
+            from ss3dctl.engine.shards import atomic_write_json
 
-        atomic_write_json(json_out, results)
-        click.echo(f"wrote {json_out}")
+            atomic_write_json(json_out, results)
+            click.echo(f"wrote {json_out}")
 
 
 @main.command(context_settings=CONTEXT)

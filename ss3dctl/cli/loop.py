@@ -86,13 +86,13 @@ def guard_options(fn):
 @reports_errors
 def init_density_cmd(predictions, dataset, out, min_score, round_, force, workers, executor_kind, ray_address, d_min):
     """d0 per class: mean points in the pretrained detector's boxes (Eq. con:init, once after pretrain)."""
-    from ss3dctl.engine.outputs import check_file_output
+    from ss3dctl.engine.outputs import file_output
     from ss3dctl.engine.executor import ExecutorConfig
     from ss3dctl.steps.init_density import init_density
 
-    check_file_output(out, force)
     executor = ExecutorConfig(workers=workers, kind=executor_kind, ray_address=ray_address)
-    result = init_density(dataset, predictions, out, min_score=min_score, round_=round_, executor=executor, d_min=d_min)
+    with file_output(out, force):
+        result = init_density(dataset, predictions, out, min_score=min_score, round_=round_, executor=executor, d_min=d_min)
     click.echo(f"wrote {out}")
     print_summary(result, ["d0", "d0_source", "boxes"])
 

@@ -9,7 +9,9 @@ sp/manifest.json`` once replaced a dataset's manifest).
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 from ss3dctl.errors import InputError
 
@@ -20,9 +22,32 @@ def step_folder_of(path: Path) -> Path | None:
     """The nearest folder holding ``path`` (or ``path`` itself) that is an ss3dctl step's output, or None."""
     path = Path(path).resolve()
     for folder in (path, *path.parents):
-        if (folder / "_step.json").is_file() or _is_manifest(folder / "manifest.json"):
+        if is_step_folder(folder):
             return folder
     return None
+
+
+def is_step_folder(folder: Path) -> bool:
+    """True for a folder an ss3dctl step made: it holds the step's stamp or its manifest."""
+    return (Path(folder) / "_step.json").is_file() or _is_manifest(Path(folder) / "manifest.json")
+
+
+def check_replaceable(folder: Path) -> None:
+    """Refuse (InputError, one line) to let ``--force`` remove ``folder`` unless ss3dctl made it (its
+    stamp or manifest) or it is empty; never the working directory or a folder holding it, however
+    it is spelled (``..``, a symbolic link)."""
+    folder = Path(folder)
+    if folder.is_symlink():
+        raise InputError(f"{folder}: is a symbolic link; --force replaces only a folder itself, so choose another --out")
+    try:
+        cwd = Path.cwd().resolve()
+    except OSError:  # the working directory is gone: nothing to protect
+        cwd = None
+    if cwd is not None and (cwd == folder.resolve() or folder.resolve() in cwd.parents):
+        raise InputError(f"{folder}: is the working directory or holds it; --force never removes that, so choose another --out")
+    if not is_step_folder(folder) and any(folder.iterdir()):
+        raise InputError(f"{folder}: holds files ss3dctl did not make (no step stamp or manifest); --force replaces only an "
+                         "ss3dctl output or an empty folder, so choose another --out")
 
 
 def _is_manifest(path: Path) -> bool:
@@ -48,3 +73,14 @@ def check_file_output(path: Path, force: bool = False) -> Path:
     if path.exists() and not force:
         raise InputError(f"{path}: exists; pass --force to replace it")
     return path
+
+
+@contextmanager
+def file_output(path: Path, force: bool = False) -> Iterator[Path]:
+    """Hold the lock of the single-file output ``path`` (:mod:`ss3dctl.engine.lock`) for the block,
+    after checking it under the lock (:func:`check_file_output`): a second writer of the same file
+    is refused before it starts, and one that started later cannot replace it without ``force``."""
+    from ss3dctl.engine.lock import OutputLock
+
+    with OutputLock(path):
+        yield check_file_output(path, force)

@@ -30,13 +30,16 @@ import json
 import shutil
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 from ss3dctl import __version__
 from ss3dctl.errors import InputError
 from ss3dctl.engine.executor import ExecutorConfig, execute, require_ray
+from ss3dctl.engine.files import remove_dead_temps
+from ss3dctl.engine.lock import hold
 from ss3dctl.engine.shards import (
     MANIFEST,
     STEP_STAMP,
@@ -142,8 +145,8 @@ class StepRun:
 # ---------------------------------------------------------------- output folders
 
 
-def check_outputs(step: PipelineStep, force: bool) -> None:
-    """Refuse an --out inside (or around) an input, or one holding files this step did not make."""
+def check_apart(step: PipelineStep) -> None:
+    """Refuse an --out inside (or around) an input, and output folders that overlap (reads nothing)."""
     for out in step.outs:
         for root in step.input_roots():
             if path_within(out, root) or path_within(root, out):
@@ -152,20 +155,33 @@ def check_outputs(step: PipelineStep, force: bool) -> None:
         for other in step.outs[i + 1:]:
             if path_within(out, other) or path_within(other, out):
                 raise InputError(f"{out}: output folders overlap ({other}); choose separate folders")
-        if not out.exists():
+
+
+def check_outputs(step: PipelineStep, force: bool) -> list[Path]:
+    """Refuse an --out that is not a folder, or one holding files this step did not make unless
+    ``force`` may replace it (:func:`ss3dctl.engine.outputs.check_replaceable`); returns the folders
+    ``force`` replaces. Reads only: run under the outputs' locks, before anything is written."""
+    from ss3dctl.engine.outputs import check_replaceable, is_step_folder
+
+    check_apart(step)
+    replace = []
+    for out in step.outs:
+        if not out.exists() and not out.is_symlink():
             continue
         if not out.is_dir():
-            if not force:
-                raise InputError(f"{out}: exists and is not a folder; pass --force to replace it")
-            out.unlink()
-            continue
+            raise InputError(f"{out}: exists and is not a folder; choose another --out (--force replaces only folders ss3dctl made)")
         owner = _stamp_step(out)
-        foreign = owner != step.name and any(not p.name.startswith(".") for p in out.iterdir())
-        if foreign:
-            if not force:
-                what = f"the output of step '{owner}'" if owner else "files ss3dctl did not make"
+        if owner != step.name and any(not p.name.startswith(".") for p in out.iterdir()):
+            if force:
+                check_replaceable(out)
+                replace.append(out)
+            elif is_step_folder(out):
+                what = f"the output of step '{owner}'" if owner else "another ss3dctl output"
                 raise InputError(f"{out}: holds {what}, not a '{step.name}' output; choose another --out or pass --force to replace it")
-            shutil.rmtree(out)
+            else:
+                raise InputError(f"{out}: holds files ss3dctl did not make, so it is no '{step.name}' output; choose another --out "
+                                 "(--force replaces only ss3dctl outputs and empty folders)")
+    return replace
 
 
 def _stamp_step(out: Path) -> str | None:
@@ -269,8 +285,10 @@ def map_shards(step: PipelineStep, tasks: Sequence[Task], config: ExecutorConfig
 
 
 def prepare_outputs(step: PipelineStep, force: bool) -> list[Path]:
-    """Check and create the output folders; returns the folders this run created (for rollback)."""
-    check_outputs(step, force)
+    """Check the output folders, replace those ``force`` replaces and create the missing ones;
+    returns the folders this run created (for rollback). Runs under the outputs' locks."""
+    for out in check_outputs(step, force):
+        shutil.rmtree(out)
     created = []
     for out in step.outs:
         if not out.exists():
@@ -281,14 +299,34 @@ def prepare_outputs(step: PipelineStep, force: bool) -> list[Path]:
     return created
 
 
-def rollback(created: Sequence[Path], written: Sequence[Path]) -> None:
+def rollback(created: Sequence[Path], written: Sequence[Path], world_size: int = 1) -> None:
+    """Remove what this run wrote, and the folders it created. With other ranks writing into the same
+    folder (``world_size`` > 1) a created folder stays: it may hold their shards."""
     for path in written:
         try:
             Path(path).unlink()
         except FileNotFoundError:
             pass
-    for out in created:
-        shutil.rmtree(out, ignore_errors=True)
+    if world_size == 1:
+        for out in created:
+            shutil.rmtree(out, ignore_errors=True)
+
+
+@contextmanager
+def writing(step: PipelineStep, config: ExecutorConfig, force: bool) -> Iterator[list[Path]]:
+    """The life of a step's writes: hold its outputs' locks (:mod:`ss3dctl.engine.lock`), check and
+    prepare the folders under them, and if the body fails remove what this run wrote (the list the
+    body fills) and the folders it created; the locks go in every case. An --out inside an input is
+    refused before its lock is made beside it."""
+    check_apart(step)
+    with hold(step.outs, config.rank, config.world_size):
+        created = prepare_outputs(step, force)
+        written: list[Path] = []
+        try:
+            yield written
+        except Exception:
+            rollback(created, written, config.world_size)
+            raise
 
 
 def run_step(step: PipelineStep, config: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
@@ -303,16 +341,11 @@ def run_step(step: PipelineStep, config: ExecutorConfig = ExecutorConfig(), forc
     tasks = step.tasks()
     if len({t.index for t in tasks}) != len(tasks):
         raise RuntimeError(f"step '{step.name}' declared two tasks with one index")  # a bug, not bad input
-    created = prepare_outputs(step, force)
-    written: list[Path] = []
-    try:
+    with writing(step, config, force) as written:
         run, records = map_shards(step, tasks, config, written)
         if run.missing:
             return pending_summary(step, run, len(tasks), config)
         return finish(step, tasks, records, run, t0, written)
-    except Exception:
-        rollback(created, written)
-        raise
 
 
 def pending_summary(step: PipelineStep, run: StepRun, n_tasks: int, config: ExecutorConfig) -> dict:
@@ -379,8 +412,7 @@ def remove_stale(step: PipelineStep, tasks: Sequence[Task]) -> None:
         for path in (out / step.sidecar_dir).glob("*.json"):
             if path.name not in keep_sidecars:
                 path.unlink()
-        for path in [*out.glob(".*.tmp"), *out.glob("*/.*.tmp")]:  # temp files of a killed run (never renamed into place)
-            path.unlink(missing_ok=True)
+        remove_dead_temps([*out.glob(".*.tmp"), *out.glob("*/.*.tmp")])  # a killed run's (never renamed into place)
 
 
 def _read_json(path: Path):

@@ -360,11 +360,19 @@ def format_seconds(report: dict) -> list[str]:
 def write_report(run: Path, sparse: Path | None = None) -> dict:
     """Build the report and write RUN/report: every output or, on failure, nothing (the previous
     report is left as it was)."""
-    from ss3dctl.engine.shards import atomic_write_json
+    from ss3dctl.engine.lock import OutputLock
 
     layout = RunLayout(run)
     report = build_report(layout.root, sparse)
     final = layout.report
+    with OutputLock(final):  # one report writer at a time (ss3dctl.engine.lock)
+        _publish_report(report, layout, final)
+    return report
+
+
+def _publish_report(report: dict, layout: RunLayout, final: Path) -> None:
+    from ss3dctl.engine.shards import atomic_write_json
+
     tmp = Path(tempfile.mkdtemp(prefix=".report-", dir=layout.root))  # same file system: moves are renames
     try:
         plot_rounds(report, tmp)
@@ -381,7 +389,6 @@ def write_report(run: Path, sparse: Path | None = None) -> dict:
             os.replace(tmp / name, final / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return report
 
 
 REPORT_PICTURES = ("ap_rounds.png", "bank_quality.png", "stages.png")

@@ -241,8 +241,14 @@ class Stream:
             shutil.rmtree(old, ignore_errors=True)
 
     def run(self, offline: Path | None = None, progress=None) -> dict:
+        from ss3dctl.engine.lock import OutputLock
+
         self.config.validate()
         initial, batches = plan(self.sparse, self.config)
+        with OutputLock(self.out):  # one stream per folder (ss3dctl.engine.lock); its steps lock their own folders in it
+            return self._run(initial, batches, offline, progress)
+
+    def _run(self, initial: list[str], batches: list[list[str]], offline: Path | None, progress) -> dict:
         state = self.load_state()
         self.out.mkdir(parents=True, exist_ok=True)
         stages = [initial] + batches

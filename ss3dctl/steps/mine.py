@@ -478,7 +478,7 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
     import shutil
     import time
 
-    from ss3dctl.engine.pipeline import finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
+    from ss3dctl.engine.pipeline import finish, map_shards, pending_summary, shard_record, writing
 
     t0 = time.perf_counter()
     if executor.kind == "ray":
@@ -488,9 +488,7 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
     step = MineStep(dataset, bank, plain_pred, aug_pred, d0_path, out_dir, config)
     step.prepare()
     phase = CandidatePhase(step)
-    created = prepare_outputs(step, force)
-    written: list[Path] = []
-    try:
+    with writing(step, executor, force) as written:
         cand_tasks, tasks = step.candidate_tasks(), step.tasks()
         thresholds = step.outs[0] / "thresholds.json"
         if thresholds.exists() and all(shard_record(step, t) is not None for t in tasks):
@@ -506,6 +504,3 @@ def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: P
         summary = finish(step, tasks, records2, run2, t0, written)
         shutil.rmtree(step.outs[0] / CANDIDATES, ignore_errors=True)
         return summary
-    except Exception:
-        rollback(created, written)
-        raise

@@ -21,6 +21,7 @@ from typing import Sequence
 from ss3dctl.detector.fit import TrainConfig
 from ss3dctl.detector.fit import pretrain as fit_pretrain
 from ss3dctl.errors import InputError
+from ss3dctl.engine.lock import OutputLock
 from ss3dctl.engine.shards import list_shards, path_within, read_shard, verify_folder
 
 __all__ = ["TrainConfig", "check_training_inputs", "labeled_scenes", "pretrain"]
@@ -78,6 +79,7 @@ def pretrain(dataset: Path, out: Path, config: TrainConfig = TrainConfig()) -> d
     dataset, out = Path(dataset), Path(out)
     check_training_inputs([dataset], out)
     labeled = labeled_scenes(dataset)
-    summary = fit_pretrain(dataset, out, config, scene_ids=labeled)
+    with OutputLock(out):  # one training run per run folder (ss3dctl.engine.lock)
+        summary = fit_pretrain(dataset, out, config, scene_ids=labeled)
     summary["labeled_only"] = labeled is not None
     return summary

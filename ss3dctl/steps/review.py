@@ -418,7 +418,7 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
            executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
     """Rank suspected label errors of ``dataset`` (or of ``bank``'s instances); returns the summary."""
     from ss3dctl.detector.base import resolve_device
-    from ss3dctl.engine.pipeline import StepRun, finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
+    from ss3dctl.engine.pipeline import StepRun, finish, map_shards, pending_summary, shard_record, writing
 
     t0 = time.perf_counter()
     if executor.kind == "ray":
@@ -430,9 +430,7 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
     phase = CandidatePhase(step)
     cand_tasks = step.candidate_tasks()
     keys = [phase.fingerprint(t) for t in cand_tasks]  # the ranking depends on exactly what phase 1 depends on
-    created = prepare_outputs(step, force)
-    written: list[Path] = []
-    try:
+    with writing(step, executor, force) as written:
         task = step.previous_task(keys)
         record = shard_record(step, task) if task is not None else None
         if record is not None:
@@ -449,6 +447,3 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
         summary = finish(step, tasks, records, run, t0, written)
         shutil.rmtree(step.outs[0] / CANDIDATES, ignore_errors=True)
         return summary
-    except Exception:
-        rollback(created, written)
-        raise

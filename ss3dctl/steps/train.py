@@ -26,6 +26,7 @@ from ss3dctl.detector.fit import TrainConfig
 from ss3dctl.detector.fit import train as fit_train
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.run.layout import TrainSource
+from ss3dctl.engine.lock import OutputLock
 from ss3dctl.engine.shards import path_within, verify_folder
 from ss3dctl.steps.pretrain import check_training_inputs
 
@@ -86,4 +87,5 @@ def train(datasets: Sequence[Path], out: Path, init: Path, config: TrainConfig =
     bank = None if bank is None else Path(bank)
     check_round_inputs(datasets, out, source, bank, config)
     check_training_inputs(datasets, out)
-    return fit_train(datasets, out, init, config, bank=bank)
+    with OutputLock(out):  # one training run per run folder (ss3dctl.engine.lock)
+        return fit_train(datasets, out, init, config, bank=bank)

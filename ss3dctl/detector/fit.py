@@ -48,6 +48,7 @@ from ss3dctl.geometry.augment import AugmentConfig, sample_augment
 from ss3dctl.mining.gt_sampling import DEFAULT_TARGETS
 from ss3dctl.engine.progress import is_quiet
 from ss3dctl.tables.common import CLASS_INDEX, CLASSES
+from ss3dctl.engine.provenance import provenance
 from ss3dctl.engine.shards import atomic_write_json
 
 __all__ = [
@@ -411,6 +412,7 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
         "student": str(student_path),
         "teacher": str(teacher_path),
         "skipped": False,
+        "provenance": {**provenance(), "precision": getattr(student, "precision", None), "device": str(device)},  # a record, not a key
     }
     atomic_write_json(run_dir / "train_summary.json", summary)
     return summary

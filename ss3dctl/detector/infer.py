@@ -165,6 +165,7 @@ class PredictStep(PipelineStep):
     def run_shard(self, task: Task) -> dict:
         detector, config = self._detector(), self.config
         detector.module.eval()
+        self.ran_with = {"precision": getattr(detector, "precision", None), "device": str(getattr(detector, "device", self.device))}
         classes = tuple(getattr(detector.config, "classes", ()))
         if not classes:
             raise ConfigError(f"detector '{detector.name}' has no classes")
@@ -225,3 +226,6 @@ class PredictStep(PipelineStep):
 
     def manifest_extra(self) -> dict:
         return {"predict": {"model_id": self.model_id, "predict_config": config_to_dict(self.config)}}
+
+    def run_provenance(self) -> dict:
+        return dict(getattr(self, "ran_with", {}))  # set by run_shard in this process

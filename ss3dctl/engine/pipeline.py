@@ -40,6 +40,7 @@ from ss3dctl.errors import InputError
 from ss3dctl.engine.executor import ExecutorConfig, execute, require_ray
 from ss3dctl.engine.files import remove_dead_temps
 from ss3dctl.engine.lock import hold
+from ss3dctl.engine.provenance import merge_shard_provenance, provenance
 from ss3dctl.engine.shards import (
     MANIFEST,
     STEP_STAMP,
@@ -108,6 +109,11 @@ class PipelineStep:
         raise NotImplementedError
 
     def manifest_extra(self) -> dict:
+        return {}
+
+    def run_provenance(self) -> dict:
+        """What this process ran the shard with beyond the versions (a network step: its resolved
+        precision and device); recorded in the shard's sidecar and the manifest, never in a key."""
         return {}
 
     # -- identity
@@ -248,7 +254,8 @@ def run_one(job: tuple[PipelineStep, Task]) -> dict:
             if path.suffix == ".parquet":
                 entry["rows"] = pq.ParquetFile(path).metadata.num_rows
             files[rel] = entry
-        out_record = {"fingerprint": fingerprint, "counts": counts, "files": files, "seconds": round(seconds, 4)}
+        out_record = {"fingerprint": fingerprint, "counts": counts, "files": files, "seconds": round(seconds, 4),
+                      "provenance": {**provenance(), **step.run_provenance()}}
         atomic_write_json(_sidecar_path(step, o, task), out_record)
         record = record or out_record
     return record
@@ -354,9 +361,12 @@ def pending_summary(step: PipelineStep, run: StepRun, n_tasks: int, config: Exec
             "missing": [shard_name(i) for i in run.missing]}
 
 
-def finish(step: PipelineStep, tasks: Sequence[Task], records: dict[int, dict], run: StepRun, t0: float, written: list[Path]) -> dict:
-    """Finalize: drop stale shards, sum every shard's counts, write summaries and manifests."""
+def finish(step: PipelineStep, tasks: Sequence[Task], records: dict[int, dict], run: StepRun, t0: float, written: list[Path],
+           earlier: Sequence[dict] = ()) -> dict:
+    """Finalize: drop stale shards, sum every shard's counts, write summaries and manifests.
+    ``earlier``: the records of a multi-stage step's earlier stages (their provenance counts too)."""
     ordered = sorted(tasks, key=lambda t: t.index)
+    made_by = merge_shard_provenance([provenance(), *(r.get("provenance", {}) for r in [*earlier, *records.values()])])
     remove_stale(step, ordered)
     counts = [records[t.index]["counts"] for t in ordered]
     summaries = step.finalize(counts)
@@ -385,6 +395,7 @@ def finish(step: PipelineStep, tasks: Sequence[Task], records: dict[int, dict], 
             "step": step.name,
             "round": step.round,
             "ss3dctl_version": __version__,
+            "provenance": made_by,
             "command": sys.argv,
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "seconds": round(seconds, 3),
@@ -474,4 +485,7 @@ class CandidatePhase(PipelineStep):
 
     def run_shard(self, task: Task) -> dict:
         return self.main.run_candidates(task)
+
+    def run_provenance(self) -> dict:
+        return self.main.run_provenance()
 

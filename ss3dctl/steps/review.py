@@ -339,6 +339,9 @@ class ReviewStep(PipelineStep):
 
         return {"config": config_to_dict(self.config), "model": sorted(self.input_files.values()), "bank": self.bank_digest}
 
+    def run_provenance(self) -> dict:
+        return self.predictor.run_provenance()  # the network's precision and device (phase 1)
+
     def candidate_tasks(self) -> list[Task]:
         return [Task(i, ((0, f"{CANDIDATES}/predictions/{shard_name(i)}"), (0, f"{CANDIDATES}/{shard_name(i)}")),
                      inputs=(str(p), *(map(str, self.label_files[i]) if self.label_files else ())))
@@ -433,10 +436,11 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
     with writing(step, executor, force) as written:
         task = step.previous_task(keys)
         record = shard_record(step, task) if task is not None else None
+        records1 = {}
         if record is not None:
             tasks, records, run = [task], {0: record}, StepRun(reused=[0])
         else:
-            run1, _ = map_shards(phase, cand_tasks, executor, written, desc="review: detect")
+            run1, records1 = map_shards(phase, cand_tasks, executor, written, desc="review: detect")
             if run1.missing:
                 return pending_summary(step, run1, len(cand_tasks), executor)
             tasks = [step.rank_task(keys)]
@@ -444,6 +448,6 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
             run, records = map_shards(step, tasks, local, written, desc="review: rank")
             if run.missing:
                 return pending_summary(step, run, len(tasks), executor)
-        summary = finish(step, tasks, records, run, t0, written)
+        summary = finish(step, tasks, records, run, t0, written, earlier=list(records1.values()))
         shutil.rmtree(step.outs[0] / CANDIDATES, ignore_errors=True)
         return summary

@@ -16,8 +16,11 @@ sidecar (``KillOutcome.unfinished_files`` counts what such a kill left). ``init-
 per-shard map writes no shard files: its case checks that the killed run left no d0.json and the
 rerun's equals the uninterrupted one. The steps' own code runs unchanged.
 
+The stream's two steps (stream-input, stream-memory), which have no command of their own, run as
+``tests/stream_steps.py`` processes.
+
 The inputs (a small synthetic dataset of 6 shards, its sparse split, a micro detector pretrained
-one epoch, predictions, the KITTI sample frames) are made once for the module. :func:`build_world`
+one epoch, predictions, the KITTI and Argoverse 2 sample frames) are made once for the module. :func:`build_world`
 and :func:`run_kill_case` are shared with ``bench/bench_faults.py``.
 """
 
@@ -38,6 +41,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_SAMPLES = REPO.parent / "shared" / "data" / "kitti-object-samples"
+AV2_SAMPLES = REPO.parent / "shared" / "data" / "argoverse2-sensor-samples"
 SHARD_DELAY = 0.3  # seconds the killed run waits before each shard
 VOLATILE = {"manifest.json", "summary.json"}  # timings and the command line
 VOLATILE_KEYS = {"seconds", "shards_written", "shards_reused", "shards_skipped", "output", "out", "page", "input"}
@@ -84,6 +88,7 @@ class KillCase:
     sidecars: tuple[str, ...] = ("_shards",)  # folders (in OUT) whose *.json count finished shards
     shards: int = 0  # sidecars a complete run writes
     single_file: bool = False  # OUT is one file (init-density)
+    group: str = "ss3dctl"  # whose command: ss3dctl's, or "stream" (tests/stream_steps.py: the stream's own steps)
 
 
 @dataclass
@@ -92,15 +97,26 @@ class World:
     cases: dict
 
 
-def cli(*args: str) -> None:
-    """Run one ss3dctl command in this process (the uninterrupted runs and the reruns)."""
+def cli(*args: str, group: str = "ss3dctl") -> None:
+    """Run one ss3dctl command (or, with ``group="stream"``, one of tests/stream_steps.py) in this
+    process (the uninterrupted runs and the reruns)."""
     from click.testing import CliRunner
 
-    from ss3dctl.cli import main
+    if group == "stream":
+        from stream_steps import steps as main
+    else:
+        from ss3dctl.cli import main
 
     result = CliRunner().invoke(main, [*map(str, args), "--quiet"])
     if result.exit_code != 0:
-        raise AssertionError(f"ss3dctl {' '.join(map(str, args))} exited {result.exit_code}: {result.output.strip()[-400:]}")
+        raise AssertionError(f"{group} {' '.join(map(str, args))} exited {result.exit_code}: {result.output.strip()[-400:]}")
+
+
+def command_argv(case: "KillCase") -> list[str]:
+    """How a process runs ``case``'s command."""
+    if case.group == "stream":
+        return [sys.executable, str(REPO / "tests" / "stream_steps.py"), *case.args]
+    return [sys.executable, "-m", "ss3dctl", *case.args]
 
 
 def gt_predictions(sparse: Path, out: Path, round_: int, pass_id: str = "plain", augment: dict | None = None) -> Path:
@@ -150,11 +166,15 @@ def build_world(root: Path) -> World:
     cases: dict[str, KillCase] = {}
 
     def case(name, args, out, **kw):
-        cli(*args, "--out", out)
+        cli(*args, "--out", out, group=kw.get("group", "ss3dctl"))
+        if not kw.get("shards"):
+            kw["shards"] = sum(len(list((out / f).glob("*.json"))) for f in kw.get("sidecars", ("_shards",)))
         cases[name] = KillCase(name, tuple(map(str, args)), out, **kw)
 
     if (KITTI_SAMPLES / "training").is_dir():
         case("ingest kitti", ["ingest", "kitti", KITTI_SAMPLES, "--per-shard", 2], ref / "kitti-ds", shards=8)
+    if AV2_SAMPLES.is_dir():
+        case("ingest av2", ["ingest", "av2", AV2_SAMPLES, "--per-shard", 1], ref / "av2-ds")
     case("synth", ["synth", "--scenes", 12, "--per-shard", 2, "--azimuth-fov", 90, "--frames-per-sequence", 4, "--seed", 4],
          ref / "ds", shards=6)
     ds = ref / "ds"
@@ -182,7 +202,23 @@ def build_world(root: Path) -> World:
     case("refine-temporal", ["refine-temporal", sparse, "--bank", ref / "mined", "--round", 2], ref / "refined", shards=6)
     case("review", ["review", sparse, "--model", model, "--top", 3, "--device", "cpu"], ref / "review",
          sidecars=("_candidates", "_shards"), shards=7)
+    from ss3dctl.tables.dataset import scene_ids
+
+    ids = scene_ids(sparse)
+    memory = first_memory(sparse, ids[:4], ref / "memory-00")  # the stream's batch 1: S_1 (the other scenes) u M_0
+    case("stream-input", ["stream-input", sparse, "--scenes", ",".join(ids[4:]), "--memory", memory, "--per-shard", 2],
+         ref / "stream-input", group="stream")
+    case("stream-memory", ["stream-memory", ref / "stream-input", "--bank", ref / "stream-input", "--size", 9, "--per-shard", 2],
+         ref / "stream-memory", group="stream")
     return World(root, cases)
+
+
+def first_memory(sparse: Path, ids: list[str], out: Path) -> Path:
+    """The stream's memory after its initial stage on ``ids`` (their stream-input, then its memory)."""
+    first = out.with_name(f"{out.name}-input")
+    cli("stream-input", sparse, "--scenes", ",".join(ids), "--out", first, group="stream")
+    cli("stream-memory", first, "--bank", first, "--size", len(ids), "--out", out, group="stream")
+    return out
 
 
 # ---------------------------------------------------------------- one case
@@ -238,7 +274,7 @@ def run_kill_case(case: KillCase, root: Path, seed: int = 0) -> KillOutcome:
     target = int(rng.integers(1, max(2, case.shards - 1)))  # at least one shard done, at least one left after the next
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(Path(root) / "hook"), str(REPO)]),
                SS3DCTL_TEST_SHARD_DELAY=str(SHARD_DELAY), SS3DCTL_TEST_PROGRESS=str(progress))
-    argv = [sys.executable, "-m", "ss3dctl", *case.args, "--out", str(out), "--quiet"]
+    argv = [*command_argv(case), "--out", str(out), "--quiet"]
     proc = subprocess.Popen(argv, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 300
 
@@ -264,7 +300,7 @@ def run_kill_case(case: KillCase, root: Path, seed: int = 0) -> KillOutcome:
     if not case.single_file and (out / "manifest.json").exists():
         return KillOutcome(False, "the killed run had finished (manifest.json): kill earlier", at_kill, target)
     try:
-        cli(*case.args, "--out", out)
+        cli(*case.args, "--out", out, group=case.group)
     except AssertionError as exc:
         return KillOutcome(False, f"rerun failed: {exc}", at_kill, target)
     want, got = output_files(case.reference), output_files(out)
@@ -303,8 +339,8 @@ def unfinished_files(out: Path, sidecar_folders) -> int:
 # ---------------------------------------------------------------- the tests
 
 
-CASE_NAMES = ["ingest kitti", "synth", "sparsify", "predict", "init-density", "mine", "break-background", "compose", "export kitti",
-              "import-predictions kitti", "refine-temporal", "review"]
+CASE_NAMES = ["ingest kitti", "ingest av2", "synth", "sparsify", "predict", "init-density", "mine", "break-background", "compose",
+              "export kitti", "import-predictions kitti", "refine-temporal", "review", "stream-input", "stream-memory"]
 
 
 @pytest.fixture(scope="module")
@@ -316,6 +352,6 @@ def world(tmp_path_factory) -> World:
 @pytest.mark.parametrize("name", CASE_NAMES)
 def test_sigkill_at_a_random_shard_then_rerun_is_byte_identical(world, name):
     if name not in world.cases:
-        pytest.skip(f"{name}: input data absent ({KITTI_SAMPLES})")
+        pytest.skip(f"{name}: input data absent ({KITTI_SAMPLES}, {AV2_SAMPLES})")
     outcome = run_kill_case(world.cases[name], world.root)
     assert outcome.held, f"{name}: {outcome.problem} (killed at {outcome.done_at_kill} sidecars, target {outcome.target})"

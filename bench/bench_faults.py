@@ -10,6 +10,14 @@ and listed under the table with the reason.
 Then (unless ``--no-kill``) the kill-rerun cases of ``tests/test_kill_rerun.py``: each sharded
 step run as a subprocess, SIGKILLed at a random shard and rerun; a case holds when the rerun's
 files are byte-identical to an uninterrupted run's (kind ``sigkill-rerun``, about a minute more).
+
+Then (unless ``--no-writers``) the cases of ``tests/test_output_safety.py``: ``--pairs`` pairs of
+real processes writing one --out (``synth``, and ``export kitti`` of the workspace's data, in
+turn), the second started 0-0.9 s after the first; a pair holds when each run exits 0 or 2 with
+the one "another ss3dctl run is writing it" line, one finished, and the output verifies and reads
+(kind ``concurrent writers``: 0 broken outputs expected). And the ``--force`` cases (the working
+directory's parent, the working directory, a symbolic link, a user's folder, a file: refused with
+one line and nothing changed; another step's output: replaced).
 """
 
 from __future__ import annotations
@@ -39,10 +47,55 @@ class _KillFailure:
         self.name = name
 
 
+def writer_cases(root: Path, data: Path, pairs: int, tried: Counter, held: Counter, failures: list, verbose: bool) -> None:
+    """The concurrent-writer pairs and the --force cases (module docstring); prints their expected outcomes and counts."""
+    import random
+
+    from test_output_safety import force_cases, kitti_export_sound, output_reads, run_force_case, shard_hook, writer_pair
+
+    hook = shard_hook(root)
+    rng = random.Random(0)
+    kinds: Counter = Counter()
+    print(f"concurrent writers: {pairs} pairs of processes on one --out; expected: each exits 0, or 2 with one line; the output verifies")
+    for i in range(pairs):
+        if i % 2 == 0:
+            args, check = ("synth", "--scenes", "4", "--per-shard", "1", "--azimuth-fov", "60", "--frames-per-sequence", "2"), output_reads
+        else:
+            args, check = ("export", "kitti", str(data)), kitti_export_sound
+        outcome = writer_pair(args, root / f"pair-{i:03d}", rng.uniform(0.0, 0.9), hook, check=check)
+        tried["concurrent writers"] += 1
+        held["concurrent writers"] += outcome.held
+        kinds[outcome.kind] += 1
+        if not outcome.held:
+            failures.append((_KillFailure(f"concurrent writers {args[0]} pair {i}"), outcome))
+        if verbose:
+            print(f"{'held' if outcome.held else 'FAIL'}  concurrent writers {args[0]} pair {i}: {outcome.kind} {outcome.problem}")
+    broken = tried["concurrent writers"] - held["concurrent writers"]
+    print(f"  {broken} of {pairs} pairs left a broken output or an unexpected exit; "
+          + ", ".join(f"{n} {kind}" for kind, n in sorted(kinds.items())))
+    for k, case in enumerate(force_cases()):
+        box = root / f"force-{k}"
+        box.mkdir(parents=True)
+        ok, message = run_force_case(case, box)
+        tried["--force"] += 1
+        held["--force"] += ok
+        expected = "refused, one line, nothing changed" if case.refused else "replaced"
+        print(f"  --force {case.name}: expected {expected}: {'held' if ok else 'NOT HELD'} ({message.replace(str(box), 'BOX')})")
+        if not ok:
+            failures.append((_KillFailure(f"--force {case.name}"), _Problem(message)))
+
+
+class _Problem:
+    def __init__(self, problem: str):
+        self.problem = problem
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--verbose", action="store_true", help="Print every case and its message.")
     parser.add_argument("--no-kill", action="store_true", help="Skip the SIGKILL-and-rerun cases.")
+    parser.add_argument("--no-writers", action="store_true", help="Skip the concurrent-writer and --force cases.")
+    parser.add_argument("--pairs", type=int, default=50, help="Pairs of concurrent writers.")
     args = parser.parse_args()
     from ss3dctl.engine.progress import set_quiet
 
@@ -72,6 +125,8 @@ def main() -> int:
                     failures.append((_KillFailure(f"sigkill-rerun {name}"), kill))
                 if args.verbose:
                     print(f"{'held' if kill.held else 'FAIL'}  sigkill-rerun {name}: killed after {kill.done_at_kill} sidecars (target {kill.target}), {kill.unfinished_files} unfinished files {kill.problem}")
+        if not args.no_writers:
+            writer_cases(Path(tmp) / "writers", workspace / "data", args.pairs, tried, held, failures, args.verbose)
     width = max(len(k) for k in tried)
     print(f"\n{'kind':<{width}}  tried  held")
     for kind in sorted(tried):

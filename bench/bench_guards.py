@@ -113,7 +113,7 @@ def oracle_run(root: Path, scenes: int, seed: int, round_: int) -> Path:
 
     from ss3dctl.tables.dataset import iter_scenes, read_boxes
     from ss3dctl.geometry.augment import GlobalAugment
-    from ss3dctl.engine.shards import StepOutput
+    from ss3dctl.engine.tables_step import write_tables
     from ss3dctl.steps.init_density import init_density
     from ss3dctl.tables.common import CLASSES as CL
     from ss3dctl.tables.predictions import predictions_to_table
@@ -144,9 +144,7 @@ def oracle_run(root: Path, scenes: int, seed: int, round_: int) -> Path:
     for pass_id, frame, b, aug in passes:
         table = predictions_to_table(sids, labels, b, scores, round_=round_, pass_id=pass_id, frame=frame, model_id="oracle",
                                      augment=aug, class_probs=probs)
-        with StepOutput(pred / pass_id, "predict", round_=round_) as step:
-            step.write("predictions", 0, table)
-            step.finish()
+        write_tables(pred / pass_id, "predict", [{"predictions": table}], round_=round_)
     init_density(sparse, pred / "plain", root / "round-00" / "d0.json", round_=round_)
     print(f"oracle teacher: {int(keep.sum())} truth boxes + {sum(map(len, clutter.values()))} confuser boxes", flush=True)
     return root

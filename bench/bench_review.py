@@ -43,7 +43,8 @@ def damage(data: Path, out: Path, seed: int, delete_share: float, shift_share: f
     from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_shards
     from ss3dctl.geometry.inside import count_points_in_boxes
     from ss3dctl.tables.boxes import boxes_from_arrow, boxes_to_table
-    from ss3dctl.engine.shards import StepOutput, list_shards, read_shard
+    from ss3dctl.engine.shards import list_shards, read_shard
+    from ss3dctl.engine.tables_step import write_tables
 
     record = out.with_suffix(".json")
     if (out / "manifest.json").exists() and record.exists():
@@ -59,22 +60,22 @@ def damage(data: Path, out: Path, seed: int, delete_share: float, shift_share: f
         angle, metres = rng.uniform(-np.pi, np.pi), rng.uniform(1.0, 2.0)
         shifts[(boxes.scene_id[i], int(boxes.box_index[i]))] = (metres * np.cos(angle), metres * np.sin(angle))
     truth = {f"{boxes.scene_id[i]}/{int(boxes.box_index[i])}": boxes.boxes[i].tolist() for i in chosen[:n_del + n_shift]}
-    with StepOutput(out, "bench-damage", config={"seed": seed, "delete": delete_share, "shift": shift_share}) as so:
-        so.reference("scenes", data)
-        for index, (scene_file, box_file) in enumerate(zip(scene_shards(data), list_shards(data, "boxes"))):
-            part = boxes_from_arrow(read_shard(box_file, "boxes"))
-            keep = np.array([(s, int(b)) not in deleted for s, b in zip(part.scene_id, part.box_index)], bool)
-            part = part.take(np.flatnonzero(keep))
-            moved = [k for k, key in enumerate(zip(part.scene_id, part.box_index)) if (key[0], int(key[1])) in shifts]
-            if moved:
-                points = {s.scene_id: s.points for s in read_scenes(scene_file)}
-                new = part.boxes.copy()
-                for k in moved:
-                    new[k, :2] += shifts[(part.scene_id[k], int(part.box_index[k]))]
-                    part.num_points[k] = int(count_points_in_boxes(points[part.scene_id[k]][:, :3], new[k:k + 1])[0])
-                part.boxes = new
-            so.write("boxes", index, boxes_to_table(part))
-        so.finish()
+    shards = []
+    for scene_file, box_file in zip(scene_shards(data), list_shards(data, "boxes")):
+        part = boxes_from_arrow(read_shard(box_file, "boxes"))
+        keep = np.array([(s, int(b)) not in deleted for s, b in zip(part.scene_id, part.box_index)], bool)
+        part = part.take(np.flatnonzero(keep))
+        moved = [k for k, key in enumerate(zip(part.scene_id, part.box_index)) if (key[0], int(key[1])) in shifts]
+        if moved:
+            points = {s.scene_id: s.points for s in read_scenes(scene_file)}
+            new = part.boxes.copy()
+            for k in moved:
+                new[k, :2] += shifts[(part.scene_id[k], int(part.box_index[k]))]
+                part.num_points[k] = int(count_points_in_boxes(points[part.scene_id[k]][:, :3], new[k:k + 1])[0])
+            part.boxes = new
+        shards.append({"boxes": boxes_to_table(part)})
+    write_tables(out, "bench-damage", shards, references={"scenes": data},
+                 settings={"seed": seed, "delete": delete_share, "shift": shift_share})
     result = {"deleted": sorted(f"{s}/{b}" for s, b in deleted), "shifted": sorted(f"{s}/{b}" for s, b in shifts),
               "truth": truth, "reviewable_labels": int(len(candidates))}
     record.write_text(json.dumps(result, indent=1))

@@ -39,7 +39,7 @@ def labeled_subset(data: Path, split: Path, out: Path) -> int:
     """``out``: the scenes of ``data`` that ``split.json`` lists as labeled, with all their boxes (a
     dataset like ``synth``'s, so the loop's sparsify runs on it); returns the number of scenes."""
     from ss3dctl.tables.dataset import read_scenes, scene_shards, write_dataset
-    from ss3dctl.engine.shards import StepOutput, list_shards, read_shard
+    from ss3dctl.engine.shards import list_shards, read_shard
     from ss3dctl.tables.boxes import boxes_from_arrow, concat_boxes
 
     labeled = set(json.loads(split.read_text())["labeled"])
@@ -50,9 +50,7 @@ def labeled_subset(data: Path, split: Path, out: Path) -> int:
         scenes += [s for s in read_scenes(scene_file) if s.scene_id in labeled]
         part = boxes_from_arrow(read_shard(box_file, "boxes"))
         boxes.append(part.take(np.flatnonzero(np.isin(part.scene_id, list(labeled)))))
-    with StepOutput(out, "synth", config={"subset_of": str(data), "split": str(split)}) as step:
-        write_dataset(step, scenes, concat_boxes(boxes))
-        step.finish()
+    write_dataset(out, scenes, concat_boxes(boxes))
     return len(scenes)
 
 

@@ -67,11 +67,8 @@ def toy_dataset(n_scenes: int = 6, seed: int = 0):
 @pytest.fixture
 def toy_data_dir(tmp_path) -> Path:
     from ss3dctl.tables.dataset import write_dataset
-    from ss3dctl.engine.shards import StepOutput
 
     scenes, boxes = toy_dataset()
     out = tmp_path / "toy"
-    with StepOutput(out, "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=4)
-        step.finish()
+    write_dataset(out, scenes, boxes, per_shard=4)
     return out

@@ -10,7 +10,7 @@ import pyarrow as pa
 
 from ss3dctl.tables.predictions import predictions_to_table
 from ss3dctl.tables.common import CLASSES
-from ss3dctl.engine.shards import StepOutput
+from ss3dctl.engine.tables_step import write_tables
 
 
 def predictions_table(scene_ids, labels, boxes, scores, frame="original", augment=None, round_=1, pass_id="plain", model_id="test") -> pa.Table:
@@ -22,9 +22,7 @@ def predictions_table(scene_ids, labels, boxes, scores, frame="original", augmen
 
 
 def write_predictions(out: Path, tables, round_=1) -> Path:
-    with StepOutput(out, "predict", round_=round_) as step:
-        step.write("predictions", 0, pa.concat_tables(tables) if len(tables) > 1 else tables[0])
-        step.finish()
+    write_tables(out, "predict", [{"predictions": pa.concat_tables(tables) if len(tables) > 1 else tables[0]}], round_=round_)
     return out
 
 

@@ -157,7 +157,8 @@ def test_the_pair_is_one_sequence_with_its_track_ids(av2_out, tmp_path):
     """refine-temporal links the two sweeps of the pair: boxes with one track_uuid share one track."""
     from ss3dctl.tables.bank import bank_to_table
     from ss3dctl.tables.common import SOURCE_PSEUDO, SOURCE_SPARSE
-    from ss3dctl.engine.shards import StepOutput, read_table
+    from ss3dctl.engine.shards import read_table
+    from ss3dctl.engine.tables_step import write_tables
     from ss3dctl.steps.refine_temporal import RefineConfig, collect_points, refine_temporal
 
     out, _ = av2_out
@@ -170,9 +171,7 @@ def test_the_pair_is_one_sequence_with_its_track_ids(av2_out, tmp_path):
     bank = bank_to_table(ids, boxes.scene_id[rows], boxes.label[rows], boxes.boxes[rows], list(source), round_added=0,
                          score=0.9, num_points=boxes.num_points[rows], difficulty=-1,
                          points=collect_points(clouds, boxes.scene_id[rows], boxes.boxes[rows]))
-    with StepOutput(tmp_path / "bank", "mine", round_=1) as step:
-        step.write("bank", 0, bank)
-        step.finish()
+    write_tables(tmp_path / "bank", "mine", [{"bank": bank}], round_=1)
     summary = refine_temporal(out, tmp_path / "bank", tmp_path / "refined", RefineConfig(round=1, motion="none"))
     table = read_table(tmp_path / "refined", "refinement")
     track_of = dict(zip(table.column("instance_id").to_pylist(), table.column("track_id").to_pylist()))

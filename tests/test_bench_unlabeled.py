@@ -50,14 +50,11 @@ def test_coverage_by_round_scores_each_rounds_bank_on_the_unlabeled_scenes(tmp_p
     from conftest import toy_dataset
     from helpers import predictions_table, write_predictions
     from ss3dctl.tables.dataset import write_dataset
-    from ss3dctl.engine.shards import StepOutput
     from ss3dctl.steps.mine import MineConfig, init_density, mine
 
     bu = load()
     scenes, boxes = toy_dataset(n_scenes=14, seed=2)
-    with StepOutput(tmp_path / "toy", "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=5)
-        step.finish()
+    write_dataset(tmp_path / "toy", scenes, boxes, per_shard=5)
     run = tmp_path / "run"
     sparse = run / "sparse"
     sparsify(tmp_path / "toy", sparse, SparsifyConfig(per_scene=3, seed=0, labeled_fraction=0.5))

@@ -51,13 +51,10 @@ def built_run(tmp_path_factory) -> Path:
     from conftest import toy_dataset
     from ss3dctl.tables.dataset import read_boxes, write_dataset
     from ss3dctl.detector.fit import TrainConfig
-    from ss3dctl.engine.shards import StepOutput
 
     root = tmp_path_factory.mktemp("built") / "run"
     scenes, boxes = toy_dataset(n_scenes=4)
-    with StepOutput(root / "data", "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=2)
-        step.finish()
+    write_dataset(root / "data", scenes, boxes, per_shard=2)
     r = invoke("sparsify", root / "data", "--out", root / "sparse")
     assert r.exit_code == 0, r.output
     write_json(root / "run.json", {"sparse": str(root / "sparse"), "val": str(root / "data"), "rounds": 1, "size": "micro"})

@@ -33,7 +33,7 @@ from ss3dctl.geometry.augment import AugmentConfig, GlobalAugment
 from ss3dctl.tables.boxes import make_boxes
 from ss3dctl.tables.scenes import Scene
 from ss3dctl.tables.common import SCHEMA_VERSION
-from ss3dctl.engine.shards import StepOutput, read_table
+from ss3dctl.engine.shards import read_table
 from ss3dctl.tables.common import boxes_from_table
 
 # A tiny range keeps the canvas at 64 x 64 pillars.
@@ -90,9 +90,7 @@ def write_toy_dataset(out: Path, n: int, empty: int | None = None) -> Path:
         sids += [s.scene_id] * len(b)
         labels += lab
     boxes = make_boxes(sids, labels, np.vstack(all_boxes), num_points=100, difficulty=0)
-    with StepOutput(out, "test-data") as so:
-        write_dataset(so, scenes, boxes, per_shard=3)
-        so.finish()
+    write_dataset(out, scenes, boxes, per_shard=3, step="test-data")
     return out
 
 

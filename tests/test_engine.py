@@ -20,7 +20,7 @@ from ss3dctl.cli import main
 from ss3dctl.tables.dataset import read_boxes, write_dataset
 from ss3dctl.errors import InputError
 from ss3dctl.engine.executor import ExecutorConfig, execute, threads_per_worker
-from ss3dctl.engine.shards import StepOutput, read_table
+from ss3dctl.engine.shards import read_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
@@ -34,9 +34,7 @@ def part_bytes(folder: Path) -> dict[str, bytes]:
 
 
 def write_toy(out: Path, scenes, boxes, per_shard: int = 2) -> Path:
-    with StepOutput(out, "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=per_shard)
-        step.finish()
+    write_dataset(out, scenes, boxes, per_shard=per_shard)
     return out
 
 
@@ -284,7 +282,7 @@ def test_out_inside_an_input_is_refused(tmp_path, toy_data_dir):
         result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out)])
         assert result.exit_code == 2 and "lies inside the input" in result.output, result.output
     assert not (toy_data_dir / "sparse").exists()
-    assert sorted(p.name for p in toy_data_dir.iterdir()) == ["_step.json", "boxes", "manifest.json", "scenes"]
+    assert sorted(p.name for p in toy_data_dir.iterdir()) == ["_shards", "_step.json", "boxes", "manifest.json", "scenes", "summary.json"]
 
 
 def test_foreign_out_needs_force(tmp_path, toy_data_dir):

@@ -207,13 +207,10 @@ def dense_sparse(tmp_path):
     """A toy dataset of 12 scenes sparsified to 3 boxes a scene: enough annotated boxes per class."""
     from conftest import toy_dataset
     from ss3dctl.tables.dataset import write_dataset
-    from ss3dctl.engine.shards import StepOutput
     from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
 
     scenes, boxes = toy_dataset(n_scenes=14, seed=2)
-    with StepOutput(tmp_path / "toy", "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=5)
-        step.finish()
+    write_dataset(tmp_path / "toy", scenes, boxes, per_shard=5)
     sparsify(tmp_path / "toy", tmp_path / "sparse", SparsifyConfig(per_scene=3, seed=0))
     return tmp_path / "sparse"
 

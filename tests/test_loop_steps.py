@@ -104,11 +104,8 @@ def test_break_background_refuses_wrong_round_and_foreign_bank(tmp_path, sparse_
         s.scene_id = "other-" + s.scene_id
     other_boxes.scene_id = np.array(["other-" + s for s in other_boxes.scene_id], dtype=object)
     from ss3dctl.tables.dataset import write_dataset
-    from ss3dctl.engine.shards import StepOutput
 
-    with StepOutput(tmp_path / "other", "synth") as step:
-        write_dataset(step, other_scenes, other_boxes)
-        step.finish()
+    write_dataset(tmp_path / "other", other_scenes, other_boxes)
     sparsify(tmp_path / "other", tmp_path / "other-sparse")
     pred1 = truth_predictions(sparse_dir, tmp_path, "nonms1", round_=1)
     with pytest.raises(InputError, match="not in this dataset"):

@@ -18,7 +18,8 @@ from ss3dctl.geometry.iou import iou3d_pairs
 from ss3dctl.engine.progress import set_quiet
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.tables.common import SOURCE_PSEUDO, conform
-from ss3dctl.engine.shards import StepOutput, read_table
+from ss3dctl.engine.shards import read_table
+from ss3dctl.engine.tables_step import write_tables
 from ss3dctl.tables.common import boxes_from_table
 from ss3dctl.steps.refine_temporal import TO_ANNOTATION, RefineConfig, refine_temporal
 from ss3dctl.tracking import TrackerConfig, boxes_to_world, fit_box, link_tracks
@@ -97,10 +98,7 @@ def test_fit_box_keeps_the_bottom_and_the_near_face():
 
 
 def _write(folder: Path, step: str, tables: dict, round_: int = -1) -> Path:
-    with StepOutput(folder, step, round_=round_) as out:
-        for name, table in tables.items():
-            out.write(name, 0, table)
-        out.finish()
+    write_tables(folder, step, [tables], round_=round_)
     return folder
 
 
@@ -272,9 +270,7 @@ def _dataset(tmp_path: Path, synthetic_root: Path, edit, per_shard: int = 32) ->
 
     scenes = [replace(s) for s in iter_scenes(synthetic_root / "data")]
     edit(scenes)
-    with StepOutput(tmp_path / "data", "synth") as out:
-        write_dataset(out, scenes, Boxes.empty(), per_shard=per_shard)
-        out.finish()
+    write_dataset(tmp_path / "data", scenes, Boxes.empty(), per_shard=per_shard)
     return tmp_path / "data"
 
 

@@ -48,13 +48,10 @@ def build_workspace(root: Path) -> Path:
     from ss3dctl.tables.dataset import read_boxes, write_dataset
     from ss3dctl.detector.fit import TrainConfig
     from ss3dctl.geometry.augment import scene_augment
-    from ss3dctl.engine.shards import StepOutput
 
     root = Path(root)
     scenes, boxes = toy_dataset(n_scenes=6)
-    with StepOutput(root / "data", "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=3)
-        step.finish()
+    write_dataset(root / "data", scenes, boxes, per_shard=3)
 
     def cli(*args):
         result = CliRunner().invoke(main, ["--quiet", *map(str, args)])

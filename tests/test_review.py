@@ -261,15 +261,13 @@ def test_checkpoint_for_other_data(toy_data_dir, tmp_path):
 def test_bank_of_other_scenes(toy_data_dir, tmp_path):
     from ss3dctl.detector.base import build_detector
     from ss3dctl.tables.bank import bank_to_table
-    from ss3dctl.engine.shards import StepOutput
+    from ss3dctl.engine.tables_step import write_tables
 
     model = tmp_path / "m.pt"
     build_detector("pillars", size="micro", point_bucket=4096).save(model)
     bank = tmp_path / "bank"
-    with StepOutput(bank, "sparsify") as so:
-        so.write("bank", 0, bank_to_table("x/0", "elsewhere", "Car", np.array([[10, 0, -1, *CAR, 0.0]]), "sparse_annotation", 0, 1.0, 1, 0,
-                                          [np.zeros((1, 4), np.float32)]))
-        so.finish()
+    write_tables(bank, "sparsify", [{"bank": bank_to_table("x/0", "elsewhere", "Car", np.array([[10, 0, -1, *CAR, 0.0]]), "sparse_annotation",
+                                                           0, 1.0, 1, 0, [np.zeros((1, 4), np.float32)])}])
     out = tmp_path / "rev"
     result = _cli(toy_data_dir, "--model", model, "--out", out, "--bank", bank)
     assert result.exit_code == 2 and str(bank) in result.output and "elsewhere" in result.output and not out.exists()

@@ -15,7 +15,8 @@ import pytest
 from helpers import predictions_table, write_manifest
 from ss3dctl.tables.dataset import read_boxes
 from ss3dctl.geometry.augment import GlobalAugment
-from ss3dctl.engine.shards import StepOutput, list_shards, read_shard, read_table
+from ss3dctl.engine.shards import list_shards, read_shard, read_table
+from ss3dctl.engine.tables_step import write_tables
 from ss3dctl.steps.break_background import BackgroundConfig, BreakBackgroundStep, break_background
 from ss3dctl.steps.compose import ComposeConfig, ComposeStep, compose
 from ss3dctl.steps.mine import MineConfig, MineStep, init_density, mine
@@ -38,16 +39,16 @@ def aligned_predictions(sparse_dir: Path, out: Path, round_: int, score: float) 
     keep = np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"])
     gt = gt.take(np.nonzero(keep)[0])
     aug = GlobalAugment(**AUGMENT)
-    with StepOutput(out, "predict", round_=round_) as step:
-        for i, path in enumerate(list_shards(sparse_dir, "scenes")):
-            ids = set(read_shard(path, "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
-            rows = np.nonzero(np.isin(gt.scene_id, list(ids)))[0]
-            scores = np.full(len(rows), score, np.float32)
-            step.write("predictions", i, pa.concat_tables([
-                predictions_table(gt.scene_id[rows], gt.label[rows], gt.boxes[rows], scores, round_=round_),
-                predictions_table(gt.scene_id[rows], gt.label[rows], aug.apply_boxes(gt.boxes[rows]), scores, frame="augmented",
-                                  augment=AUGMENT, round_=round_, pass_id="aug")]))
-        step.finish()
+    shards = []
+    for path in list_shards(sparse_dir, "scenes"):
+        ids = set(read_shard(path, "scenes", columns=["scene_id"]).column("scene_id").to_pylist())
+        rows = np.nonzero(np.isin(gt.scene_id, list(ids)))[0]
+        scores = np.full(len(rows), score, np.float32)
+        shards.append({"predictions": pa.concat_tables([
+            predictions_table(gt.scene_id[rows], gt.label[rows], gt.boxes[rows], scores, round_=round_),
+            predictions_table(gt.scene_id[rows], gt.label[rows], aug.apply_boxes(gt.boxes[rows]), scores, frame="augmented",
+                              augment=AUGMENT, round_=round_, pass_id="aug")])})
+    write_tables(out, "predict", shards, round_=round_)
     return out
 
 

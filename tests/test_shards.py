@@ -15,7 +15,8 @@ from ss3dctl.tables.registry import TABLES
 from ss3dctl.tables.dataset import read_boxes, read_scenes, scene_shards
 from ss3dctl.errors import InputError, SchemaError
 from ss3dctl.tables.boxes import boxes_to_table, make_boxes
-from ss3dctl.engine.shards import StepOutput, list_shards, read_shard, read_table, table_dir, write_parquet
+from ss3dctl.engine.shards import list_shards, read_shard, read_table, table_dir, write_parquet
+from ss3dctl.engine.tables_step import write_tables
 from ss3dctl.tables.common import points_from_arrow, points_to_arrow
 
 
@@ -95,48 +96,48 @@ def test_dataset_round_trip_is_aligned(toy_data_dir):
     assert all(len(f["sha256"]) == 64 and f["rows"] >= 0 for f in manifest["files"])
 
 
+def _bad_table():
+    return pa.table({"scene_id": ["a"]})  # not a boxes table: conforming it fails in the shard
+
+
 def test_failed_step_leaves_nothing(tmp_path):
     out = tmp_path / "out"
-    with pytest.raises(RuntimeError):
-        with StepOutput(out, "unit") as step:
-            step.write("boxes", 0, small_boxes_table())
-            raise RuntimeError("boom")
-    assert not out.exists()
+    with pytest.raises(SchemaError):
+        write_tables(out, "unit", [{"boxes": small_boxes_table()}, {"boxes": _bad_table()}])
+    assert not out.exists() and not list(tmp_path.iterdir())  # nor its lock
 
 
 def test_failed_rerun_keeps_earlier_shards(tmp_path):
     out = tmp_path / "out"
-    with StepOutput(out, "unit") as step:
-        step.write("boxes", 0, small_boxes_table())
+    write_tables(out, "unit", [{"boxes": small_boxes_table()}])
     before = (out / "boxes" / "part-00000.parquet").read_bytes()
-    with pytest.raises(RuntimeError):
-        with StepOutput(out, "unit") as step:
-            assert step.complete("boxes", 0)
-            step.write("boxes", 1, small_boxes_table())
-            raise RuntimeError("boom")
+    with pytest.raises(SchemaError):
+        write_tables(out, "unit", [{"boxes": small_boxes_table()}, {"boxes": _bad_table()}])
     assert (out / "boxes" / "part-00000.parquet").read_bytes() == before
     assert not (out / "boxes" / "part-00001.parquet").exists()
+    assert write_tables(out, "unit", [{"boxes": small_boxes_table()}])["shards_reused"] == 1
 
 
-def test_step_output_refuses_foreign_folders(tmp_path):
-    with StepOutput(tmp_path / "a", "unit", config={"k": 1}):
-        pass
+def test_in_memory_tables_refuse_foreign_folders_and_key_their_content(tmp_path):
+    write_tables(tmp_path / "a", "unit", [{"boxes": small_boxes_table()}], settings={"k": 1})
     with pytest.raises(InputError, match="output of step 'unit'"):
-        StepOutput(tmp_path / "a", "other")
-    with pytest.raises(InputError, match="other settings"):
-        StepOutput(tmp_path / "a", "unit", config={"k": 2})
+        write_tables(tmp_path / "a", "other", [])
+    assert write_tables(tmp_path / "a", "unit", [{"boxes": small_boxes_table()}], settings={"k": 2})["shards_written"] == 1
+    moved = boxes_to_table(make_boxes(["a"], ["Car"], np.array([[11, 0, -1, 4, 1.6, 1.5, 0.3]])))
+    assert write_tables(tmp_path / "a", "unit", [{"boxes": moved}], settings={"k": 2})["shards_written"] == 1
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / "precious.txt").write_text("x")
-    with pytest.raises(InputError, match="not an ss3dctl"):
-        StepOutput(tmp_path / "b", "unit")
+    with pytest.raises(InputError, match="did not make"):
+        write_tables(tmp_path / "b", "unit", [])
 
 
 def test_references_are_followed(tmp_path, toy_data_dir):
     out = tmp_path / "ref"
-    with StepOutput(out, "unit") as step:
-        step.reference("scenes", toy_data_dir)
+    write_tables(out, "unit", [], references={"scenes": toy_data_dir})
     assert table_dir(out, "scenes").resolve() == (toy_data_dir / "scenes").resolve()
     assert read_table(out, "scenes", columns=["scene_id"]).num_rows == 6
+    with pytest.raises(InputError, match="lies inside the input"):
+        write_tables(toy_data_dir / "ref", "unit", [], references={"scenes": toy_data_dir})
 
 
 def test_missing_table_is_clear(tmp_path):

@@ -93,10 +93,9 @@ def test_pretrain_refuses_an_out_inside_its_input(tmp_path):
     from click.testing import CliRunner
 
     from ss3dctl.cli import main
-    from ss3dctl.engine.shards import StepOutput
+    from ss3dctl.engine.tables_step import write_tables
 
-    with StepOutput(tmp_path / "ds", "synth") as out:
-        out.finish()
+    write_tables(tmp_path / "ds", "synth", [])
     result = CliRunner().invoke(main, ["pretrain", str(tmp_path / "ds"), "--out", str(tmp_path / "ds" / "run"), "--epochs", "1"])
     assert result.exit_code == 2 and "inside the input" in result.output, result.output
     assert not (tmp_path / "ds" / "run").exists()

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.run.layout import RunLayout
-from ss3dctl.engine.shards import StepOutput
+from ss3dctl.engine.tables_step import write_tables
 from test_layout import expected, loop_commands, option, outputs, targets
 
 
@@ -95,9 +95,7 @@ def _bank_folder(folder, step, ids, scene="s0", round_=2):
     boxes = np.tile([10.0, 0.0, -0.9, 4.0, 1.8, 1.5, 0.0], (n, 1))
     table = bank_to_table(ids, [scene] * n, ["Car"] * n, boxes, "pseudo", round_added=round_, score=0.9, num_points=0,
                           difficulty=-1, points=[np.zeros((0, 4), np.float32)] * n, cls_loss=0.1, consistency=0.9)
-    with StepOutput(folder, step, round_=round_) as out:
-        out.write("bank", 0, table)
-        out.finish()
+    write_tables(folder, step, [{"bank": table}], round_=round_)
     return table
 
 
@@ -139,21 +137,18 @@ def test_report_measures_the_refined_bank_and_the_bank_as_mined(tmp_path):
 
     truth = np.array([[10.0, 0.0, -0.9, 4.0, 1.8, 1.5, 0.0], [20.0, 5.0, -0.9, 4.2, 1.9, 1.6, 0.5]])
     sparse = tmp_path / "sparse"
-    with StepOutput(sparse, "sparsify", round_=0) as out:
-        out.write("gt_boxes", 0, boxes_to_table(make_boxes(["s0", "s0"], ["Car", "Car"], truth, difficulty=[0, 0], num_points=[50, 50])))
-        out.write("bank", 0, bank_to_table(["a"], ["s0"], ["Car"], truth[:1], "sparse_annotation", round_added=0, score=1.0,
-                                           num_points=0, difficulty=0, points=[np.zeros((0, 4), np.float32)]))
-        out.finish()
+    write_tables(sparse, "sparsify", [{
+        "gt_boxes": boxes_to_table(make_boxes(["s0", "s0"], ["Car", "Car"], truth, difficulty=[0, 0], num_points=[50, 50])),
+        "bank": bank_to_table(["a"], ["s0"], ["Car"], truth[:1], "sparse_annotation", round_added=0, score=1.0,
+                              num_points=0, difficulty=0, points=[np.zeros((0, 4), np.float32)])}], round_=0)
     layout = RunLayout(tmp_path / "run")
     layout.root.mkdir()
     layout.run_json.write_text('{"sparse": "%s"}' % sparse)
 
     def bank(folder, step, second):
-        with StepOutput(folder, step, round_=2) as out:
-            out.write("bank", 0, bank_to_table(["a", "b"], ["s0", "s0"], ["Car", "Car"], np.stack([truth[0], second]),
-                                               ["sparse_annotation", "pseudo"], round_added=[0, 2], score=[1.0, 0.8], num_points=0,
-                                               difficulty=[0, -1], points=[np.zeros((0, 4), np.float32)] * 2))
-            out.finish()
+        write_tables(folder, step, [{"bank": bank_to_table(["a", "b"], ["s0", "s0"], ["Car", "Car"], np.stack([truth[0], second]),
+                                                           ["sparse_annotation", "pseudo"], round_added=[0, 2], score=[1.0, 0.8], num_points=0,
+                                                           difficulty=[0, -1], points=[np.zeros((0, 4), np.float32)] * 2)}], round_=2)
 
     small = truth[1].copy()
     small[3:6] *= 0.75  # as mined: too small (3D IoU 0.42 < 0.7); refined: the true size

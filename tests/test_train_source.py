@@ -18,7 +18,7 @@ from ss3dctl.detector.fit import TrainConfig
 from ss3dctl.detector.pillars import PillarConfig
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.run.layout import RunLayout, TrainSource
-from ss3dctl.engine.shards import StepOutput, read_table
+from ss3dctl.engine.shards import read_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
@@ -37,9 +37,7 @@ def round1(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("source")
     scenes, boxes = toy_dataset(6, seed=3)
-    with StepOutput(root / "data", "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=3)
-        step.finish()
+    write_dataset(root / "data", scenes, boxes, per_shard=3)
     sparse = root / "sparse"
     sparsify(root / "data", sparse, SparsifyConfig(seed=0))
     gt = read_boxes(sparse, "gt_boxes")

@@ -1,9 +1,10 @@
-"""Single-file outputs (``eval --json FILE``, ``init-density --out FILE``): where they may be written.
+"""Where outputs may be written: what ``--force`` may replace, and single-file outputs (``eval --json FILE``, ``init-density --out FILE``).
 
-A step's folder output is guarded by :class:`ss3dctl.engine.shards.StepOutput`; a single file needs its own
-guard: it never replaces an existing file unless asked to (``--force``), and never lands inside a
-dataset or step folder, whose manifest lists exactly what the step wrote (``eval --json
-sp/manifest.json`` once replaced a dataset's manifest).
+A step's folder output is guarded by the step engine (:func:`ss3dctl.engine.pipeline.writing`: its
+lock, the --force rule of :func:`check_replaceable`, rollback). A single file needs its own guard
+(:func:`file_output`): its lock, and it never replaces an existing file unless asked to (``--force``)
+and never lands inside a dataset or step folder, whose manifest lists exactly what the step wrote
+(``eval --json sp/manifest.json`` once replaced a dataset's manifest).
 """
 
 from __future__ import annotations

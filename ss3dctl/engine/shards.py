@@ -5,12 +5,13 @@ A dataset is a folder of tables, ``DIR/TABLE/part-NNNNN.parquet``. A table folde
 table is the one of that other dataset"; readers follow it. ``sparsify`` uses that for ``scenes``
 so point clouds are not copied.
 
-Writes go to a temp file in the same folder and are renamed into place, so a shard file that exists
-is complete. The sharded steps write through the step engine (:mod:`ss3dctl.engine.pipeline`); the
-single-process ones (pretrain, train, interop) through :class:`StepOutput`, which removes what *this
-run* wrote if the step fails (files of an earlier complete run are never touched) and writes
-``manifest.json``. A step reads an input folder only after :func:`verify_folder` found its manifest
-complete and in agreement with its files (sizes, sha256, no unlisted part file; references followed).
+Writes go to a temp file in the same folder and are renamed into place (:mod:`ss3dctl.engine.files`),
+so a shard file that exists is complete. Every step output folder is written by the one step engine
+(:mod:`ss3dctl.engine.pipeline`: the output lock, the stamp, per-shard sidecars, rollback of what a
+failed run wrote, ``manifest.json``); tables made in memory go through it too
+(:mod:`ss3dctl.engine.tables_step`). A step reads an input folder only after :func:`verify_folder`
+found its manifest complete and in agreement with its files (sizes, sha256, no unlisted part file;
+references followed).
 """
 
 from __future__ import annotations
@@ -18,20 +19,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ss3dctl import __version__
-from ss3dctl.engine.files import atomic_path, atomic_write_bytes, atomic_write_json, json_default as _json_default, remove_stale_temps  # noqa: F401
-from ss3dctl.errors import InputError, SS3DError
+from ss3dctl.engine.files import atomic_path, atomic_write_bytes, atomic_write_json  # noqa: F401  (the writers' one import)
+from ss3dctl.errors import InputError
 from ss3dctl.tables.common import (
     check_file_schema,
     columns_added_after,
@@ -169,133 +165,6 @@ def sha256_file(path: Path) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-class StepOutput:
-    """The output folder of one step run.
-
-    Use as a context manager. Files written through it are remembered; if the body raises, those
-    files (and the folder, if this run created it) are removed, so a failed step leaves no partial
-    output and an earlier complete output is kept. ``finish()`` writes ``manifest.json`` with every
-    table file (rows, sha256) and the command line; ``write_summary`` writes ``summary.json``.
-    ``_step.json`` (written first) records the step and its settings: a rerun with the same settings
-    resumes (complete shards are skipped), a folder of another step or other settings is refused.
-    """
-
-    def __init__(self, out: Path, step: str, round_: int = -1, config: dict | None = None):
-        self.out = Path(out)
-        self.step = step
-        self.round = round_
-        self.config = json.loads(json.dumps(config or {}, default=_json_default))
-        self.created_dir = not self.out.exists()
-        self.written: list[Path] = []
-        stamp = self.out / STEP_STAMP
-        if stamp.exists():
-            try:
-                previous = json.loads(stamp.read_text())
-            except ValueError:
-                raise InputError(f"{stamp}: unreadable step stamp") from None
-            if previous.get("step") != step:
-                raise InputError(
-                    f"{self.out}: holds the output of step '{previous.get('step')}', not '{step}'; choose another --out"
-                )
-            if previous.get("config", {}) != self.config or previous.get("round", -1) != round_:
-                raise InputError(
-                    f"{self.out}: was made by '{step}' with other settings; choose another --out or delete it"
-                )
-        elif self.out.exists() and any(not p.name.startswith(".") for p in self.out.iterdir()):
-            raise InputError(f"{self.out}: exists and is not an ss3dctl '{step}' output; choose another --out")
-
-    def __enter__(self) -> "StepOutput":
-        self.out.mkdir(parents=True, exist_ok=True)
-        stamp = self.out / STEP_STAMP
-        if not stamp.exists():
-            atomic_write_json(stamp, {"step": self.step, "round": self.round, "config": self.config})
-            self.written.append(stamp)
-        return self
-
-    @property
-    def finished(self) -> bool:
-        """True if an earlier run of this step with the same settings completed."""
-        return (self.out / MANIFEST).exists()
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is not None:
-            self.rollback()
-        return False
-
-    def rollback(self) -> None:
-        for path in self.written:
-            try:
-                path.unlink()
-            except FileNotFoundError:
-                pass
-        if self.created_dir and self.out.exists():
-            shutil.rmtree(self.out, ignore_errors=True)
-
-    def path(self, table: str, index: int) -> Path:
-        return self.out / table / shard_name(index)
-
-    def complete(self, table: str, index: int) -> bool:
-        """True if the shard exists and is a valid, complete file of this step (rerun skips it)."""
-        path = self.path(table, index)
-        if not path.exists():
-            return False
-        try:
-            meta = shard_meta(path, table)
-        except SS3DError:
-            return False
-        return meta.step == self.step
-
-    def write(self, table_name: str, index: int, table: pa.Table) -> Path:
-        path = write_parquet(self.path(table_name, index), table, table_name, self.step, self.round)
-        self.written.append(path)
-        return path
-
-    def write_file(self, relpath: str, data: bytes) -> Path:
-        path = self.out / relpath
-        atomic_write_bytes(path, data)
-        self.written.append(path)
-        return path
-
-    def write_json(self, relpath: str, obj) -> Path:
-        path = self.out / relpath
-        atomic_write_json(path, obj)
-        self.written.append(path)
-        return path
-
-    def reference(self, table: str, dataset: Path) -> None:
-        """Make ``OUT/table`` a reference to ``dataset``'s table (no copy)."""
-        target = Path(os.path.relpath(Path(dataset).resolve(), self.out.resolve()))
-        self.write_json(f"{table}/{REF_FILE}", {"dataset": str(target)})
-
-    def write_summary(self, summary: dict) -> Path:
-        return self.write_json(SUMMARY, summary)
-
-    def finish(self, extra: dict | None = None) -> Path:
-        files = []
-        for path in sorted(self.out.glob("*/part-*.parquet")):
-            files.append(
-                {
-                    "path": str(path.relative_to(self.out)),
-                    "rows": pq.ParquetFile(path).metadata.num_rows,
-                    "bytes": path.stat().st_size,
-                    "sha256": sha256_file(path),
-                }
-            )
-        manifest = {
-            "step": self.step,
-            "round": self.round,
-            "ss3dctl_version": __version__,
-            "command": sys.argv,
-            "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "files": files,
-        }
-        if extra:
-            manifest.update(extra)
-        path = self.out / MANIFEST
-        atomic_write_json(path, manifest)
-        return path
 
 
 # ---------------------------------------------------------------- verified inputs

@@ -10,30 +10,30 @@ import numpy as np
 from ss3dctl.errors import InputError
 from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, concat_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, scenes_from_arrow, scenes_to_table
-from ss3dctl.engine.shards import StepOutput, list_shards, read_shard, read_table
+from ss3dctl.engine.shards import list_shards, read_shard, read_table
 
 
-def write_scene_shard(out: StepOutput, index: int, scenes: Sequence[Scene], boxes: Boxes, boxes_table: str = "boxes") -> None:
-    out.write("scenes", index, scenes_to_table(scenes))
-    out.write(boxes_table, index, boxes_to_table(boxes))
+def write_dataset(out: Path, scenes: Sequence[Scene], boxes: Boxes, per_shard: int = DEFAULT_SCENES_PER_SHARD, step: str = "synth",
+                  boxes_table: str = "boxes", force: bool = False) -> int:
+    """Write scenes and their boxes as aligned shards, the output of step ``step`` on the step engine
+    (:mod:`ss3dctl.engine.tables_step`); returns the number of shards."""
+    from ss3dctl.engine.tables_step import write_tables
 
-
-def write_dataset(out: StepOutput, scenes: Sequence[Scene], boxes: Boxes, per_shard: int = DEFAULT_SCENES_PER_SHARD) -> int:
-    """Write scenes and their boxes as aligned shards; returns the number of shards."""
+    out = Path(out)
     order = {s.scene_id: i for i, s in enumerate(scenes)}
     if len(order) != len(scenes):
-        raise InputError(f"{out.out}: duplicate scene ids")
+        raise InputError(f"{out}: duplicate scene ids")
     scene_of_box = np.array([order.get(s, -1) for s in boxes.scene_id], dtype=np.int64)
     if (scene_of_box < 0).any():
         missing = boxes.scene_id[np.argmax(scene_of_box < 0)]
-        raise InputError(f"{out.out}: box of unknown scene '{missing}'")
-    n_shards = 0
-    for index, start in enumerate(range(0, len(scenes), per_shard)):
+        raise InputError(f"{out}: box of unknown scene '{missing}'")
+    shards = []
+    for start in range(0, len(scenes), per_shard):
         stop = min(start + per_shard, len(scenes))
         rows = np.nonzero((scene_of_box >= start) & (scene_of_box < stop))[0]
-        write_scene_shard(out, index, scenes[start:stop], boxes.take(rows))
-        n_shards += 1
-    return n_shards
+        shards.append({"scenes": scenes_to_table(scenes[start:stop]), boxes_table: boxes_to_table(boxes.take(rows))})
+    write_tables(out, step, shards, force=force)
+    return len(shards)
 
 
 def scene_shards(dataset: Path) -> list[Path]:
@@ -70,7 +70,6 @@ __all__ = [
     "Scene",
     "concat_boxes",
     "write_dataset",
-    "write_scene_shard",
     "scene_shards",
     "read_scenes",
     "iter_scenes",

@@ -15,12 +15,20 @@ rerun reuses a shard only when its fingerprint matches and its files are intact,
 so a rerun after a kill, or on moved inputs of the same content, redoes only what is missing, and a
 changed input is never silently reused. Finalize sums the counts of *all* shards, reused ones
 included, and writes ``manifest.json`` (files, sha256, the step's wall ``seconds``) and
-``summary.json``. With ``--rank R --world-size W`` only ``tasks[R::W]`` run here; finalize runs in
-whichever invocation finds every shard present.
+``summary.json`` (with the run's provenance, :mod:`ss3dctl.engine.provenance`). With ``--rank R
+--world-size W`` only ``tasks[R::W]`` run here; finalize runs in whichever invocation finds every
+shard present.
 
-Output folders: ``--out`` may not lie inside (or contain) an input; a folder holding files this
-step did not make is refused unless ``force`` (then it is replaced). A failed run removes what it
-wrote (and the folder, if it made it); shards of earlier runs are kept.
+Stages: a step whose result needs a reduce between two maps (mine's thresholds over all
+candidates, review's ranking over all items) declares ``stages()``: a first map (a
+:class:`CandidatePhase`, its shards in ``OUT/_candidates``), its ``reduce``, then its own shards;
+``resume()`` lets a rerun of a finished step skip straight to its final shards.
+
+Output folders: the writer holds each output's lock for the step's whole life
+(:mod:`ss3dctl.engine.lock`); ``--out`` may not lie inside (or contain) an input; a folder holding
+files this step did not make is refused unless ``force`` may replace it (only an ss3dctl output or
+an empty folder, never the working directory: :func:`ss3dctl.engine.outputs.check_replaceable`).
+A failed run removes what it wrote (and the folder, if it made it); shards of earlier runs are kept.
 """
 
 from __future__ import annotations
@@ -33,7 +41,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 from ss3dctl import __version__
 from ss3dctl.errors import InputError
@@ -108,6 +116,17 @@ class PipelineStep:
         """One summary per output folder (a single dict for one folder is fine)."""
         raise NotImplementedError
 
+    def stages(self) -> list["Stage"]:
+        """The maps :func:`run_step` runs, in order; the last is this step's own shards. One by
+        default; a map -> reduce -> map step (mine, review) declares its first map as a
+        :class:`CandidatePhase` stage with a ``reduce``."""
+        return [Stage(self, self.tasks)]
+
+    def resume(self) -> list[Task] | None:
+        """A multi-stage step's final tasks when an earlier run left every one of them complete (the
+        earlier stages, whose shards are gone by then, are skipped); None: run every stage."""
+        return None
+
     def manifest_extra(self) -> dict:
         return {}
 
@@ -137,6 +156,21 @@ class PipelineStep:
         for folder in self.inputs:
             roots.extend({Path(p).parent.parent for p in folder.files})  # referenced datasets
         return roots
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One map of a step. ``step``: whose shards (its ``run_shard``, fingerprint and sidecar
+    folder); ``plan``: its tasks, planned when the stage starts (after the earlier stages'
+    reduce); ``reduce``: what runs once every shard of the stage is present (mine's thresholds);
+    ``here``: run its shards in this process whatever the executor (review's one ranking task).
+    An earlier stage's folder (``OUT/<its sidecar folder>``) is removed once the step is finalized."""
+
+    step: "PipelineStep"
+    plan: Callable[[], list["Task"]]
+    desc: str = ""
+    reduce: Callable[[], None] | None = None
+    here: bool = False
 
 
 @dataclass
@@ -337,7 +371,8 @@ def writing(step: PipelineStep, config: ExecutorConfig, force: bool) -> Iterator
 
 
 def run_step(step: PipelineStep, config: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
-    """Prepare, run this rank's missing shards, and finalize once every shard is present.
+    """Prepare, run this rank's missing shards of each stage (:meth:`PipelineStep.stages`), and
+    finalize once every shard of the last one is present.
 
     Returns the summary of the first output folder; if shards of other ranks are still missing,
     ``{"finalized": False, "missing": [...], ...}`` instead (nothing is finalized)."""
@@ -345,14 +380,36 @@ def run_step(step: PipelineStep, config: ExecutorConfig = ExecutorConfig(), forc
     if config.kind == "ray":
         require_ray()
     step.prepare()
-    tasks = step.tasks()
-    if len({t.index for t in tasks}) != len(tasks):
-        raise RuntimeError(f"step '{step.name}' declared two tasks with one index")  # a bug, not bad input
+    stages = step.stages()
+    if stages[-1].step is not step:
+        raise RuntimeError(f"step '{step.name}': its last stage must be its own shards")  # a bug, not bad input
+    first = _planned(stages[0])  # before anything is written: planning checks inputs too
     with writing(step, config, force) as written:
-        run, records = map_shards(step, tasks, config, written)
-        if run.missing:
-            return pending_summary(step, run, len(tasks), config)
-        return finish(step, tasks, records, run, t0, written)
+        tasks = step.resume() if len(stages) > 1 else None
+        earlier: list[dict] = []
+        if tasks is not None:
+            run, records = map_shards(step, tasks, config, written)  # every shard complete: all reused
+        for k, stage in enumerate(stages if tasks is None else []):
+            tasks = first if k == 0 else _planned(stage)
+            here = ExecutorConfig(rank=config.rank, world_size=config.world_size)
+            run, records = map_shards(stage.step, tasks, here if stage.here else config, written, desc=stage.desc or None)
+            if run.missing:
+                return pending_summary(step, run, len(tasks), config)
+            if stage.reduce is not None:
+                stage.reduce()
+            if k < len(stages) - 1:
+                earlier.extend(records.values())
+        summary = finish(step, tasks, records, run, t0, written, earlier)
+        for stage in stages[:-1]:  # an earlier stage's shards served this run only
+            shutil.rmtree(stage.step.outs[0] / stage.step.sidecar_dir, ignore_errors=True)
+        return summary
+
+
+def _planned(stage: Stage) -> list[Task]:
+    tasks = stage.plan()
+    if len({t.index for t in tasks}) != len(tasks):
+        raise RuntimeError(f"step '{stage.step.name}' declared two tasks with one index")  # a bug, not bad input
+    return tasks
 
 
 def pending_summary(step: PipelineStep, run: StepRun, n_tasks: int, config: ExecutorConfig) -> dict:
@@ -465,13 +522,13 @@ def cached(key, make):
     return _CACHE[key]
 
 
-CANDIDATES = "_candidates"  # a two-phase step's first-map shards and their sidecars
+CANDIDATES = "_candidates"  # a two-stage step's first-map shards and their sidecars
 
 
 class CandidatePhase(PipelineStep):
-    """The first map of a map -> reduce -> map step (mine, review) as a step of its own: its shards
-    and sidecars live in ``OUT/_candidates``, keyed by the main step's inputs and settings, and each
-    shard is the main step's ``run_candidates(task)``."""
+    """The first map of a map -> reduce -> map step (mine, review) as a step of its own, for its
+    first :class:`Stage`: its shards and sidecars live in ``OUT/_candidates``, keyed by the main
+    step's inputs and settings, and each shard is the main step's ``run_candidates(task)``."""
 
     sidecar_dir = CANDIDATES
 

@@ -45,7 +45,7 @@ from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.steps.init_density import init_density  # noqa: F401  (its command's home; kept importable here)
 from ss3dctl.engine.executor import ExecutorConfig
-from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, json_digest
+from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Stage, Task, aligned_shards, json_digest
 from ss3dctl.engine.shards import shard_name
 from ss3dctl.tables.common import boxes_from_table
 
@@ -326,6 +326,23 @@ class MineStep(PipelineStep):
     def candidate_tasks(self) -> list[Task]:
         return [Task(i, ((0, f"{CANDIDATES}/{shard_name(i)}"),), inputs=(str(p),)) for i, p in enumerate(self.scene_files)]
 
+    def stages(self) -> list[Stage]:
+        """Map the candidates, reduce them to the round's thresholds, map the selection (class docstring)."""
+        def thresholds() -> None:
+            self.report = self.thresholds()
+
+        return [Stage(CandidatePhase(self), self.candidate_tasks, "mine candidates", reduce=thresholds),
+                Stage(self, self.tasks, "mine select")]
+
+    def resume(self) -> list[Task] | None:
+        from ss3dctl.engine.pipeline import shard_record
+
+        tasks, thresholds = self.tasks(), self.outs[0] / "thresholds.json"
+        if thresholds.exists() and all(shard_record(self, t) is not None for t in tasks):
+            self.report = json.loads(thresholds.read_text())["classes"]  # a complete earlier run: nothing to redo
+            return tasks
+        return None
+
     # phase 1 (the candidate phase runs this through pipeline.CandidatePhase)
     def run_candidates(self, task: Task) -> dict:
         from ss3dctl.mining.guards import annotated_boxes, shard_guard_data, write_guard_data
@@ -475,32 +492,6 @@ class MineStep(PipelineStep):
 def mine(dataset: Path, bank: Path, plain_pred: Path, aug_pred: Path, d0_path: Path, out_dir: Path, config: MineConfig,
          executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
     """Algorithm 2: grow the bank of round t-1 into the bank of round t; returns the summary."""
-    import shutil
-    import time
+    from ss3dctl.engine.pipeline import run_step
 
-    from ss3dctl.engine.pipeline import finish, map_shards, pending_summary, shard_record, writing
-
-    t0 = time.perf_counter()
-    if executor.kind == "ray":
-        from ss3dctl.engine.executor import require_ray
-
-        require_ray()
-    step = MineStep(dataset, bank, plain_pred, aug_pred, d0_path, out_dir, config)
-    step.prepare()
-    phase = CandidatePhase(step)
-    with writing(step, executor, force) as written:
-        cand_tasks, tasks = step.candidate_tasks(), step.tasks()
-        thresholds = step.outs[0] / "thresholds.json"
-        if thresholds.exists() and all(shard_record(step, t) is not None for t in tasks):
-            step.report = json.loads(thresholds.read_text())["classes"]  # a complete earlier run: nothing to redo
-        else:
-            run1, _ = map_shards(phase, cand_tasks, executor, written, desc="mine candidates")
-            if run1.missing:
-                return pending_summary(step, run1, len(cand_tasks), executor)
-            step.report = step.thresholds()
-        run2, records2 = map_shards(step, tasks, executor, written, desc="mine select")
-        if run2.missing:
-            return pending_summary(step, run2, len(tasks), executor)
-        summary = finish(step, tasks, records2, run2, t0, written)
-        shutil.rmtree(step.outs[0] / CANDIDATES, ignore_errors=True)
-        return summary
+    return run_step(MineStep(dataset, bank, plain_pred, aug_pred, d0_path, out_dir, config), executor, force=force)

@@ -38,8 +38,6 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-import shutil
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -48,7 +46,7 @@ import pyarrow as pa
 
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.engine.executor import ExecutorConfig
-from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, cached, file_sha256
+from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Stage, Task, aligned_shards, cached, file_sha256
 from ss3dctl.tables.common import BOX_COLUMNS, CLASSES
 from ss3dctl.tables.review import REVIEW_REASONS
 from ss3dctl.engine.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
@@ -388,6 +386,22 @@ class ReviewStep(PipelineStep):
         outputs = ((0, RANKED), (0, PAGE), *((0, f"items/{i}.png") for i in top.column("item_id").to_pylist()))
         return Task(0, outputs, params=keys, payload=shards)  # keyed by phase 1's keys: the same inputs and settings
 
+    def stages(self) -> list[Stage]:
+        """Per scenes shard inference and items, then (in this process) one task ranks them all."""
+        keys = self.rank_keys()
+        return [Stage(CandidatePhase(self), self.candidate_tasks, "review: detect"),
+                Stage(self, lambda: [self.rank_task(keys)], "review: rank", here=True)]
+
+    def rank_keys(self) -> list[str]:
+        phase = CandidatePhase(self)
+        return [phase.fingerprint(t) for t in self.candidate_tasks()]  # the ranking depends on exactly what phase 1 depends on
+
+    def resume(self) -> list[Task] | None:
+        from ss3dctl.engine.pipeline import shard_record
+
+        task = self.previous_task(self.rank_keys())
+        return [task] if task is not None and shard_record(self, task) is not None else None
+
     def previous_task(self, keys: list[str]) -> Task | None:
         """The ranking task an earlier run recorded, if any (its outputs are read from its sidecar)."""
         try:
@@ -421,33 +435,6 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
            executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
     """Rank suspected label errors of ``dataset`` (or of ``bank``'s instances); returns the summary."""
     from ss3dctl.detector.base import resolve_device
-    from ss3dctl.engine.pipeline import StepRun, finish, map_shards, pending_summary, shard_record, writing
+    from ss3dctl.engine.pipeline import run_step
 
-    t0 = time.perf_counter()
-    if executor.kind == "ray":
-        from ss3dctl.engine.executor import require_ray
-
-        require_ray()
-    step = ReviewStep(dataset, model, out, config, bank, resolve_device(device))
-    step.prepare()
-    phase = CandidatePhase(step)
-    cand_tasks = step.candidate_tasks()
-    keys = [phase.fingerprint(t) for t in cand_tasks]  # the ranking depends on exactly what phase 1 depends on
-    with writing(step, executor, force) as written:
-        task = step.previous_task(keys)
-        record = shard_record(step, task) if task is not None else None
-        records1 = {}
-        if record is not None:
-            tasks, records, run = [task], {0: record}, StepRun(reused=[0])
-        else:
-            run1, records1 = map_shards(phase, cand_tasks, executor, written, desc="review: detect")
-            if run1.missing:
-                return pending_summary(step, run1, len(cand_tasks), executor)
-            tasks = [step.rank_task(keys)]
-            local = ExecutorConfig(rank=executor.rank, world_size=executor.world_size)  # the ranking in this process
-            run, records = map_shards(step, tasks, local, written, desc="review: rank")
-            if run.missing:
-                return pending_summary(step, run, len(tasks), executor)
-        summary = finish(step, tasks, records, run, t0, written, earlier=list(records1.values()))
-        shutil.rmtree(step.outs[0] / CANDIDATES, ignore_errors=True)
-        return summary
+    return run_step(ReviewStep(dataset, model, out, config, bank, resolve_device(device)), executor, force=force)

@@ -184,7 +184,7 @@ def measure(run: Path, t: int, quiet: bool = True, clutter_z: float | None = Non
     layout = RunLayout(run)
     sparse = layout.sparse()
     r = layout.round(t)
-    bank = layout.held_bank(t - 1, sparse)  # round 1's is the sparse one
+    bank = layout.bank_dir(t - 1, sparse, mine=None, temporal=None)  # as the run folder holds it; round 1's is the sparse one
     gt = boxes_from_arrow(ground_truth_table(sparse))
     split = sparse / "split.json"
     has_unlabeled = split.exists() and bool(json.loads(split.read_text()).get("unlabeled"))

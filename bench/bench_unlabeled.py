@@ -69,7 +69,7 @@ def coverage_by_round(run: Path, rounds: int) -> list[dict | None]:
 
     layout = RunLayout(run)
     sparse = layout.sparse()
-    banks = [layout.held_bank(t, sparse) for t in range(1, rounds + 1)]
+    banks = [layout.bank_dir(t, sparse, mine=None, temporal=None) for t in range(1, rounds + 1)]
     return [None if bank is None else unlabeled_coverage(sparse, bank) for bank in banks]
 
 

@@ -25,7 +25,10 @@ prev = $(shell echo $$(( $(1) - 1 )))
 # The bank of round t: the sparse annotations in round 1, then what round t mined.
 # With MINE=0 (the "RBMM only" ablation) the bank stays the sparse annotations in every round.
 # With TEMPORAL=1 it is the refined bank of round t (refine-temporal on what round t mined).
-bank_of = $(if $(or $(filter 1,$(1)),$(filter 0,$(MINE))),$(SPARSE),$(RUN)/round-$(call pad,$(1))/$(if $(filter 1,$(TEMPORAL)),refined,mined))
+# The rule is ss3dctl.run.layout.RunLayout.bank_dir: one python call per make run (on first use) lists every round's bank.
+bank_of = $(word $(1),$(BANKS))
+BANKS = $(eval BANKS := $$(shell command -v $(PYTHON) >/dev/null && $(PYTHON) -m ss3dctl layout banks --run $(RUN) --sparse $(SPARSE) \
+  --rounds $$(words $$(ROUND_NUMBERS)) --mine $(MINE) --temporal $(TEMPORAL)))$(BANKS)
 
 # What a round trains on (TRAIN_SOURCE, ss3dctl.run.layout.TrainSource): compose's variants (composed), the
 # broken scenes GT-sampled from the round's bank at every step (broken+bank: compose is not run), or both.

@@ -132,3 +132,43 @@ def test_loop_refuses_an_unknown_eval_model(tmp_path):
     proc = subprocess.run(["make", "-n", "--no-print-directory", "-C", str(REPO), f"RUN={tmp_path / 'run'}", "EVAL_MODEL=best", "rounds"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "EVAL_MODEL must be student or teacher, not 'best'" in proc.stderr
+
+
+@pytest.mark.parametrize("mine,temporal", [(True, False), (False, False), (True, True)])
+def test_the_bank_rule_read_from_a_finished_run_is_the_settings_rule(tmp_path, mine, temporal):
+    """bank_dir with the loop's settings (what make uses) and with them read from the run folder
+    (report, check-run, the stream) name the same bank in every round of a finished run."""
+    layout, sparse = RunLayout(tmp_path / "run"), tmp_path / "run" / "sparse"
+    for t in (1, 2, 3):
+        r = layout.round(t)
+        folders = ([r.mined] if mine and t >= 2 else []) + ([r.refined] if mine and temporal and t >= 2 else [])
+        for folder in folders:
+            folder.mkdir(parents=True)
+            (folder / "manifest.json").write_text('{"step": "mine", "files": []}')
+        r.folder.mkdir(parents=True, exist_ok=True)
+        r.eval_json.write_text("{}")
+    for t in (1, 2, 3):
+        assert layout.bank_dir(t, sparse, mine=None, temporal=None) == layout.bank_dir(t, sparse, mine, temporal)
+    layout.round(3).eval_json.unlink()
+    if mine:  # round 3 unfinished: its bank is what it holds; a mine killed before its manifest holds none yet
+        (layout.round(3).mined / "manifest.json").unlink()
+        (layout.round(3).refined / "manifest.json").unlink(missing_ok=True)
+        assert layout.bank_dir(3, sparse, mine=None, temporal=None) is None
+    assert layout.bank_dir(0, sparse, mine=None, temporal=None) is None
+
+
+def test_layout_banks_prints_the_rule_as_make_spells_it(tmp_path):
+    """`ss3dctl layout banks` (loop.mk's one call) prints bank_dir of every round, RUN and SPARSE spelled as given."""
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    for mine, temporal in (("1", "0"), ("0", "0"), ("1", "1")):
+        result = CliRunner().invoke(main, ["layout", "banks", "--run", "runs/x/", "--sparse", "./data//sp", "--rounds", "3",
+                                           "--mine", mine, "--temporal", temporal])
+        assert result.exit_code == 0, result.output
+        layout = RunLayout(Path("runs/x"))
+        want = [layout.bank_dir(t, Path("./data//sp"), mine == "1", temporal == "1") for t in (1, 2, 3)]
+        got = result.output.split()
+        assert [Path(g) for g in got] == want
+        assert got[0] == "./data//sp" and all(g.startswith("runs/x//round-") for g in got[1:] if g != "./data//sp")

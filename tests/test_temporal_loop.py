@@ -100,18 +100,20 @@ def _bank_folder(folder, step, ids, scene="s0", round_=2):
 
 
 def test_report_and_check_run_read_the_refined_bank(tmp_path):
-    """What report and check-run take as a round's bank: the refined one where refine-temporal made it."""
+    """What report and check-run take as a round's bank (layout.bank_dir with the settings read from
+    the run folder): the refined one where refine-temporal made it."""
     layout = RunLayout(tmp_path / "run")
+    held = lambda t, sparse: layout.bank_dir(t, sparse, mine=None, temporal=None)  # noqa: E731
     sparse = tmp_path / "sparse"
     _bank_folder(sparse, "sparsify", ["a"], round_=0)
     for t in (1, 2):
         layout.round(t).folder.mkdir(parents=True)
     _bank_folder(layout.round(2).mined, "mine", ["a", "b"])
-    assert layout.held_bank(0, sparse) is None
-    assert layout.held_bank(1, sparse) == sparse
-    assert layout.held_bank(2, sparse) == layout.round(2).mined  # TEMPORAL=0
+    assert held(0, sparse) is None
+    assert held(1, sparse) == sparse
+    assert held(2, sparse) == layout.round(2).mined  # TEMPORAL=0
     _bank_folder(layout.round(2).refined, "refine-temporal", ["a", "b", "c"])
-    assert layout.held_bank(2, sparse) == layout.round(2).refined
+    assert held(2, sparse) == layout.round(2).refined
 
     from ss3dctl.run.checks import check_run
 
@@ -121,7 +123,7 @@ def test_report_and_check_run_read_the_refined_bank(tmp_path):
     assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)]  # round 2: the refined bank's size, not the mined one's (2)
     assert result["problems"] == []
     (layout.round(4).folder / "pred").mkdir(parents=True)  # a round stopped before its mine: no bank yet, not the sparse one
-    assert layout.held_bank(4, sparse) is None
+    assert held(4, sparse) is None
     result = check_run(layout.root)
     assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)] and result["problems"] == []
     shutil.rmtree(layout.round(4).folder)

@@ -297,5 +297,27 @@ def check_run_cmd(run_dir):
                f"{result['json_files']} JSON files, {result['checkpoints']} checkpoints, bank sizes by round {result['bank_sizes']}")
 
 
+@main.group("layout", context_settings=CONTEXT, hidden=True)
+def layout_group() -> None:
+    """The run layout, for pipelines/loop.mk (internal)."""
+
+
+@layout_group.command("banks", context_settings=CONTEXT)
+@click.option("--run", "run_dir", required=True, help="The run folder (RUN).")
+@click.option("--sparse", required=True, help="The sparse dataset (SPARSE).")
+@click.option("--rounds", type=click.IntRange(1), required=True, help="Rounds 1..N.")
+@click.option("--mine", type=click.Choice(["0", "1"]), required=True, help="MINE.")
+@click.option("--temporal", type=click.Choice(["0", "1"]), required=True, help="TEMPORAL.")
+@reports_errors
+def layout_banks(run_dir, sparse, rounds, mine, temporal):
+    """Print the bank folder of rounds 1..N, space-separated (ss3dctl.run.layout.RunLayout.bank_dir)."""
+    from ss3dctl.run.layout import RunLayout
+
+    layout = RunLayout(Path(run_dir))
+    banks = [layout.bank_dir(t, Path(sparse), mine=mine == "1", temporal=temporal == "1") for t in range(1, rounds + 1)]
+    # Spelled as given (make compares targets as text): SPARSE itself, or RUN followed by the round's folder.
+    click.echo(" ".join(sparse if b == Path(sparse) else f"{run_dir}/{b.relative_to(layout.root)}" for b in banks))
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())

@@ -263,8 +263,8 @@ def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> 
         if t == 0:
             continue
         # With MINE=0 (the "RBMM only" ablation) no round mines: the bank stays the sparse one; with
-        # TEMPORAL=1 the round's bank is the refined one (layout.held_bank).
-        bank_dir = layout.held_bank(t, sparse)
+        # TEMPORAL=1 the round's bank is the refined one (layout.bank_dir, the settings read from the run folder).
+        bank_dir = layout.bank_dir(t, sparse, mine=None, temporal=None)
         if bank_dir is None or not has_table(bank_dir, "bank"):
             continue
         # The resolved bank (tables.bank: base chain verified and followed); its history keeps every

@@ -20,7 +20,8 @@
 
 The bank of round t is the sparse annotations in round 1 (and in every round with ``MINE=0``),
 else ``RUN/round-TT/mined``, or with ``TEMPORAL=1`` ``RUN/round-TT/refined`` (what break-background,
-compose and the next round's mine then read).
+compose and the next round's mine then read): :meth:`RunLayout.bank_dir` is that rule, for the
+loop's make rules (``ss3dctl layout banks``) and every reader alike.
 """
 
 from __future__ import annotations
@@ -177,27 +178,30 @@ class RunLayout:
                 out[int(m.group(1))] = RoundLayout(p, int(m.group(1)))
         return dict(sorted(out.items()))
 
-    def bank_dir(self, t: int, sparse: Path, mine: bool = True, temporal: bool = False) -> Path:
-        """The folder holding the bank of round ``t`` >= 1 that the loop's later steps read
-        (``mine=False``: the "RBMM only" ablation; ``temporal``: ``TEMPORAL=1``, the refined bank)."""
-        if t <= 1 or not mine:
-            return Path(sparse)
-        return self.round(t).refined if temporal else self.round(t).mined
+    def bank_dir(self, t: int, sparse: Path | None, mine: bool | None = True, temporal: bool | None = False) -> Path | None:
+        """The folder holding the bank of round ``t``: the one rule (``pipelines/loop.mk`` takes its
+        banks from it too, through ``ss3dctl layout banks``). Round 0 has none; round 1, and every
+        round with ``mine`` False (MINE=0, the "RBMM only" ablation), has the sparse annotations
+        ``sparse``; a later round what it mined (``RUN/round-TT/mined``), refined with ``temporal``
+        (TEMPORAL=1: ``RUN/round-TT/refined``).
 
-    def held_bank(self, t: int, sparse: Path | None) -> Path | None:
-        """The bank of round ``t`` as the run folder holds it (for report and check-run, which do not
-        know the loop's settings): the refined bank where refine-temporal wrote one (``TEMPORAL=1``),
-        else the mined one, else (round 1, or a finished round of ``MINE=0``) the sparse one; None for
-        round 0, and for a round >= 2 stopped (or still running) before its mine, whose bank is not made yet."""
+        A setting given as None is read from the run folder, for readers that do not know the
+        loop's settings (report, check-run, the stream, the benches): ``mine`` is whether round t
+        holds a finished mine (or refine-temporal) output, ``temporal`` whether it holds a finished
+        refined one. A round >= 2 that holds neither and is not finished (no eval.json: stopped,
+        or still running, before its mine) has no bank yet: None."""
         if t < 1:
             return None
         r = self.round(t)
-        for folder in (r.refined, r.mined):
-            if (folder / "bank").is_dir():
-                return folder
-        if t >= 2 and not r.eval_json.exists():
-            return None
-        return Path(sparse) if sparse is not None else None
+        if mine is None:
+            mine = _finished(r.mined) or _finished(r.refined)
+            if t >= 2 and not mine and not r.eval_json.exists():
+                return None
+        if temporal is None:
+            temporal = _finished(r.refined)
+        if t == 1 or not mine:
+            return None if sparse is None else Path(sparse)
+        return r.refined if temporal else r.mined
 
     def meta(self) -> dict:
         """``run.json`` (``{}`` if absent); a garbled one is an InputError."""
@@ -214,6 +218,10 @@ class RunLayout:
             return Path(override)
         value = self.meta().get("sparse")
         return Path(value) if isinstance(value, str) and value else None
+
+
+def _finished(folder: Path) -> bool:
+    return (Path(folder) / "manifest.json").is_file()  # a step output counts once its step finished
 
 
 def read_json(path: Path):

@@ -170,8 +170,8 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
             if (r.val_pred / "manifest.json").exists():
                 entry["scored_model"] = scored_model(r.val_pred)
         # With MINE=0 no round mines, and every round's bank is the sparse one; with TEMPORAL=1 it is
-        # the refined one (layout.held_bank), and the bank as mined is measured beside it.
-        bank_dir = layout.held_bank(t, sparse)
+        # the refined one (layout.bank_dir, the settings read from the run folder), and the bank as mined is measured beside it.
+        bank_dir = layout.bank_dir(t, sparse, mine=None, temporal=None)
         if bank_dir is not None and not has_table(bank_dir, "bank"):
             bank_dir = sparse
         if bank_dir is not None:

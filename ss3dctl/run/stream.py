@@ -39,7 +39,7 @@ from pathlib import Path
 from ss3dctl.errors import ConfigError, InputError, SS3DError
 from ss3dctl.tables.common import CLASSES
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]  # the checkout (ss3dctl/run/stream.py)
 STATE = "stream.json"
 CURVE = "stream.png"
 # Make variables the stream sets itself for each run of the loop.
@@ -124,17 +124,6 @@ def run_make(targets: list[str], variables: dict, quiet: bool) -> float:
         why = lines[-1] if lines else "see the output above"
         raise SS3DError(f"make {' '.join(targets)} (RUN={variables['RUN']}) failed with exit {proc.returncode}: {why}")
     return usage.ru_maxrss / 1024
-
-
-def final_bank(run: Path, rounds: int, sparse: Path) -> Path:
-    """The bank of the last round as the run folder holds it: refined (TEMPORAL=1), else mined, else the input's."""
-    from ss3dctl.run.layout import RunLayout
-
-    r = RunLayout(run).round(rounds)
-    for folder in (r.folder / "refined", r.mined):
-        if rounds >= 2 and (folder / "manifest.json").is_file():
-            return folder
-    return Path(sparse)
 
 
 def peak_rss_mib() -> dict[str, float]:
@@ -222,8 +211,9 @@ class Stream:
         for t in range(1, rounds + 1):
             peaks.append(run_make([f"round-{t}"], variables, self.quiet))
         last = layout.round(rounds)
-        summary = stream_memory(run / "input", final_bank(run, rounds, run / "input"), self.folder("memory", k), self.config.memory,
-                                self.config.seed, k)
+        # The last round's bank as the work folder holds it; with no round (initial_rounds 0), the input's annotations.
+        bank = layout.bank_dir(rounds, run / "input", mine=None, temporal=None) if rounds >= 1 else run / "input"
+        summary = stream_memory(run / "input", bank, self.folder("memory", k), self.config.memory, self.config.seed, k)
         _copy_model(last.model, self.folder("model", k))
         self.eval_copy(k).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(last.eval_json, self.eval_copy(k))

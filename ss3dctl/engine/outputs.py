@@ -1,7 +1,9 @@
-"""Where outputs may be written: what ``--force`` may replace, and single-file outputs (``eval --json FILE``, ``init-density --out FILE``).
+"""Where outputs may be written: a step's output folders, what ``--force`` may replace, single-file outputs.
 
-A step's folder output is guarded by the step engine (:func:`ss3dctl.engine.pipeline.writing`: its
-lock, the --force rule of :func:`check_replaceable`, rollback). A single file needs its own guard
+A step's output folders live through :func:`writing` (the step engine runs every step in it): the
+folders' locks, the checks that they lie outside every input and hold only this step's files
+(:func:`check_replaceable`: what ``--force`` may remove), the stamp, and the removal of what a
+failed run wrote. A single file (``eval --json FILE``, ``init-density --out FILE``) needs its own guard
 (:func:`file_output`): its lock, and it never replaces an existing file unless asked to (``--force``)
 and never lands inside a dataset or step folder, whose manifest lists exactly what the step wrote
 (``eval --json sp/manifest.json`` once replaced a dataset's manifest).
@@ -10,11 +12,18 @@ and never lands inside a dataset or step folder, whose manifest lists exactly wh
 from __future__ import annotations
 
 import json
+import shutil
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator, Sequence
 
+from ss3dctl.engine.executor import ExecutorConfig
+from ss3dctl.engine.lock import hold
+from ss3dctl.engine.shards import STEP_STAMP, atomic_write_json, path_within
 from ss3dctl.errors import InputError
+
+if TYPE_CHECKING:
+    from ss3dctl.engine.pipeline import PipelineStep
 
 STEP_FILES = ("_step.json", "manifest.json")
 
@@ -85,3 +94,97 @@ def file_output(path: Path, force: bool = False) -> Iterator[Path]:
 
     with OutputLock(path):
         yield check_file_output(path, force)
+
+
+# ---------------------------------------------------------------- a step's output folders (the step engine's)
+
+
+def check_apart(step: PipelineStep) -> None:
+    """Refuse an --out inside (or around) an input, and output folders that overlap (reads nothing)."""
+    for out in step.outs:
+        for root in step.input_roots():
+            if path_within(out, root) or path_within(root, out):
+                raise InputError(f"{out}: --out lies inside the input {root} (or holds it); choose a folder outside every input")
+    for i, out in enumerate(step.outs):
+        for other in step.outs[i + 1:]:
+            if path_within(out, other) or path_within(other, out):
+                raise InputError(f"{out}: output folders overlap ({other}); choose separate folders")
+
+
+def check_outputs(step: PipelineStep, force: bool) -> list[Path]:
+    """Refuse an --out that is not a folder, or one holding files this step did not make unless
+    ``force`` may replace it (:func:`check_replaceable`); returns the folders
+    ``force`` replaces. Reads only: run under the outputs' locks, before anything is written."""
+    check_apart(step)
+    replace = []
+    for out in step.outs:
+        if not out.exists() and not out.is_symlink():
+            continue
+        if not out.is_dir():
+            raise InputError(f"{out}: exists and is not a folder; choose another --out (--force replaces only folders ss3dctl made)")
+        owner = _stamp_step(out)
+        if owner != step.name and any(not p.name.startswith(".") for p in out.iterdir()):
+            if force:
+                check_replaceable(out)
+                replace.append(out)
+            elif is_step_folder(out):
+                what = f"the output of step '{owner}'" if owner else "another ss3dctl output"
+                raise InputError(f"{out}: holds {what}, not a '{step.name}' output; choose another --out or pass --force to replace it")
+            else:
+                raise InputError(f"{out}: holds files ss3dctl did not make, so it is no '{step.name}' output; choose another --out "
+                                 "(--force replaces only ss3dctl outputs and empty folders)")
+    return replace
+
+
+def _stamp_step(out: Path) -> str | None:
+    try:
+        return json.loads((out / STEP_STAMP).read_text()).get("step")
+    except (FileNotFoundError, ValueError, AttributeError, OSError):
+        return None
+
+
+def prepare_outputs(step: PipelineStep, force: bool) -> list[Path]:
+    """Check the output folders, replace those ``force`` replaces and create the missing ones;
+    returns the folders this run created (for rollback). Runs under the outputs' locks."""
+    for out in check_outputs(step, force):
+        shutil.rmtree(out)
+    created = []
+    for out in step.outs:
+        if not out.exists():
+            created.append(out)
+        out.mkdir(parents=True, exist_ok=True)
+        if _stamp_step(out) != step.name:
+            atomic_write_json(out / STEP_STAMP, {"step": step.name, "round": step.round})
+    return created
+
+
+def rollback(created: Sequence[Path], written: Sequence[Path], world_size: int = 1) -> None:
+    """Remove what this run wrote, and the folders it created. With other ranks writing into the same
+    folder (``world_size`` > 1) a created folder stays: it may hold their shards."""
+    for path in written:
+        try:
+            Path(path).unlink()
+        except FileNotFoundError:
+            pass
+    if world_size == 1:
+        for out in created:
+            shutil.rmtree(out, ignore_errors=True)
+
+
+@contextmanager
+def writing(step: PipelineStep, config: ExecutorConfig, force: bool) -> Iterator[list[Path]]:
+    """The life of a step's writes: hold its outputs' locks (:mod:`ss3dctl.engine.lock`), check and
+    prepare the folders under them, and if the body fails remove what this run wrote (the list the
+    body fills) and the folders it created; the locks go in every case. An --out inside an input is
+    refused before its lock is made beside it."""
+    check_apart(step)
+    with hold(step.outs, config.rank, config.world_size):
+        created = prepare_outputs(step, force)
+        written: list[Path] = []
+        try:
+            yield written
+        except Exception:
+            rollback(created, written, config.world_size)
+            raise
+
+

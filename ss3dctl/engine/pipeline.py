@@ -38,24 +38,21 @@ import json
 import shutil
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 from ss3dctl import __version__
 from ss3dctl.errors import InputError
 from ss3dctl.engine.executor import ExecutorConfig, execute, require_ray
 from ss3dctl.engine.files import remove_dead_temps
-from ss3dctl.engine.lock import hold
+from ss3dctl.engine.outputs import check_outputs, prepare_outputs, rollback, writing  # noqa: F401  (a step's output folders)
 from ss3dctl.engine.provenance import merge_shard_provenance, provenance
 from ss3dctl.engine.shards import (
     MANIFEST,
-    STEP_STAMP,
     SUMMARY,
     VerifiedFolder,
     atomic_write_json,
-    path_within,
     sha256_file,
     shard_name,
 )
@@ -182,55 +179,6 @@ class StepRun:
     missing: list[int] = field(default_factory=list)
 
 
-# ---------------------------------------------------------------- output folders
-
-
-def check_apart(step: PipelineStep) -> None:
-    """Refuse an --out inside (or around) an input, and output folders that overlap (reads nothing)."""
-    for out in step.outs:
-        for root in step.input_roots():
-            if path_within(out, root) or path_within(root, out):
-                raise InputError(f"{out}: --out lies inside the input {root} (or holds it); choose a folder outside every input")
-    for i, out in enumerate(step.outs):
-        for other in step.outs[i + 1:]:
-            if path_within(out, other) or path_within(other, out):
-                raise InputError(f"{out}: output folders overlap ({other}); choose separate folders")
-
-
-def check_outputs(step: PipelineStep, force: bool) -> list[Path]:
-    """Refuse an --out that is not a folder, or one holding files this step did not make unless
-    ``force`` may replace it (:func:`ss3dctl.engine.outputs.check_replaceable`); returns the folders
-    ``force`` replaces. Reads only: run under the outputs' locks, before anything is written."""
-    from ss3dctl.engine.outputs import check_replaceable, is_step_folder
-
-    check_apart(step)
-    replace = []
-    for out in step.outs:
-        if not out.exists() and not out.is_symlink():
-            continue
-        if not out.is_dir():
-            raise InputError(f"{out}: exists and is not a folder; choose another --out (--force replaces only folders ss3dctl made)")
-        owner = _stamp_step(out)
-        if owner != step.name and any(not p.name.startswith(".") for p in out.iterdir()):
-            if force:
-                check_replaceable(out)
-                replace.append(out)
-            elif is_step_folder(out):
-                what = f"the output of step '{owner}'" if owner else "another ss3dctl output"
-                raise InputError(f"{out}: holds {what}, not a '{step.name}' output; choose another --out or pass --force to replace it")
-            else:
-                raise InputError(f"{out}: holds files ss3dctl did not make, so it is no '{step.name}' output; choose another --out "
-                                 "(--force replaces only ss3dctl outputs and empty folders)")
-    return replace
-
-
-def _stamp_step(out: Path) -> str | None:
-    try:
-        return json.loads((out / STEP_STAMP).read_text()).get("step")
-    except (FileNotFoundError, ValueError, AttributeError, OSError):
-        return None
-
-
 # ---------------------------------------------------------------- shards
 
 
@@ -323,51 +271,6 @@ def map_shards(step: PipelineStep, tasks: Sequence[Task], config: ExecutorConfig
 
 
 # ---------------------------------------------------------------- the step
-
-
-def prepare_outputs(step: PipelineStep, force: bool) -> list[Path]:
-    """Check the output folders, replace those ``force`` replaces and create the missing ones;
-    returns the folders this run created (for rollback). Runs under the outputs' locks."""
-    for out in check_outputs(step, force):
-        shutil.rmtree(out)
-    created = []
-    for out in step.outs:
-        if not out.exists():
-            created.append(out)
-        out.mkdir(parents=True, exist_ok=True)
-        if _stamp_step(out) != step.name:
-            atomic_write_json(out / STEP_STAMP, {"step": step.name, "round": step.round})
-    return created
-
-
-def rollback(created: Sequence[Path], written: Sequence[Path], world_size: int = 1) -> None:
-    """Remove what this run wrote, and the folders it created. With other ranks writing into the same
-    folder (``world_size`` > 1) a created folder stays: it may hold their shards."""
-    for path in written:
-        try:
-            Path(path).unlink()
-        except FileNotFoundError:
-            pass
-    if world_size == 1:
-        for out in created:
-            shutil.rmtree(out, ignore_errors=True)
-
-
-@contextmanager
-def writing(step: PipelineStep, config: ExecutorConfig, force: bool) -> Iterator[list[Path]]:
-    """The life of a step's writes: hold its outputs' locks (:mod:`ss3dctl.engine.lock`), check and
-    prepare the folders under them, and if the body fails remove what this run wrote (the list the
-    body fills) and the folders it created; the locks go in every case. An --out inside an input is
-    refused before its lock is made beside it."""
-    check_apart(step)
-    with hold(step.outs, config.rank, config.world_size):
-        created = prepare_outputs(step, force)
-        written: list[Path] = []
-        try:
-            yield written
-        except Exception:
-            rollback(created, written, config.world_size)
-            raise
 
 
 def run_step(step: PipelineStep, config: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:

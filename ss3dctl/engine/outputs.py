@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Iterator, Sequence
 
 from ss3dctl.engine.executor import ExecutorConfig
-from ss3dctl.engine.lock import hold
+from ss3dctl.engine.lock import OutputLock, hold
 from ss3dctl.engine.shards import STEP_STAMP, atomic_write_json, path_within
 from ss3dctl.errors import InputError
 
@@ -90,8 +90,7 @@ def file_output(path: Path, force: bool = False) -> Iterator[Path]:
     """Hold the lock of the single-file output ``path`` (:mod:`ss3dctl.engine.lock`) for the block,
     after checking it under the lock (:func:`check_file_output`): a second writer of the same file
     is refused before it starts, and one that started later cannot replace it without ``force``."""
-    from ss3dctl.engine.lock import OutputLock
-
+    check_file_output(path, force=True)  # one inside a step folder is refused before its lock is made there
     with OutputLock(path):
         yield check_file_output(path, force)
 

@@ -20,7 +20,7 @@ from ss3dctl.cli import main
 from ss3dctl.tables.dataset import read_boxes, write_dataset
 from ss3dctl.errors import InputError
 from ss3dctl.engine.executor import ExecutorConfig, execute, threads_per_worker
-from ss3dctl.engine.shards import StepOutput, read_table
+from ss3dctl.engine.shards import read_table
 from ss3dctl.steps.break_background import BackgroundConfig, break_background
 from ss3dctl.steps.compose import ComposeConfig, compose
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
@@ -34,9 +34,7 @@ def part_bytes(folder: Path) -> dict[str, bytes]:
 
 
 def write_toy(out: Path, scenes, boxes, per_shard: int = 2) -> Path:
-    with StepOutput(out, "synth") as step:
-        write_dataset(step, scenes, boxes, per_shard=per_shard)
-        step.finish()
+    write_dataset(out, scenes, boxes, per_shard=per_shard)
     return out
 
 
@@ -284,22 +282,25 @@ def test_out_inside_an_input_is_refused(tmp_path, toy_data_dir):
         result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out)])
         assert result.exit_code == 2 and "lies inside the input" in result.output, result.output
     assert not (toy_data_dir / "sparse").exists()
-    assert sorted(p.name for p in toy_data_dir.iterdir()) == ["_step.json", "boxes", "manifest.json", "scenes"]
+    assert sorted(p.name for p in toy_data_dir.iterdir()) == ["_shards", "_step.json", "boxes", "manifest.json", "scenes", "summary.json"]
 
 
 def test_foreign_out_needs_force(tmp_path, toy_data_dir):
+    """Another step's output is replaced only with --force; a folder ss3dctl did not make never is."""
     out = tmp_path / "out"
     out.mkdir()
     (out / "precious.txt").write_text("x")
-    result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out)])
-    assert result.exit_code == 2 and "--force" in result.output and (out / "precious.txt").exists()
+    for force in ([], ["--force"]):
+        result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out), *force])
+        assert result.exit_code == 2 and "did not make" in result.output and (out / "precious.txt").exists(), result.output
+        assert len(result.output.strip().splitlines()) == 1 and sorted(p.name for p in out.iterdir()) == ["precious.txt"]
     other = tmp_path / "other"
     sparsify(toy_data_dir, other, SparsifyConfig())
     result = CliRunner().invoke(main, ["synth", "--scenes", "1", "--out", str(other)])
-    assert result.exit_code == 2 and "output of step 'sparsify'" in result.output
-    result = CliRunner().invoke(main, ["sparsify", str(toy_data_dir), "--out", str(out), "--force"])
+    assert result.exit_code == 2 and "output of step 'sparsify'" in result.output and "--force" in result.output
+    result = CliRunner().invoke(main, ["synth", "--scenes", "1", "--out", str(other), "--force"])
     assert result.exit_code == 0, result.output
-    assert not (out / "precious.txt").exists() and (out / "manifest.json").exists()
+    assert json.loads((other / "manifest.json").read_text())["step"] == "synth" and not (other / "split.json").exists()
 
 
 def test_failed_run_leaves_nothing(tmp_path, toy_data_dir):
@@ -449,7 +450,9 @@ def test_loop_mk_passes_workers_and_executor_to_every_sharded_step(tmp_path):
     from test_layout import loop_commands
 
     run = tmp_path / "run"
-    commands = loop_commands(run, [run / "round-02" / "eval.json"], WORKERS=3, EXECUTOR="ray", RAY_ADDRESS="10.0.0.1:6379")
+    # synth:N, so the data is synthesised too (a dataset folder is only read)
+    commands = loop_commands(run, [run / "round-02" / "eval.json"], DATA="synth:4", VAL="synth:4", SYNTH_DIR=tmp_path / "data",
+                             WORKERS=3, EXECUTOR="ray", RAY_ADDRESS="10.0.0.1:6379")
     sharded = [argv for argv in commands if argv[0] in ("synth", "sparsify", "predict", "mine", "break-background", "compose", "init-density")]
     assert {argv[0] for argv in sharded} == {"synth", "sparsify", "predict", "mine", "break-background", "compose", "init-density"}
     for argv in sharded:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ss3dctl.run.layout import RunLayout
-from ss3dctl.engine.shards import StepOutput
+from ss3dctl.engine.tables_step import write_tables
 from test_layout import expected, loop_commands, option, outputs, targets
 
 
@@ -95,25 +95,25 @@ def _bank_folder(folder, step, ids, scene="s0", round_=2):
     boxes = np.tile([10.0, 0.0, -0.9, 4.0, 1.8, 1.5, 0.0], (n, 1))
     table = bank_to_table(ids, [scene] * n, ["Car"] * n, boxes, "pseudo", round_added=round_, score=0.9, num_points=0,
                           difficulty=-1, points=[np.zeros((0, 4), np.float32)] * n, cls_loss=0.1, consistency=0.9)
-    with StepOutput(folder, step, round_=round_) as out:
-        out.write("bank", 0, table)
-        out.finish()
+    write_tables(folder, step, [{"bank": table}], round_=round_)
     return table
 
 
 def test_report_and_check_run_read_the_refined_bank(tmp_path):
-    """What report and check-run take as a round's bank: the refined one where refine-temporal made it."""
+    """What report and check-run take as a round's bank (layout.bank_dir with the settings read from
+    the run folder): the refined one where refine-temporal made it."""
     layout = RunLayout(tmp_path / "run")
+    held = lambda t, sparse: layout.bank_dir(t, sparse, mine=None, temporal=None)  # noqa: E731
     sparse = tmp_path / "sparse"
     _bank_folder(sparse, "sparsify", ["a"], round_=0)
     for t in (1, 2):
         layout.round(t).folder.mkdir(parents=True)
     _bank_folder(layout.round(2).mined, "mine", ["a", "b"])
-    assert layout.held_bank(0, sparse) is None
-    assert layout.held_bank(1, sparse) == sparse
-    assert layout.held_bank(2, sparse) == layout.round(2).mined  # TEMPORAL=0
+    assert held(0, sparse) is None
+    assert held(1, sparse) == sparse
+    assert held(2, sparse) == layout.round(2).mined  # TEMPORAL=0
     _bank_folder(layout.round(2).refined, "refine-temporal", ["a", "b", "c"])
-    assert layout.held_bank(2, sparse) == layout.round(2).refined
+    assert held(2, sparse) == layout.round(2).refined
 
     from ss3dctl.run.checks import check_run
 
@@ -123,7 +123,7 @@ def test_report_and_check_run_read_the_refined_bank(tmp_path):
     assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)]  # round 2: the refined bank's size, not the mined one's (2)
     assert result["problems"] == []
     (layout.round(4).folder / "pred").mkdir(parents=True)  # a round stopped before its mine: no bank yet, not the sparse one
-    assert layout.held_bank(4, sparse) is None
+    assert held(4, sparse) is None
     result = check_run(layout.root)
     assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)] and result["problems"] == []
     shutil.rmtree(layout.round(4).folder)
@@ -139,21 +139,18 @@ def test_report_measures_the_refined_bank_and_the_bank_as_mined(tmp_path):
 
     truth = np.array([[10.0, 0.0, -0.9, 4.0, 1.8, 1.5, 0.0], [20.0, 5.0, -0.9, 4.2, 1.9, 1.6, 0.5]])
     sparse = tmp_path / "sparse"
-    with StepOutput(sparse, "sparsify", round_=0) as out:
-        out.write("gt_boxes", 0, boxes_to_table(make_boxes(["s0", "s0"], ["Car", "Car"], truth, difficulty=[0, 0], num_points=[50, 50])))
-        out.write("bank", 0, bank_to_table(["a"], ["s0"], ["Car"], truth[:1], "sparse_annotation", round_added=0, score=1.0,
-                                           num_points=0, difficulty=0, points=[np.zeros((0, 4), np.float32)]))
-        out.finish()
+    write_tables(sparse, "sparsify", [{
+        "gt_boxes": boxes_to_table(make_boxes(["s0", "s0"], ["Car", "Car"], truth, difficulty=[0, 0], num_points=[50, 50])),
+        "bank": bank_to_table(["a"], ["s0"], ["Car"], truth[:1], "sparse_annotation", round_added=0, score=1.0,
+                              num_points=0, difficulty=0, points=[np.zeros((0, 4), np.float32)])}], round_=0)
     layout = RunLayout(tmp_path / "run")
     layout.root.mkdir()
     layout.run_json.write_text('{"sparse": "%s"}' % sparse)
 
     def bank(folder, step, second):
-        with StepOutput(folder, step, round_=2) as out:
-            out.write("bank", 0, bank_to_table(["a", "b"], ["s0", "s0"], ["Car", "Car"], np.stack([truth[0], second]),
-                                               ["sparse_annotation", "pseudo"], round_added=[0, 2], score=[1.0, 0.8], num_points=0,
-                                               difficulty=[0, -1], points=[np.zeros((0, 4), np.float32)] * 2))
-            out.finish()
+        write_tables(folder, step, [{"bank": bank_to_table(["a", "b"], ["s0", "s0"], ["Car", "Car"], np.stack([truth[0], second]),
+                                                           ["sparse_annotation", "pseudo"], round_added=[0, 2], score=[1.0, 0.8], num_points=0,
+                                                           difficulty=[0, -1], points=[np.zeros((0, 4), np.float32)] * 2)}], round_=2)
 
     small = truth[1].copy()
     small[3:6] *= 0.75  # as mined: too small (3D IoU 0.42 < 0.7); refined: the true size

@@ -15,12 +15,20 @@ rerun reuses a shard only when its fingerprint matches and its files are intact,
 so a rerun after a kill, or on moved inputs of the same content, redoes only what is missing, and a
 changed input is never silently reused. Finalize sums the counts of *all* shards, reused ones
 included, and writes ``manifest.json`` (files, sha256, the step's wall ``seconds``) and
-``summary.json``. With ``--rank R --world-size W`` only ``tasks[R::W]`` run here; finalize runs in
-whichever invocation finds every shard present.
+``summary.json`` (with the run's provenance, :mod:`ss3dctl.engine.provenance`). With ``--rank R
+--world-size W`` only ``tasks[R::W]`` run here; finalize runs in whichever invocation finds every
+shard present.
 
-Output folders: ``--out`` may not lie inside (or contain) an input; a folder holding files this
-step did not make is refused unless ``force`` (then it is replaced). A failed run removes what it
-wrote (and the folder, if it made it); shards of earlier runs are kept.
+Stages: a step whose result needs a reduce between two maps (mine's thresholds over all
+candidates, review's ranking over all items) declares ``stages()``: a first map (a
+:class:`CandidatePhase`, its shards in ``OUT/_candidates``), its ``reduce``, then its own shards;
+``resume()`` lets a rerun of a finished step skip straight to its final shards.
+
+Output folders: the writer holds each output's lock for the step's whole life
+(:mod:`ss3dctl.engine.lock`); ``--out`` may not lie inside (or contain) an input; a folder holding
+files this step did not make is refused unless ``force`` may replace it (only an ss3dctl output or
+an empty folder, never the working directory: :func:`ss3dctl.engine.outputs.check_replaceable`).
+A failed run removes what it wrote (and the folder, if it made it); shards of earlier runs are kept.
 """
 
 from __future__ import annotations
@@ -32,18 +40,19 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 from ss3dctl import __version__
 from ss3dctl.errors import InputError
 from ss3dctl.engine.executor import ExecutorConfig, execute, require_ray
+from ss3dctl.engine.files import remove_dead_temps
+from ss3dctl.engine.outputs import check_outputs, prepare_outputs, rollback, writing  # noqa: F401  (a step's output folders)
+from ss3dctl.engine.provenance import merge_shard_provenance, provenance
 from ss3dctl.engine.shards import (
     MANIFEST,
-    STEP_STAMP,
     SUMMARY,
     VerifiedFolder,
     atomic_write_json,
-    path_within,
     sha256_file,
     shard_name,
 )
@@ -104,7 +113,23 @@ class PipelineStep:
         """One summary per output folder (a single dict for one folder is fine)."""
         raise NotImplementedError
 
+    def stages(self) -> list["Stage"]:
+        """The maps :func:`run_step` runs, in order; the last is this step's own shards. One by
+        default; a map -> reduce -> map step (mine, review) declares its first map as a
+        :class:`CandidatePhase` stage with a ``reduce``."""
+        return [Stage(self, self.tasks)]
+
+    def resume(self) -> list[Task] | None:
+        """A multi-stage step's final tasks when an earlier run left every one of them complete (the
+        earlier stages, whose shards are gone by then, are skipped); None: run every stage."""
+        return None
+
     def manifest_extra(self) -> dict:
+        return {}
+
+    def run_provenance(self) -> dict:
+        """What this process ran the shard with beyond the versions (a network step: its resolved
+        precision and device); recorded in the shard's sidecar and the manifest, never in a key."""
         return {}
 
     # -- identity
@@ -130,6 +155,21 @@ class PipelineStep:
         return roots
 
 
+@dataclass(frozen=True)
+class Stage:
+    """One map of a step. ``step``: whose shards (its ``run_shard``, fingerprint and sidecar
+    folder); ``plan``: its tasks, planned when the stage starts (after the earlier stages'
+    reduce); ``reduce``: what runs once every shard of the stage is present (mine's thresholds);
+    ``here``: run its shards in this process whatever the executor (review's one ranking task).
+    An earlier stage's folder (``OUT/<its sidecar folder>``) is removed once the step is finalized."""
+
+    step: "PipelineStep"
+    plan: Callable[[], list["Task"]]
+    desc: str = ""
+    reduce: Callable[[], None] | None = None
+    here: bool = False
+
+
 @dataclass
 class StepRun:
     """What one invocation did (the engine's view; the step's summary is separate)."""
@@ -137,42 +177,6 @@ class StepRun:
     computed: list[int] = field(default_factory=list)
     reused: list[int] = field(default_factory=list)
     missing: list[int] = field(default_factory=list)
-
-
-# ---------------------------------------------------------------- output folders
-
-
-def check_outputs(step: PipelineStep, force: bool) -> None:
-    """Refuse an --out inside (or around) an input, or one holding files this step did not make."""
-    for out in step.outs:
-        for root in step.input_roots():
-            if path_within(out, root) or path_within(root, out):
-                raise InputError(f"{out}: --out lies inside the input {root} (or holds it); choose a folder outside every input")
-    for i, out in enumerate(step.outs):
-        for other in step.outs[i + 1:]:
-            if path_within(out, other) or path_within(other, out):
-                raise InputError(f"{out}: output folders overlap ({other}); choose separate folders")
-        if not out.exists():
-            continue
-        if not out.is_dir():
-            if not force:
-                raise InputError(f"{out}: exists and is not a folder; pass --force to replace it")
-            out.unlink()
-            continue
-        owner = _stamp_step(out)
-        foreign = owner != step.name and any(not p.name.startswith(".") for p in out.iterdir())
-        if foreign:
-            if not force:
-                what = f"the output of step '{owner}'" if owner else "files ss3dctl did not make"
-                raise InputError(f"{out}: holds {what}, not a '{step.name}' output; choose another --out or pass --force to replace it")
-            shutil.rmtree(out)
-
-
-def _stamp_step(out: Path) -> str | None:
-    try:
-        return json.loads((out / STEP_STAMP).read_text()).get("step")
-    except (FileNotFoundError, ValueError, AttributeError, OSError):
-        return None
 
 
 # ---------------------------------------------------------------- shards
@@ -232,7 +236,8 @@ def run_one(job: tuple[PipelineStep, Task]) -> dict:
             if path.suffix == ".parquet":
                 entry["rows"] = pq.ParquetFile(path).metadata.num_rows
             files[rel] = entry
-        out_record = {"fingerprint": fingerprint, "counts": counts, "files": files, "seconds": round(seconds, 4)}
+        out_record = {"fingerprint": fingerprint, "counts": counts, "files": files, "seconds": round(seconds, 4),
+                      "provenance": {**provenance(), **step.run_provenance()}}
         atomic_write_json(_sidecar_path(step, o, task), out_record)
         record = record or out_record
     return record
@@ -268,31 +273,9 @@ def map_shards(step: PipelineStep, tasks: Sequence[Task], config: ExecutorConfig
 # ---------------------------------------------------------------- the step
 
 
-def prepare_outputs(step: PipelineStep, force: bool) -> list[Path]:
-    """Check and create the output folders; returns the folders this run created (for rollback)."""
-    check_outputs(step, force)
-    created = []
-    for out in step.outs:
-        if not out.exists():
-            created.append(out)
-        out.mkdir(parents=True, exist_ok=True)
-        if _stamp_step(out) != step.name:
-            atomic_write_json(out / STEP_STAMP, {"step": step.name, "round": step.round})
-    return created
-
-
-def rollback(created: Sequence[Path], written: Sequence[Path]) -> None:
-    for path in written:
-        try:
-            Path(path).unlink()
-        except FileNotFoundError:
-            pass
-    for out in created:
-        shutil.rmtree(out, ignore_errors=True)
-
-
 def run_step(step: PipelineStep, config: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
-    """Prepare, run this rank's missing shards, and finalize once every shard is present.
+    """Prepare, run this rank's missing shards of each stage (:meth:`PipelineStep.stages`), and
+    finalize once every shard of the last one is present.
 
     Returns the summary of the first output folder; if shards of other ranks are still missing,
     ``{"finalized": False, "missing": [...], ...}`` instead (nothing is finalized)."""
@@ -300,19 +283,36 @@ def run_step(step: PipelineStep, config: ExecutorConfig = ExecutorConfig(), forc
     if config.kind == "ray":
         require_ray()
     step.prepare()
-    tasks = step.tasks()
+    stages = step.stages()
+    if stages[-1].step is not step:
+        raise RuntimeError(f"step '{step.name}': its last stage must be its own shards")  # a bug, not bad input
+    first = _planned(stages[0])  # before anything is written: planning checks inputs too
+    with writing(step, config, force) as written:
+        tasks = step.resume() if len(stages) > 1 else None
+        earlier: list[dict] = []
+        if tasks is not None:
+            run, records = map_shards(step, tasks, config, written)  # every shard complete: all reused
+        for k, stage in enumerate(stages if tasks is None else []):
+            tasks = first if k == 0 else _planned(stage)
+            here = ExecutorConfig(rank=config.rank, world_size=config.world_size)
+            run, records = map_shards(stage.step, tasks, here if stage.here else config, written, desc=stage.desc or None)
+            if run.missing:
+                return pending_summary(step, run, len(tasks), config)
+            if stage.reduce is not None:
+                stage.reduce()
+            if k < len(stages) - 1:
+                earlier.extend(records.values())
+        summary = finish(step, tasks, records, run, t0, written, earlier)
+        for stage in stages[:-1]:  # an earlier stage's shards served this run only
+            shutil.rmtree(stage.step.outs[0] / stage.step.sidecar_dir, ignore_errors=True)
+        return summary
+
+
+def _planned(stage: Stage) -> list[Task]:
+    tasks = stage.plan()
     if len({t.index for t in tasks}) != len(tasks):
-        raise RuntimeError(f"step '{step.name}' declared two tasks with one index")  # a bug, not bad input
-    created = prepare_outputs(step, force)
-    written: list[Path] = []
-    try:
-        run, records = map_shards(step, tasks, config, written)
-        if run.missing:
-            return pending_summary(step, run, len(tasks), config)
-        return finish(step, tasks, records, run, t0, written)
-    except Exception:
-        rollback(created, written)
-        raise
+        raise RuntimeError(f"step '{stage.step.name}' declared two tasks with one index")  # a bug, not bad input
+    return tasks
 
 
 def pending_summary(step: PipelineStep, run: StepRun, n_tasks: int, config: ExecutorConfig) -> dict:
@@ -321,9 +321,12 @@ def pending_summary(step: PipelineStep, run: StepRun, n_tasks: int, config: Exec
             "missing": [shard_name(i) for i in run.missing]}
 
 
-def finish(step: PipelineStep, tasks: Sequence[Task], records: dict[int, dict], run: StepRun, t0: float, written: list[Path]) -> dict:
-    """Finalize: drop stale shards, sum every shard's counts, write summaries and manifests."""
+def finish(step: PipelineStep, tasks: Sequence[Task], records: dict[int, dict], run: StepRun, t0: float, written: list[Path],
+           earlier: Sequence[dict] = ()) -> dict:
+    """Finalize: drop stale shards, sum every shard's counts, write summaries and manifests.
+    ``earlier``: the records of a multi-stage step's earlier stages (their provenance counts too)."""
     ordered = sorted(tasks, key=lambda t: t.index)
+    made_by = merge_shard_provenance([provenance(), *(r.get("provenance", {}) for r in [*earlier, *records.values()])])
     remove_stale(step, ordered)
     counts = [records[t.index]["counts"] for t in ordered]
     summaries = step.finalize(counts)
@@ -352,6 +355,7 @@ def finish(step: PipelineStep, tasks: Sequence[Task], records: dict[int, dict], 
             "step": step.name,
             "round": step.round,
             "ss3dctl_version": __version__,
+            "provenance": made_by,
             "command": sys.argv,
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "seconds": round(seconds, 3),
@@ -379,8 +383,7 @@ def remove_stale(step: PipelineStep, tasks: Sequence[Task]) -> None:
         for path in (out / step.sidecar_dir).glob("*.json"):
             if path.name not in keep_sidecars:
                 path.unlink()
-        for path in [*out.glob(".*.tmp"), *out.glob("*/.*.tmp")]:  # temp files of a killed run (never renamed into place)
-            path.unlink(missing_ok=True)
+        remove_dead_temps([*out.glob(".*.tmp"), *out.glob("*/.*.tmp")])  # a killed run's (never renamed into place)
 
 
 def _read_json(path: Path):
@@ -422,13 +425,13 @@ def cached(key, make):
     return _CACHE[key]
 
 
-CANDIDATES = "_candidates"  # a two-phase step's first-map shards and their sidecars
+CANDIDATES = "_candidates"  # a two-stage step's first-map shards and their sidecars
 
 
 class CandidatePhase(PipelineStep):
-    """The first map of a map -> reduce -> map step (mine, review) as a step of its own: its shards
-    and sidecars live in ``OUT/_candidates``, keyed by the main step's inputs and settings, and each
-    shard is the main step's ``run_candidates(task)``."""
+    """The first map of a map -> reduce -> map step (mine, review) as a step of its own, for its
+    first :class:`Stage`: its shards and sidecars live in ``OUT/_candidates``, keyed by the main
+    step's inputs and settings, and each shard is the main step's ``run_candidates(task)``."""
 
     sidecar_dir = CANDIDATES
 
@@ -442,4 +445,7 @@ class CandidatePhase(PipelineStep):
 
     def run_shard(self, task: Task) -> dict:
         return self.main.run_candidates(task)
+
+    def run_provenance(self) -> dict:
+        return self.main.run_provenance()
 

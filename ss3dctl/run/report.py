@@ -153,8 +153,8 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
             if (r.val_pred / "manifest.json").exists():
                 entry["scored_model"] = scored_model(r.val_pred)
         # With MINE=0 no round mines, and every round's bank is the sparse one; with TEMPORAL=1 it is
-        # the refined one (layout.held_bank), and the bank as mined is measured beside it.
-        bank_dir = layout.held_bank(t, sparse)
+        # the refined one (layout.bank_dir, the settings read from the run folder), and the bank as mined is measured beside it.
+        bank_dir = layout.bank_dir(t, sparse, mine=None, temporal=None)
         if bank_dir is not None and not has_table(bank_dir, "bank"):
             bank_dir = sparse
         if bank_dir is not None:
@@ -363,11 +363,19 @@ def format_seconds(report: dict) -> list[str]:
 def write_report(run: Path, sparse: Path | None = None) -> dict:
     """Build the report and write RUN/report: every output or, on failure, nothing (the previous
     report is left as it was)."""
-    from ss3dctl.engine.shards import atomic_write_json
+    from ss3dctl.engine.lock import OutputLock
 
     layout = RunLayout(run)
     report = build_report(layout.root, sparse)
     final = layout.report
+    with OutputLock(final):  # one report writer at a time (ss3dctl.engine.lock)
+        _publish_report(report, layout, final)
+    return report
+
+
+def _publish_report(report: dict, layout: RunLayout, final: Path) -> None:
+    from ss3dctl.engine.shards import atomic_write_json
+
     tmp = Path(tempfile.mkdtemp(prefix=".report-", dir=layout.root))  # same file system: moves are renames
     try:
         plot_rounds(report, tmp)
@@ -384,7 +392,6 @@ def write_report(run: Path, sparse: Path | None = None) -> dict:
             os.replace(tmp / name, final / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return report
 
 
 REPORT_PICTURES = ("ap_rounds.png", "bank_quality.png", "stages.png")

@@ -137,17 +137,6 @@ def run_make(targets: list[str], variables: dict, quiet: bool) -> float:
     return usage.ru_maxrss / 1024
 
 
-def final_bank(run: Path, rounds: int, sparse: Path) -> Path:
-    """The bank of the last round as the run folder holds it: refined (TEMPORAL=1), else mined, else the input's."""
-    from ss3dctl.run.layout import RunLayout
-
-    r = RunLayout(run).round(rounds)
-    for folder in (r.folder / "refined", r.mined):
-        if rounds >= 2 and (folder / "manifest.json").is_file():
-            return folder
-    return Path(sparse)
-
-
 def peak_rss_mib() -> dict[str, float]:
     """Peak resident set size so far: of this process and of the largest finished child (a step)."""
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -234,8 +223,9 @@ class Stream:
         for t in range(1, rounds + 1):
             peaks.append(run_make([f"round-{t}"], variables, self.quiet))
         last = layout.round(rounds)
-        summary = stream_memory(run / "input", final_bank(run, rounds, run / "input"), self.folder("memory", k), self.config.memory,
-                                self.config.seed, k)
+        # The last round's bank as the work folder holds it; with no round (initial_rounds 0), the input's annotations.
+        bank = layout.bank_dir(rounds, run / "input", mine=None, temporal=None) if rounds >= 1 else run / "input"
+        summary = stream_memory(run / "input", bank, self.folder("memory", k), self.config.memory, self.config.seed, k)
         _copy_model(last.model, self.folder("model", k))
         self.eval_copy(k).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(last.eval_json, self.eval_copy(k))
@@ -253,8 +243,14 @@ class Stream:
             shutil.rmtree(old, ignore_errors=True)
 
     def run(self, offline: Path | None = None, progress=None) -> dict:
+        from ss3dctl.engine.lock import OutputLock
+
         self.config.validate()
         initial, batches = plan(self.sparse, self.config)
+        with OutputLock(self.out):  # one stream per folder (ss3dctl.engine.lock); its steps lock their own folders in it
+            return self._run(initial, batches, offline, progress)
+
+    def _run(self, initial: list[str], batches: list[list[str]], offline: Path | None, progress) -> dict:
         state = self.load_state()
         self.out.mkdir(parents=True, exist_ok=True)
         stages = [initial] + batches

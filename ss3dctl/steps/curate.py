@@ -21,7 +21,7 @@
   is read after the boxes are written, for that summary only.
 
 The round t defaults to the run's last finished round (its ``eval.json`` written). Its bank is the
-run layout's (:meth:`ss3dctl.run.layout.RunLayout.held_bank`), read through
+run layout's (:meth:`ss3dctl.run.layout.RunLayout.bank_dir`, its settings read from the run folder), read through
 :func:`ss3dctl.tables.bank.resolve_bank`; it must belong to the run's sparse split (hold exactly its
 annotations and only its scenes). On the step engine: one task per scenes shard of the split.
 """
@@ -107,7 +107,7 @@ def finished_round(run: Path, t: int | None = None, teacher: bool = False) -> Ru
             raise InputError(f"{layout.root}: no round has finished yet (round 1 on); run `make rounds` first")
         t = max(done)
     r = layout.round(t)
-    bank = layout.held_bank(t, sparse)
+    bank = layout.bank_dir(t, sparse, mine=None, temporal=None)  # the settings read from the run folder
     missing = [p for p in (r.eval_json, *([r.teacher] if teacher else ())) if not p.exists()]
     if missing or bank is None:
         what = missing[0].relative_to(r.folder) if missing else "bank"

@@ -47,8 +47,6 @@ import dataclasses
 import hashlib
 import json
 import re
-import shutil
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -57,7 +55,7 @@ import pyarrow as pa
 
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.engine.executor import ExecutorConfig
-from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, cached, file_sha256
+from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Stage, Task, aligned_shards, cached, file_sha256
 from ss3dctl.tables.common import BOX_COLUMNS, CLASSES
 from ss3dctl.tables.review import REVIEW_REASONS
 from ss3dctl.engine.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
@@ -393,6 +391,9 @@ class ReviewStep(PipelineStep):
 
         return {"config": config_to_dict(self.config), "model": sorted(self.input_files.values()), "bank": self.bank_digest}
 
+    def run_provenance(self) -> dict:
+        return self.predictor.run_provenance()  # the network's precision and device (phase 1)
+
     def candidate_tasks(self) -> list[Task]:
         aug = lambda i: ((0, f"{CANDIDATES}/{AUGMENTED}/{shard_name(i)}"),) if self.config.augmented else ()  # noqa: E731
         return [Task(i, ((0, f"{CANDIDATES}/predictions/{shard_name(i)}"), (0, f"{CANDIDATES}/{shard_name(i)}"), *aug(i)),
@@ -449,6 +450,22 @@ class ReviewStep(PipelineStep):
         outputs = ((0, RANKED), (0, PAGE), *((0, f"items/{i}.png") for i in top.column("item_id").to_pylist()))
         return Task(0, outputs, params=keys, payload=shards)  # keyed by phase 1's keys: the same inputs and settings
 
+    def stages(self) -> list[Stage]:
+        """Per scenes shard inference and items, then (in this process) one task ranks them all."""
+        keys = self.rank_keys()
+        return [Stage(CandidatePhase(self), self.candidate_tasks, "review: detect"),
+                Stage(self, lambda: [self.rank_task(keys)], "review: rank", here=True)]
+
+    def rank_keys(self) -> list[str]:
+        phase = CandidatePhase(self)
+        return [phase.fingerprint(t) for t in self.candidate_tasks()]  # the ranking depends on exactly what phase 1 depends on
+
+    def resume(self) -> list[Task] | None:
+        from ss3dctl.engine.pipeline import shard_record
+
+        task = self.previous_task(self.rank_keys())
+        return [task] if task is not None and shard_record(self, task) is not None else None
+
     def previous_task(self, keys: list[str]) -> Task | None:
         """The ranking task an earlier run recorded, if any (its outputs are read from its sidecar)."""
         try:
@@ -484,37 +501,6 @@ def review(dataset: Path, model: Path, out: Path, config: ReviewConfig = ReviewC
            executor: ExecutorConfig = ExecutorConfig(), force: bool = False) -> dict:
     """Rank suspected label errors of ``dataset`` (or of ``bank``'s instances); returns the summary."""
     from ss3dctl.detector.base import resolve_device
-    from ss3dctl.engine.pipeline import StepRun, finish, map_shards, pending_summary, prepare_outputs, rollback, shard_record
+    from ss3dctl.engine.pipeline import run_step
 
-    t0 = time.perf_counter()
-    if executor.kind == "ray":
-        from ss3dctl.engine.executor import require_ray
-
-        require_ray()
-    step = ReviewStep(dataset, model, out, config, bank, resolve_device(device))
-    step.prepare()
-    phase = CandidatePhase(step)
-    cand_tasks = step.candidate_tasks()
-    keys = [phase.fingerprint(t) for t in cand_tasks]  # the ranking depends on exactly what phase 1 depends on
-    created = prepare_outputs(step, force)
-    written: list[Path] = []
-    try:
-        task = step.previous_task(keys)
-        record = shard_record(step, task) if task is not None else None
-        if record is not None:
-            tasks, records, run = [task], {0: record}, StepRun(reused=[0])
-        else:
-            run1, _ = map_shards(phase, cand_tasks, executor, written, desc="review: detect")
-            if run1.missing:
-                return pending_summary(step, run1, len(cand_tasks), executor)
-            tasks = [step.rank_task(keys)]
-            local = ExecutorConfig(rank=executor.rank, world_size=executor.world_size)  # the ranking in this process
-            run, records = map_shards(step, tasks, local, written, desc="review: rank")
-            if run.missing:
-                return pending_summary(step, run, len(tasks), executor)
-        summary = finish(step, tasks, records, run, t0, written)
-        shutil.rmtree(step.outs[0] / CANDIDATES, ignore_errors=True)
-        return summary
-    except Exception:
-        rollback(created, written)
-        raise
+    return run_step(ReviewStep(dataset, model, out, config, bank, resolve_device(device)), executor, force=force)

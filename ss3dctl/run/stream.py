@@ -39,7 +39,7 @@ from pathlib import Path
 from ss3dctl.errors import ConfigError, InputError, SS3DError
 from ss3dctl.tables.common import CLASSES
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 STATE = "stream.json"
 CURVE = "stream.png"
 # Make variables the stream sets itself for each run of the loop.

@@ -59,7 +59,9 @@ def fresh_run(root: Path, scenes: int, epochs: int, seed: int) -> Path:
         cli("synth", "--scenes", scenes, "--seed", seed, "--out", data, "--azimuth-fov", 180, "--world", "street")
     if not (sparse / "manifest.json").exists():
         cli("sparsify", data, "--out", sparse, "--seed", 0)
-    (root / "run.json").write_text(json.dumps({"sparse": str(sparse.resolve()), "rounds": 10, "size": "micro"}))
+    from ss3dctl.run.layout import init_run
+
+    init_run(root, sparse, rounds=10, size="micro")
     if not (model / "teacher.pt").exists():
         cli("pretrain", sparse, "--out", model, "--epochs", epochs, "--detector-size", "micro")
     r2 = root / "round-02" / "pred"
@@ -123,7 +125,9 @@ def oracle_run(root: Path, scenes: int, seed: int, round_: int) -> Path:
         cli("synth", "--scenes", scenes, "--seed", seed, "--out", data, "--azimuth-fov", 180, "--world", "street")
     if not (sparse / "manifest.json").exists():
         cli("sparsify", data, "--out", sparse, "--seed", 0)
-    (root / "run.json").write_text(json.dumps({"sparse": str(sparse.resolve()), "rounds": 10, "size": "oracle"}))
+    from ss3dctl.run.layout import init_run
+
+    init_run(root, sparse, rounds=10, size="oracle")
     pred = root / f"round-{round_:02d}" / "pred"
     if (pred / "aug" / "manifest.json").exists():
         return root

@@ -46,9 +46,10 @@ $(SPARSE)/manifest.json: $(DATA)/manifest.json
 	$(SS3DCTL) $(QUIET) sparsify $(DATA) $(ENGINE) --out $(SPARSE) --per-scene $(PER_SCENE) --strategy $(STRATEGY) \
 	  --labeled-fraction $(LABELED_FRACTION) --noise-ratio $(NOISE_RATIO) --seed $(SPARSE_SEED)
 
-$(RUN)/run.json: $(SPARSE)/manifest.json
-	@mkdir -p $(RUN)
-	@printf '{"sparse": "%s", "val": "%s", "rounds": %s, "size": "%s"}\n' "$(abspath $(SPARSE))" "$(abspath $(VAL))" "$(T)" "$(SIZE)" > $@
+# run.json ties the run to the content of its sparse and val datasets (their digests): report and
+# check-run refuse a dataset regenerated since, and run-init refuses to re-record one under rounds made from the old.
+$(RUN)/run.json: $(SPARSE)/manifest.json $(VAL)/manifest.json
+	$(SS3DCTL) $(QUIET) run-init $(RUN) --sparse $(SPARSE) --val $(VAL) --rounds $(T) --size $(SIZE)
 
 $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \

@@ -17,8 +17,9 @@ class SchemaError(InputError):
     """A Parquet file is of the wrong table, a newer schema version, or lacks columns."""
 
 
-class StaleBaseError(InputError):
-    """A bank grew from a base bank that has changed since (its recorded content digest no longer matches)."""
+class StaleReferenceError(InputError):
+    """A reference between folders (a table's ``_ref.json``, a bank's ``_base.json``, a run's run.json)
+    records no content digest, or one that no longer matches the folder it names (ss3dctl.engine.refs)."""
 
 
 class ConfigError(SS3DError):

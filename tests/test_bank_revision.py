@@ -9,6 +9,7 @@ import pyarrow as pa
 import pytest
 
 from helpers import assert_mine_option_refused, predictions_table, write_manifest, write_predictions
+from ss3dctl.run.layout import init_run
 from ss3dctl.tables.dataset import read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import GlobalAugment
@@ -259,8 +260,8 @@ def test_revise_instances_reasons():
 
 
 def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_data_dir):
-    """check-run on a run folder whose sparse bank was remade after round 2 mined from it: exit 2 and
-    one problem line naming round 2's bank; before the remake the run is sound."""
+    """check-run on a run folder whose sparse bank was remade after round 2 mined from it: exit 2, one
+    problem line naming run.json (its sparse changed) and one naming round 2's bank; before the remake the run is sound."""
     from click.testing import CliRunner
 
     from ss3dctl.cli import main
@@ -269,7 +270,7 @@ def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_d
     run = tmp_path / "run"
     layout = RunLayout(run)
     sparsify(toy_data_dir, run / "sparse", SparsifyConfig(seed=0))
-    (run / "run.json").write_text(json.dumps({"sparse": str(run / "sparse"), "val": str(toy_data_dir), "rounds": 2}))
+    init_run(run, run / "sparse", toy_data_dir, rounds=2)
     init_density(run / "sparse", predictions(run / "sparse", tmp_path / "pred1", 1), layout.d0, round_=1)
     plain = predictions(run / "sparse", tmp_path / "plain2", 2)
     mined = layout.round(2).folder / "mined"
@@ -283,8 +284,10 @@ def test_check_run_command_names_the_round_whose_base_was_remade(tmp_path, toy_d
     assert check() == (0, [])
     sparsify(toy_data_dir, run / "sparse", SparsifyConfig(seed=1))  # the base remade, its manifest consistent
     code, lines = check()
-    assert code == 2 and len(lines) == 1, lines
-    assert str(mined) in lines[0] and "changed since" in lines[0]
+    # run.json's sparse dataset and round 2's base bank both changed since they were recorded
+    assert code == 2 and len(lines) == 2, lines
+    assert str(layout.run_json) in lines[0] and "changed since" in lines[0]
+    assert str(mined) in lines[1] and "changed since" in lines[1]
 
 
 @pytest.mark.parametrize("value", ["0", "-1"])

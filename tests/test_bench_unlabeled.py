@@ -6,6 +6,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+from ss3dctl.run.layout import init_run
 from ss3dctl.tables.dataset import read_boxes, scene_ids
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
 
@@ -61,7 +62,7 @@ def test_coverage_by_round_scores_each_rounds_bank_on_the_unlabeled_scenes(tmp_p
     run = tmp_path / "run"
     sparse = run / "sparse"
     sparsify(tmp_path / "toy", sparse, SparsifyConfig(per_scene=3, seed=0, labeled_fraction=0.5))
-    (run / "run.json").write_text(json.dumps({"sparse": str(sparse), "rounds": 3}))
+    init_run(run, sparse, rounds=3)
     # a teacher that finds every object at 0.95: round 2 mines the unlabeled scenes' objects, all correct
     gt = read_boxes(sparse, "gt_boxes")
     rows = np.flatnonzero(np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))

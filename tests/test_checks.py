@@ -20,7 +20,7 @@ from click.testing import CliRunner
 
 from helpers import predictions_table, write_predictions
 from ss3dctl.cli import main
-from ss3dctl.run.layout import RunLayout
+from ss3dctl.run.layout import RunLayout, init_run
 
 REPO = Path(__file__).resolve().parents[1]
 AP = {c: {"3d": {"R40": {"moderate": v}}} for c, v in (("Car", 50.0), ("Pedestrian", 40.0), ("Cyclist", 30.0))}
@@ -60,7 +60,7 @@ def built_run(tmp_path_factory) -> Path:
         step.finish()
     r = invoke("sparsify", root / "data", "--out", root / "sparse")
     assert r.exit_code == 0, r.output
-    write_json(root / "run.json", {"sparse": str(root / "sparse"), "val": str(root / "data"), "rounds": 1, "size": "micro"})
+    init_run(root, root / "sparse", root / "data", rounds=1, size="micro")
     layout = RunLayout(root)
     detector = TrainConfig(size="micro").build_detector()
     write_model(layout.round(0).model, detector)
@@ -313,14 +313,14 @@ def test_a_referenced_dataset_outside_the_run_is_checked(run, tmp_path):
 
     shutil.move(run / "data", tmp_path / "elsewhere")
     ref = run / "sparse" / "scenes" / REF_FILE
-    write_json(ref, {"dataset": str(tmp_path / "elsewhere")})
+    write_json(ref, {**json.loads(ref.read_text()), "dataset": str(tmp_path / "elsewhere")})
     assert invoke("check-run", run).exit_code == 0
     (tmp_path / "elsewhere" / "manifest.json").write_text("{")
     r = invoke("check-run", run)
     assert r.exit_code == 2
     assert problem_lines(r) == [f"problem: {tmp_path}/elsewhere/manifest.json: not valid JSON (Expecting property name enclosed in "
                                 "double quotes: line 1 column 2 (char 1))"]
-    write_json(ref, {"dataset": str(tmp_path / "gone")})
+    write_json(ref, {**json.loads(ref.read_text()), "dataset": str(tmp_path / "gone")})
     r = invoke("check-run", run)
     assert r.exit_code == 2 and f"refers to {tmp_path}/gone/scenes, which does not exist" in problem_lines(r)[0]
 

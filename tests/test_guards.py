@@ -9,6 +9,7 @@ import pytest
 from click.testing import CliRunner
 
 from helpers import assert_mine_option_refused, predictions_table, write_predictions
+from ss3dctl.run.layout import init_run
 from ss3dctl.mining.guards import FEATURES, GuardConfig, clutter_reject, fit_priors, reproduction_loss, shard_guard_data, teacher_decision
 from ss3dctl.tables.scenes import Scene
 
@@ -372,7 +373,7 @@ def test_bench_guards_measure_scores_each_variant_of_a_round(tmp_path, dense_spa
     shutil.copytree(plain, pred / "aug")
     (run / "round-00").mkdir(parents=True)
     shutil.copy(pred / "d0.json", run / "round-00" / "d0.json")
-    (run / "run.json").write_text(json.dumps({"sparse": str(dense_sparse), "rounds": 10}))
+    init_run(run, dense_sparse, rounds=10)
     # the settings the replay takes from the round's summary.json (the aug pass is the plain one: no DCS)
     (run / "round-02" / "mined").mkdir()
     (run / "round-02" / "mined" / "summary.json").write_text(json.dumps(

@@ -42,7 +42,7 @@ def outputs(commands: list[list[str]], val: Path) -> dict[tuple, str]:
                 out[(step, round_, "nonms")] = option(argv, "--no-nms-out")
         elif step == "eval":
             out[(step, round_ if round_ else _round_of(option(argv, "--json")), "")] = option(argv, "--json")
-        elif step not in ("synth", "report"):
+        elif step not in ("synth", "report", "run-init"):  # run-init writes run.json (test_run_json_is_written_by_run_init)
             round_ = round_ if step != "train" else _round_of(option(argv, "--out"))
             out[(step, round_, "")] = option(argv, "--out")
             if "--bank" in argv:
@@ -132,3 +132,11 @@ def test_loop_refuses_an_unknown_eval_model(tmp_path):
     proc = subprocess.run(["make", "-n", "--no-print-directory", "-C", str(REPO), f"RUN={tmp_path / 'run'}", "EVAL_MODEL=best", "rounds"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "EVAL_MODEL must be student or teacher, not 'best'" in proc.stderr
+
+
+def test_run_json_is_written_by_run_init(tmp_path):
+    """loop.mk's run.json rule is `ss3dctl run-init` with the run's datasets, T and SIZE (it records their digests)."""
+    layout = RunLayout(tmp_path / "run")
+    commands = [a for a in loop_commands(layout.root, [layout.run_json], T=3, SIZE="micro") if a[0] == "run-init"]
+    assert commands == [["run-init", str(layout.root), "--sparse", str(layout.default_sparse), "--val", str(tmp_path / "val"),
+                         "--rounds", "3", "--size", "micro"]]

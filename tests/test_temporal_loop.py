@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.run.layout import RunLayout
+from ss3dctl.run.layout import RunLayout, init_run
 from ss3dctl.engine.shards import StepOutput
 from test_layout import expected, loop_commands, option, outputs, targets
 
@@ -117,7 +117,7 @@ def test_report_and_check_run_read_the_refined_bank(tmp_path):
 
     from ss3dctl.run.checks import check_run
 
-    layout.run_json.write_text('{"sparse": "%s"}' % sparse)
+    init_run(layout.root, sparse)
     _bank_folder(layout.round(3).mined, "mine", ["a", "b", "c", "d"], round_=3)
     result = check_run(layout.root)
     assert result["bank_sizes"] == [(1, 1), (2, 3), (3, 4)]  # round 2: the refined bank's size, not the mined one's (2)
@@ -146,7 +146,7 @@ def test_report_measures_the_refined_bank_and_the_bank_as_mined(tmp_path):
         out.finish()
     layout = RunLayout(tmp_path / "run")
     layout.root.mkdir()
-    layout.run_json.write_text('{"sparse": "%s"}' % sparse)
+    init_run(layout.root, sparse)
 
     def bank(folder, step, second):
         with StepOutput(folder, step, round_=2) as out:

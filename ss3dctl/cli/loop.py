@@ -251,6 +251,22 @@ def report(run_dir, dataset):
     click.echo(f"wrote {run_dir}/report/report.json and {len(result['pictures'])} pictures")
 
 
+@main.command("run-init", context_settings=CONTEXT)
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option("--sparse", required=True, type=click.Path(path_type=Path), help="The run's sparse dataset (sparsify's output).")
+@click.option("--val", type=click.Path(path_type=Path), help="The run's validation dataset.")
+@click.option("--rounds", type=click.IntRange(0), help="Rounds of the run (T).")
+@click.option("--size", help="Detector size of the run.")
+@click.option("--force", is_flag=True, help="Replace a run.json whose rounds were made from datasets of other content.")
+@reports_errors
+def run_init(run_dir, sparse, val, rounds, size, force):
+    """Write RUN/run.json: the run's datasets with their content digests (report and check-run refuse a changed one)."""
+    from ss3dctl.run.layout import init_run
+
+    init_run(run_dir, sparse, val, rounds, size, force=force)
+    click.echo(f"wrote {run_dir}/run.json")
+
+
 _STREAM = "ss3dctl.run.stream:StreamConfig"  # the stream's defaults
 
 

@@ -1,9 +1,10 @@
 """Parquet shard I/O: dataset layout, atomic writes, manifests, references and table readers.
 
 A dataset is a folder of tables, ``DIR/TABLE/part-NNNNN.parquet``. A table folder may instead hold
-``_ref.json`` (``{"dataset": "<path>"}``, relative to the folder holding the dataset) meaning "this
-table is the one of that other dataset"; readers follow it. ``sparsify`` uses that for ``scenes``
-so point clouds are not copied.
+``_ref.json`` (``{"dataset": "<path>", "digest": ...}``, the path relative to the folder holding the
+dataset) meaning "this table is the one of that other dataset, with this content"
+(:mod:`ss3dctl.engine.refs`); readers follow it. ``sparsify`` uses that for ``scenes`` so point
+clouds are not copied.
 
 Writes go to a temp file in the same folder and are renamed into place, so a shard file that exists
 is complete. The sharded steps write through the step engine (:mod:`ss3dctl.engine.pipeline`); the
@@ -134,13 +135,9 @@ def table_dir(dataset: Path, table: str) -> Path:
         if ref_path in seen:
             raise InputError(f"{ref_path}: reference cycle")
         seen.add(ref_path)
-        try:
-            ref = json.loads(ref_path.read_text())
-            target = Path(ref["dataset"])
-        except (ValueError, KeyError, TypeError):
-            raise InputError(f"{ref_path}: unreadable table reference") from None
-        if not target.is_absolute():
-            target = (folder.parent / target).resolve()
+        from ss3dctl.engine.refs import read_reference
+
+        target, _ = read_reference(ref_path, base=folder.parent)  # its digest: verify_folder checks it
         folder = target / table
     return folder
 
@@ -317,9 +314,10 @@ class StepOutput:
         return path
 
     def reference(self, table: str, dataset: Path) -> None:
-        """Make ``OUT/table`` a reference to ``dataset``'s table (no copy)."""
-        target = Path(os.path.relpath(Path(dataset).resolve(), self.out.resolve()))
-        self.write_json(f"{table}/{REF_FILE}", {"dataset": str(target)})
+        """Make ``OUT/table`` a reference to ``dataset``'s table (no copy), tied to its content."""
+        from ss3dctl.engine.refs import reference
+
+        self.write_json(f"{table}/{REF_FILE}", reference(dataset, self.out, verify_folder(dataset).table_digest(table)))
 
     def write_summary(self, summary: dict) -> Path:
         return self.write_json(SUMMARY, summary)
@@ -434,10 +432,10 @@ def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None, rehas
                 raise InputError(f"{folder}: {Path(resolved).relative_to(folder.resolve())} does not match manifest.json (sha256 differs)")
         _VERIFIED[key] = True
     files = {s[0]: s[3] for s in stats}
-    for ref in sorted(folder.glob(f"*/{REF_FILE}")):
-        table = ref.parent.name
-        target = table_dir(folder, table).parent
-        files.update(verify_folder(target, rehash=rehash).files)
+    from ss3dctl.engine.refs import follow_table_reference
+
+    for ref in sorted(folder.glob(f"*/{REF_FILE}")):  # the referenced table, checked against the digest the reference recorded
+        files.update(follow_table_reference(ref, rehash=rehash).files)
     return VerifiedFolder(folder, manifest, files)
 
 

@@ -125,13 +125,18 @@ def _parquet_rows(path: Path) -> int:
 
 
 def _check_reference(folder: Path, table: str, run: Path, problems: Problems, outside: set[Path]) -> None:
-    """A table referenced by ``_ref.json`` exists; a referenced dataset outside the run has a sound manifest."""
+    """A table referenced by ``_ref.json`` exists and still has the content the reference recorded; a
+    referenced dataset outside the run has a sound manifest."""
+    from ss3dctl.engine.refs import follow_table_reference, stale_line
     from ss3dctl.engine.shards import table_dir
 
     target = table_dir(folder, table)
     if not target.is_dir():
         raise InputError(f"{folder / table / REF_FILE}: refers to {target}, which does not exist")
     _check_outside(target.parent, folder / table / REF_FILE, run, problems, outside)
+    stale = stale_line(lambda: follow_table_reference(folder / table / REF_FILE, rehash=False))
+    if stale is not None:
+        problems.add(stale)
 
 
 def _check_outside(dataset: Path, named_by: Path, run: Path, problems: Problems, outside: set[Path]) -> None:
@@ -244,12 +249,19 @@ def check_run(run: Path) -> dict:
 
 
 def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> list[tuple[int, int]]:
-    """The sparse dataset of run.json is sound, the bank's history only grows (retired instances
+    """The datasets of run.json are sound and unchanged, the bank's history only grows (retired instances
     stay in it) and has unique ids, and every trained round was evaluated."""
     from ss3dctl.engine.shards import has_table
     from ss3dctl.tables.bank import changed_base, resolve_bank
 
-    sparse = layout.sparse()
+    from ss3dctl.engine.refs import stale_line
+    from ss3dctl.run.layout import RUN_INPUTS
+
+    for name in RUN_INPUTS:  # each dataset still has the content run.json recorded
+        stale = stale_line(lambda: layout.check_input(name))
+        if stale is not None:
+            problems.add(stale)
+    sparse = layout.input_path("sparse")
     if sparse is not None and not sparse.is_dir():
         problems.add(f"{layout.run_json}: its sparse dataset {sparse} does not exist")
         sparse = None

@@ -3,7 +3,8 @@
 ``pipelines/loop.mk`` writes this layout (``tests/test_layout.py`` proves the make rules agree), and
 ``report`` and ``check-run`` read it only through :class:`RunLayout`::
 
-    RUN/run.json                         {"sparse": SPARSE_DIR, "val": VAL_DIR, "rounds": T, "size": SIZE}
+    RUN/run.json                         {"sparse": SPARSE_DIR, "val": VAL_DIR, "rounds": T, "size": SIZE,
+                                          "digests": {"sparse": ..., "val": ...}} (``ss3dctl run-init``)
     RUN/sparse                           sparsify (the default SPARSE; the loop may be given another)
     RUN/round-00/model/{student,teacher}.pt   pretrain (+ train_config.json, train_log.jsonl, ...)
     RUN/round-00/d0.json                 init-density, from round 1's plain predictions
@@ -17,6 +18,10 @@
     RUN/round-TT/model/{student,teacher}.pt   train
     RUN/round-TT/{val-pred, eval.json}   the round's student on VAL
     RUN/report                           report (report.json and PNGs)
+
+run.json records the content digest of the sparse and val datasets (:mod:`ss3dctl.engine.refs`);
+:meth:`RunLayout.sparse` and :meth:`RunLayout.val` refuse a dataset that changed since, so a report
+never mixes rounds made from one sparse split with the ground truth of another.
 
 The bank of round t is the sparse annotations in round 1 (and in every round with ``MINE=0``),
 else ``RUN/round-TT/mined``, or with ``TEMPORAL=1`` ``RUN/round-TT/refined`` (what break-background,
@@ -208,12 +213,64 @@ class RunLayout:
             raise InputError(f"{self.run_json}: is not a JSON object")
         return data
 
+    def input_path(self, name: str) -> Path | None:
+        """run.json's ``name`` dataset (``sparse`` or ``val``) as recorded, unchecked; None if absent."""
+        value = self.meta().get(name)
+        return Path(value) if isinstance(value, str) and value else None
+
+    def check_input(self, name: str) -> None:
+        """Refuse (StaleReferenceError) run.json's ``name`` dataset when its content differs from the
+        digest run.json recorded, or none was recorded; an absent dataset is left to the caller."""
+        from ss3dctl.engine.refs import check_digest, dataset_digest
+
+        path = self.input_path(name)
+        if path is None or not path.is_dir():
+            return
+        meta = self.meta()
+        digests = meta.get("digests") if isinstance(meta.get("digests"), dict) else {}
+        again = " ".join(["ss3dctl run-init", str(self.root), *(f"--{k} {meta[k]}" for k in (*RUN_INPUTS, "rounds", "size") if k in meta)])
+        check_digest(self.run_json, digests.get(name), dataset_digest(path, rehash=False), path,
+                     f"rerun `{again}` if that is what the run was made from, else start a new run")
+
     def sparse(self, override: Path | None = None) -> Path | None:
-        """The run's sparse dataset: ``override``, else run.json's ``sparse``, else None."""
+        """The run's sparse dataset: ``override``, else run.json's ``sparse`` (checked against its
+        recorded digest: :meth:`check_input`), else None."""
         if override is not None:
             return Path(override)
-        value = self.meta().get("sparse")
-        return Path(value) if isinstance(value, str) and value else None
+        self.check_input("sparse")
+        return self.input_path("sparse")
+
+    def val(self) -> Path | None:
+        """The run's validation dataset from run.json (checked like :meth:`sparse`), else None."""
+        self.check_input("val")
+        return self.input_path("val")
+
+
+RUN_INPUTS = ("sparse", "val")
+
+
+def init_run(run: Path, sparse: Path, val: Path | None = None, rounds: int | None = None, size: str | None = None,
+             force: bool = False) -> dict:
+    """Write ``RUN/run.json``: the run's sparse and val datasets with their content digests (both
+    verified against their manifests), and its rounds and detector size. A run.json whose rounds were
+    made from datasets of other content is not replaced unless ``force``."""
+    from ss3dctl.engine.refs import dataset_digest
+    from ss3dctl.engine.shards import atomic_write_json
+
+    layout = RunLayout(run)
+    paths = {"sparse": Path(sparse), **({"val": Path(val)} if val is not None else {})}
+    digests = {name: dataset_digest(path) for name, path in paths.items()}
+    if layout.run_json.exists() and layout.rounds() and not force:
+        held = layout.meta().get("digests")
+        for name, digest in digests.items():
+            if isinstance(held, dict) and held.get(name) not in (None, digest):
+                raise InputError(f"{layout.run_json}: the run's rounds were made from a {name} dataset of other content than "
+                                 f"{paths[name]} holds now; use another run folder (or --force to record the new content)")
+    record = {**{name: str(path.resolve()) for name, path in paths.items()},
+              **({"rounds": int(rounds)} if rounds is not None else {}), **({"size": size} if size is not None else {}),
+              "digests": digests}
+    atomic_write_json(layout.run_json, record)
+    return record
 
 
 def read_json(path: Path):

@@ -159,6 +159,7 @@ def build_report(run: Path, sparse: Path | None = None) -> dict:
 
     layout = RunLayout(run)
     sparse = layout.sparse(sparse)
+    layout.check_input("val")  # the eval.json files were scored on it: it must be the one run.json recorded
     if sparse is None or not has_table(sparse, "gt_boxes"):
         raise InputError(f"{layout.root}: need the sparse dataset with gt_boxes (run.json 'sparse' or --dataset)")
     gt = boxes_from_arrow(ground_truth_table(sparse))

@@ -23,7 +23,6 @@ only on the seed, never on sharding or worker count.
 
 from __future__ import annotations
 
-import os
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from ss3dctl.tables.scenes import scenes_from_arrow
 from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE, check_unique_across
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
+from ss3dctl.engine.refs import reference
 from ss3dctl.engine.shards import REF_FILE, atomic_write_json, list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 STRATEGIES = ("random", "easy", "hard")
@@ -235,8 +235,8 @@ class SparsifyStep(PipelineStep):
 
     def finalize(self, counts: list[dict]) -> dict:
         out, config = self.outs[0], self.config
-        target = Path(os.path.relpath(self.in_dir.resolve(), out.resolve()))
-        atomic_write_json(out / "scenes" / REF_FILE, {"dataset": str(target)})
+        # The scenes are the input's, by reference, tied to their content (ss3dctl.engine.refs).
+        atomic_write_json(out / "scenes" / REF_FILE, reference(self.in_dir, out, self.inputs[0].table_digest("scenes")))
         atomic_write_json(out / "split.json", {"labeled": sorted(self.labeled), "unlabeled": sorted(set(self.all_ids) - self.labeled)})
         kept_total = sum(sum(c["kept"].values()) for c in counts)
         class_total = sum(c["class_boxes"] for c in counts)

@@ -209,28 +209,21 @@ class ResolvedBank:
 
 def base_of(folder: Path) -> Path | None:
     """The bank folder ``folder``'s bank grew from (``bank/_base.json``), or None for a whole bank."""
-    import json
-
-    from ss3dctl.errors import InputError
+    from ss3dctl.engine.refs import read_reference
 
     path = Path(folder) / "bank" / BASE_FILE
     if not path.exists():
         return None
-    try:
-        target = Path(json.loads(path.read_text())["dataset"])
-    except (ValueError, KeyError, TypeError, OSError):
-        raise InputError(f"{path}: unreadable bank base reference") from None
-    return target if target.is_absolute() else (Path(folder) / target).resolve()
+    return read_reference(path, base=folder, what="bank base reference")[0]
 
 
 def write_base(out: Path, base: Path, digest: str) -> Path:
     """``OUT/bank/_base.json``: the bank of ``out`` grew from the bank of ``base`` (whose resolved digest is ``digest``)."""
-    import os
-
+    from ss3dctl.engine.refs import reference
     from ss3dctl.engine.shards import atomic_write_json
 
     path = Path(out) / "bank" / BASE_FILE
-    atomic_write_json(path, {"dataset": os.path.relpath(Path(base).resolve(), Path(out).resolve()), "digest": digest})
+    atomic_write_json(path, reference(base, out, digest))
     return path
 
 
@@ -252,20 +245,18 @@ def bank_chain(bank_dir: Path) -> list[Path]:
 def chain_digest(chain: list[Path], rehash: bool = True) -> str:
     """The content digest of a bank chain (oldest first): every level's manifest verified (``rehash=False``:
     its listing only, trusting its sha256s, for check-run, which compares files with manifests itself)
-    and each level's recorded base digest checked against the levels below it; a mismatch is a StaleBaseError."""
-    import json
-
-    from ss3dctl.errors import StaleBaseError
+    and each level's recorded base digest checked against the levels below it; a mismatch (or none recorded) is a StaleReferenceError (ss3dctl.engine.refs)."""
     from ss3dctl.engine.pipeline import json_digest
+    from ss3dctl.engine.refs import check_digest, read_reference
     from ss3dctl.engine.shards import verify_folder
 
     digest = None
     for k, folder in enumerate(chain):
         verified = verify_folder(folder, rehash=rehash)
         if k:
-            recorded = json.loads((folder / "bank" / BASE_FILE).read_text()).get("digest")
-            if recorded != digest:
-                raise StaleBaseError(f"{folder}: its base bank {chain[k - 1]} changed since this bank was made from it (rerun the step that made {folder})")
+            path = folder / "bank" / BASE_FILE
+            recorded = read_reference(path, base=folder, what="bank base reference")[1]
+            check_digest(path, recorded, digest, chain[k - 1], f"rerun the step that made {folder}")
         digest = json_digest([digest, verified.table_digest("bank", "retired")])
     return digest
 
@@ -273,15 +264,9 @@ def chain_digest(chain: list[Path], rehash: bool = True) -> str:
 def changed_base(bank_dir: Path) -> str | None:
     """check-run's test of ``bank_dir``'s recorded base digests, without rehashing: the problem line, or
     None when they hold (or a manifest is unreadable: check-run reports that on its own)."""
-    from ss3dctl.errors import InputError, StaleBaseError
+    from ss3dctl.engine.refs import stale_line
 
-    try:
-        chain_digest(bank_chain(bank_dir), rehash=False)
-    except StaleBaseError as exc:
-        return str(exc)
-    except InputError:
-        return None
-    return None
+    return stale_line(lambda: chain_digest(bank_chain(bank_dir), rehash=False))
 
 
 def resolve_bank(bank_dir: Path, scene_files=None, shard_ids: list[list[str]] | None = None, verify: bool = True) -> ResolvedBank:

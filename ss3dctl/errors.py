@@ -30,6 +30,11 @@ class StepOrderError(SS3DError):
     """A step was run before the step whose output it needs."""
 
 
+def one_line(text) -> str:
+    """``text`` with its line breaks escaped: a message naming a file whose name holds a newline stays one line."""
+    return str(text).replace("\r", "\\r").replace("\n", "\\n")
+
+
 def read_text_file(path, what: str, error: type[SS3DError] = InputError) -> str:
     """The text of ``path``; a missing or unreadable file is one ``error`` line naming it as ``what``."""
     from pathlib import Path

@@ -288,7 +288,20 @@ def _yaw_disagrees(root: Path) -> str:
     return "disagrees with 'quat_wxyz'"
 
 
+def _category_name(root: Path) -> str:
+    path = _second_label(root)
+    _edit_json(path, lambda d: d["cuboids"][2].update(category="BOX TRUCK\nCar 0 0"))  # would split a KITTI label line
+    return f"{path.name}: cuboid 2: category 'BOX TRUCK\\nCar 0 0' is not a valid name"
+
+
+def _log_name(root: Path) -> str:
+    (root / SINGLE).rename(root / f"{SINGLE} copy")
+    return f"{SINGLE} copy/lidar/"
+
+
 BAD_INPUTS = {
+    "category-name": _category_name,
+    "log-folder-name": _log_name,
     "missing-field": _missing_field,
     "missing-yaw": _missing_yaw,
     "pose-not-rigid": _not_rigid,

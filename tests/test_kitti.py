@@ -364,7 +364,33 @@ def _negative_size(root: Path, frame: str) -> str:
     return f"{frame}.txt:1"
 
 
+def _renamed(root: Path, frame: str, new: str) -> None:
+    for sub, ext in (("velodyne", "bin"), ("label_2", "txt"), ("calib", "txt")):
+        (root / "training" / sub / f"{frame}.{ext}").rename(root / "training" / sub / f"{new}.{ext}")
+
+
+def _space_in_name(root: Path, frame: str) -> str:
+    _renamed(root, frame, f"{frame} x")
+    return f"velodyne/{frame} x.bin: file name (the scene id) '{frame} x'"
+
+
+def _newline_in_name(root: Path, frame: str) -> str:
+    _renamed(root, frame, f"{frame}\nx")
+    return f"velodyne/{frame}\\nx.bin: file name (the scene id) '{frame}\\nx'"  # escaped: the message stays one line
+
+
+def _label_name(root: Path, frame: str) -> str:
+    path = root / "training/label_2" / f"{frame}.txt"
+    lines = path.read_text().splitlines()
+    lines[0] = "Car/../x " + lines[0].split(" ", 1)[1]
+    path.write_text("\n".join(lines) + "\n")
+    return f"{frame}.txt:1: label 'Car/../x'"
+
+
 BAD_INPUTS = {
+    "name-with-space": (_space_in_name, "is not a valid name"),
+    "name-with-newline": (_newline_in_name, "is not a valid name"),
+    "label-name": (_label_name, "is not a valid name"),
     "bin-size": (_corrupt_bin_size, "not a multiple of 16"),
     "label-14-fields": (_corrupt_label_fields, "14 fields"),
     "missing-calib": (_remove_calib, "no such calib file"),

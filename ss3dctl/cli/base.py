@@ -20,7 +20,9 @@ class StepFailed(click.ClickException):
     exit_code = 2
 
     def show(self, file=None) -> None:
-        click.echo(f"error: {self.format_message()}", err=True)
+        from ss3dctl.errors import one_line
+
+        click.echo(f"error: {one_line(self.format_message())}", err=True)
 
 
 def reports_errors(fn):

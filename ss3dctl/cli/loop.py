@@ -302,11 +302,12 @@ def stream(sparse, val, out, initial, batch_size, memory, rounds, initial_rounds
 @reports_errors
 def check_run_cmd(run_dir):
     """Verify a run: manifests and checksums, every file's schema, JSON files, checkpoints, a bank that only grows."""
+    from ss3dctl.errors import one_line
     from ss3dctl.run.checks import check_run
 
     result = check_run(run_dir)
     for problem in result["problems"]:
-        click.echo(f"problem: {problem}", err=True)
+        click.echo(f"problem: {one_line(problem)}", err=True)
     if result["problems"]:
         raise StepFailed(f"{run_dir}: {len(result['problems'])} problem(s) found")
     click.echo(f"run {run_dir} is sound: {result['parquet_files']} Parquet files, {result['manifests']} manifests, "

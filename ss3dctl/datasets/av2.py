@@ -52,7 +52,7 @@ from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, json_digest, run_step
 from ss3dctl.tables.boxes import Boxes, boxes_to_table, check_box_values, make_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, check_scene_points
-from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, validate_values
+from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, check_name, validate_values
 from ss3dctl.engine.shards import sha256_file, shard_name
 from ss3dctl.tracking import rigid_problem
 
@@ -202,6 +202,7 @@ def read_cuboids(path: Path, log_id: str | None = None, timestamp_ns: int | None
             raise InputError(f"{where}: 'num_interior_pts' is not a count")
         if not isinstance(cuboid["category"], str) or not isinstance(cuboid["track_uuid"], str):
             raise InputError(f"{where}: 'category' and 'track_uuid' must be strings")
+        check_name(cuboid["category"], "category", where)  # kept as the label of other classes: one rule for labels
         cats.append(cuboid["category"])
         tracks.append(cuboid["track_uuid"])
         boxes.append([*centre, *lwh, wrap_angle(_yaw(cuboid, where))])
@@ -255,6 +256,10 @@ class _FrameTask:
     cuboids: Cuboids
 
 
+def scene_id_of(log_id: str, timestamp_ns: int) -> str:
+    return f"{log_id}_{timestamp_ns}"
+
+
 def _prepare_tasks(logs: Sequence[Path]) -> list[_FrameTask]:
     """Check every label and pose file of every log before anything is written."""
     tasks = []
@@ -266,6 +271,7 @@ def _prepare_tasks(logs: Sequence[Path]) -> list[_FrameTask]:
         poses = read_poses(log / "poses.json")
         for position, ts in enumerate(stamps):
             sweep = log / "lidar" / f"{ts}.bin"
+            check_name(scene_id_of(log.name, ts), "scene id (log folder and timestamp)", sweep)
             check_point_file(sweep)
             label = log / "labels" / f"{ts}.json"
             if ts not in labelled:
@@ -303,7 +309,7 @@ def frame_boxes(scene_id: str, cuboids: Cuboids, points: np.ndarray) -> Boxes:
 def _load_frame(task: _FrameTask) -> tuple[Scene, Boxes]:
     """One sweep in, its scene and boxes out (pure: reads only the task's files)."""
     points = read_sweep(Path(task.sweep_path))
-    scene_id = f"{task.log_id}_{task.timestamp_ns}"
+    scene_id = scene_id_of(task.log_id, task.timestamp_ns)
     boxes = frame_boxes(scene_id, task.cuboids, points)
     check_box_values(boxes, task.label_path)
     validate_values(boxes_to_table(boxes), "boxes", task.label_path)  # row i is cuboid i of the file

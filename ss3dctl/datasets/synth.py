@@ -81,7 +81,7 @@ from ss3dctl.geometry.boxes import wrap_angle
 from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
 from ss3dctl.engine.shards import shard_name, write_parquet
 from ss3dctl.tables.boxes import Boxes, boxes_to_table, concat_boxes, make_boxes
-from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH
+from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, check_name
 from ss3dctl.tables.scenes import Scene, scenes_to_table
 
 __all__ = [
@@ -180,7 +180,7 @@ def _render(config: SynthConfig, street: _Street, j: int, f: int, scene_index: i
         clutter = Shape(np.concatenate([s.kinds for s in parts]), np.concatenate([s.params for s in parts]),
                         np.concatenate([s.intensity for s in parts]))
     res = _scan_shapes(placed, boxes_a, clutter, config, rng, street.stripes, ego)
-    scene_id = f"synth-{int(config.seed)}-{int(scene_index):06d}"
+    scene_id = check_name(f"synth-{int(config.seed)}-{int(scene_index):06d}", "scene id", STEP)  # valid by construction; one rule checks it
     scene = Scene(
         scene_id=scene_id,
         points=res.points,

@@ -9,10 +9,11 @@ from typing import Sequence
 
 import numpy as np
 
-from ss3dctl.errors import InputError
+from ss3dctl.errors import InputError, read_text_file
 from ss3dctl.eval.ap import EvalConfig, EvalInputError, FrameBoxes, evaluate
 from ss3dctl.kitti.format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty, read_kitti_objects
 from ss3dctl.engine.shards import has_table, read_table, verify_folder
+from ss3dctl.tables.common import check_name
 
 __all__ = ["evaluate_dataset", "evaluate_kitti_dirs", "frames_from_tables", "ground_truth_table", "read_kitti_label_dir"]
 
@@ -147,7 +148,7 @@ def read_kitti_label_dir(label_dir, split_ids: Sequence | None = None, with_scor
     d = Path(label_dir)
     if not d.is_dir():
         raise EvalInputError(f"{d}: not a directory")
-    ids = sorted(p.stem for p in d.glob("*.txt")) if split_ids is None else [_split_id(s) for s in split_ids]
+    ids = sorted(p.stem for p in d.glob("*.txt")) if split_ids is None else [check_name(_split_id(s), "frame id", d, EvalInputError) for s in split_ids]
     frames = []
     for sid in ids:
         path = d / f"{sid}.txt"
@@ -195,10 +196,9 @@ def evaluate_kitti_dirs(label_dir: Path, result_dir: Path, split: Path | None = 
             raise InputError(f"{folder}: no such folder")
     ids = None
     if split is not None:
-        try:
-            ids = [line.strip() for line in Path(split).read_text().splitlines() if line.strip()]
-        except FileNotFoundError:
-            raise InputError(f"{split}: no such split file") from None
+        text = read_text_file(split, "split file")
+        # An id names the files <id>.txt under --gt and --pred: the name rule keeps it there ('../x' is refused).
+        ids = [check_name(line.strip(), "frame id", f"{split}:{n}") for n, line in enumerate(text.splitlines(), 1) if line.strip()]
     if ids is None:
         ids = sorted(p.stem for p in label_dir.glob("*.txt"))
     try:

@@ -24,6 +24,7 @@ from typing import Mapping
 import numpy as np
 
 from ss3dctl.errors import InputError, read_text_file
+from ss3dctl.tables.common import check_name
 
 __all__ = [
     "DONT_CARE",
@@ -320,7 +321,7 @@ def read_kitti_objects(path: Path, with_score: bool = False, ignore_extra: bool 
         if len(fields) != want and not (ignore_extra and len(fields) == LABEL_FIELDS + 1):
             raise KittiFormatError(f"{where}: expected {want} columns ({_FIELD_NAMES}{' score' if with_score else ''}), "
                                    f"got {len(fields)} fields")
-        name = fields[0]
+        name = check_name(fields[0], "label", where, KittiFormatError)  # a safe word of a label line (tables.common.NAME_RULE)
         try:
             values = [float(v) for v in fields[1:want]]
         except ValueError:

@@ -32,7 +32,7 @@ from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, json_digest, run_step
 from ss3dctl.tables.boxes import Boxes, check_box_values, concat_boxes, boxes_to_table, make_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, check_scene_points, scenes_to_table
-from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, validate_values
+from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, check_name, validate_values
 from ss3dctl.engine.shards import sha256_file, shard_name, write_parquet
 
 __all__ = [
@@ -181,10 +181,10 @@ def frame_ids(velodyne_dir: Path, split: Path | None = None) -> list[str]:
     """Frame ids: every ``*.bin`` in ``velodyne_dir`` (sorted), or those listed in ``split`` (file order)."""
     velodyne_dir = Path(velodyne_dir)
     if split is None:
-        ids = sorted(p.stem for p in velodyne_dir.glob("*.bin"))
-        if not ids:
+        files = sorted(velodyne_dir.glob("*.bin"))
+        if not files:
             raise InputError(f"{velodyne_dir}: no .bin point cloud files")
-        return ids
+        return [check_name(p.stem, "file name (the scene id)", p) for p in files]  # one rule for every id (tables.common.NAME_RULE)
     split = Path(split)
     text = read_text_file(split, "split file", InputError)
     ids: list[str] = []
@@ -195,8 +195,7 @@ def frame_ids(velodyne_dir: Path, split: Path | None = None) -> list[str]:
             continue
         if frame.endswith(".bin"):
             frame = frame[:-4]
-        if len(frame.split()) != 1 or "/" in frame or "\\" in frame or frame in (".", ".."):
-            raise InputError(f"{split}:{lineno}: '{frame}' is not a frame id")
+        check_name(frame, "frame id", f"{split}:{lineno}")
         if frame in seen:
             raise InputError(f"{split}:{lineno}: frame '{frame}' already listed on line {seen[frame]}")
         if not (velodyne_dir / f"{frame}.bin").is_file():

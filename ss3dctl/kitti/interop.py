@@ -59,6 +59,7 @@ import numpy as np
 from ss3dctl.errors import ConfigError, InputError, read_text_file
 from ss3dctl.kitti.fields import DEFAULT_CALIB, IMAGE_SIZE, KittiFields, computed_fields, difficulty_of
 from ss3dctl.tables.boxes import Boxes
+from ss3dctl.tables.common import check_name
 
 __all__ = ["DEFAULT_CALIB", "IMAGE_SIZE", "EMPTY_SCENE_LINE", "ExportConfig", "export_kitti", "kitti_lines",
            "scene_label_lines", "import_kitti_predictions"]
@@ -70,6 +71,7 @@ DONT_CARE = "DontCare"
 EMPTY_SCENE_LINE = "DontCare -1 -1 -10 0.00 0.00 0.00 0.00 -1 -1 -1 -1000 -1000 -1000 -10"
 
 _KITTI_ID = re.compile(r"^\d{6}$")
+_COMMENT = re.compile(r"(?:^|\s)#")  # a '#' that starts a word: composed scene ids hold '#' ("<id>#k")
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,9 @@ def _as_written(values) -> np.ndarray:
 
 def _line(label, truncation, occlusion, alpha, bbox, cam, score=None) -> str:
     x, y, z, h, w, l, ry = cam
+    # Every table reader already refused a label breaking the name rule; checked again where it becomes
+    # text, so no caller can write a label holding a newline (an injected line) or a space (a shifted field).
+    check_name(label, "label", "KITTI label line")
     fields = [label, f"{truncation:.2f}", str(int(occlusion)), f"{alpha:.2f}", *(f"{v:.2f}" for v in bbox),
               f"{h:.2f}", f"{w:.2f}", f"{l:.2f}", f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{ry:.2f}"]
     if score is not None:
@@ -213,7 +218,7 @@ def read_split_file(path: Path, scene_ids: list[str]) -> dict[str, str]:
     known = set(scene_ids)
     split_of: dict[str, str] = {}
     for lineno, line in enumerate(text.splitlines(), 1):
-        parts = line.split("#", 1)[0].split()
+        parts = _COMMENT.split(line, 1)[0].split()
         if not parts:
             continue
         where = f"{path}:{lineno}"
@@ -270,7 +275,7 @@ def read_id_map(path: Path | None) -> dict[str, str]:
         parts = line.split()
         if len(parts) != 2:
             raise InputError(f"{path}:{lineno}: expected '<kitti id> <scene id>'")
-        mapping[parts[0]] = parts[1]
+        mapping[check_name(parts[0], "KITTI id", f"{path}:{lineno}")] = check_name(parts[1], "scene id", f"{path}:{lineno}")
     return mapping
 
 

@@ -54,6 +54,7 @@ RULES = TableRules(
     key=("scene_id", "box_index"),
     row_label=("scene_id", "scene"),
     dont_care_exempt=True,
+    names=("scene_id", "label"),  # any label (KITTI's Van, DontCare, ...), but one that is a safe word of a label_2 line
 )
 
 KEY = RULES.key

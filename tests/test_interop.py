@@ -6,7 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
+from ss3dctl.cli import main
 from ss3dctl.tables.dataset import iter_scenes, read_boxes
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import scene_augment
@@ -131,11 +133,64 @@ def test_import_refuses_scores_that_are_not_probabilities(tmp_path, toy_data_dir
     (tmp_path / "map.txt").write_text("000000 toy-0000\n")
     for score in ("2.5", "-0.1"):  # (a NaN score is refused by the result-file parser itself)
         (tmp_path / "results" / "000000.txt").write_text(line.format("0.9") + line.format(score))
-        with pytest.raises(InputError, match=r"000000.txt: object 2 has score .* not a probability"):
+        with pytest.raises(InputError, match=r"000000.txt:2: score .* is not a probability"):
             import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", id_map=tmp_path / "map.txt")
         assert not (tmp_path / "pred").exists()
     (tmp_path / "results" / "000000.txt").write_text(line.format("0.9") + line.format("1.0"))
     import_kitti_predictions(tmp_path / "results", toy_data_dir, tmp_path / "pred", id_map=tmp_path / "map.txt")
+
+
+@pytest.mark.parametrize("field, value, problem", [(13, "1e30", "box x is 1e+30 (not in [-1000, 1000] m)"),  # camera z: LiDAR x
+                                                     (11, "-2e3", "box y is 2000 (not in [-1000, 1000] m)"),
+                                                     (8, "2e3", "box dz is 2000 (not in (0, 1000] m)")])
+def test_import_refuses_a_box_outside_the_predictions_ranges(tmp_path, toy_data_dir, field, value, problem):
+    """x = 1e30 imports today with exit 0 and every later reader refuses the output: refuse it here, naming the line."""
+    (tmp_path / "results").mkdir()
+    good = "Car 0 0 0 0 0 10 10 1.5 1.6 3.9 1 1 10 0.1 0.9"
+    fields = good.split()
+    fields[field] = value
+    (tmp_path / "results" / "000000.txt").write_text(f"{good}\n\n{' '.join(fields)}\n")
+    (tmp_path / "map.txt").write_text("000000 toy-0000\n")
+    r = CliRunner().invoke(main, ["-q", "import-predictions", "kitti", str(tmp_path / "results"), "--dataset", str(toy_data_dir),
+                                  "--out", str(tmp_path / "pred"), "--id-map", str(tmp_path / "map.txt")])
+    assert r.exit_code == 2 and r.stderr.strip().splitlines() == [f"error: {tmp_path}/results/000000.txt:3: {problem} in the LiDAR frame "
+                                                                  "(the predictions table's range)"], r.output
+    assert not (tmp_path / "pred").exists()
+
+
+def test_import_refuses_more_detections_per_scene_than_the_cap(tmp_path, toy_data_dir):
+    """Over --max-per-scene the file is refused (not cut to its top-scoring boxes), before it is parsed."""
+    from ss3dctl.steps.import_predictions import ImportConfig
+
+    (tmp_path / "results").mkdir()
+    line = "Car 0 0 0 0 0 10 10 1.5 1.6 3.9 1 1 {} 0.1 0.5\n"
+    (tmp_path / "results" / "000000.txt").write_text("".join(line.format(5 + i) for i in range(6)))
+    (tmp_path / "map.txt").write_text("000000 toy-0000\n")
+    args = (tmp_path / "results", toy_data_dir, tmp_path / "pred")
+    with pytest.raises(InputError, match=r"000000.txt:6: more than 5 detections for scene 'toy-0000' \(--max-per-scene\)"):
+        import_kitti_predictions(*args, id_map=tmp_path / "map.txt", config=ImportConfig(max_per_scene=5))
+    assert not (tmp_path / "pred").exists()
+    summary = import_kitti_predictions(*args, id_map=tmp_path / "map.txt", config=ImportConfig(max_per_scene=6))
+    assert summary["boxes"]["Car"] == 6
+    assert ImportConfig().max_per_scene == 500
+
+
+def test_a_million_line_result_file_is_refused_without_parsing_it(tmp_path, toy_data_dir, monkeypatch):
+    """Parsed, a million lines took about 1.2 GB: the cap is checked on the streamed file, and the parser is never called."""
+    import ss3dctl.kitti.format as kitti_format
+
+    def parse(*args, **kwargs):
+        raise AssertionError("the result file was parsed")
+
+    monkeypatch.setattr(kitti_format, "read_kitti_objects", parse)
+    (tmp_path / "results").mkdir()
+    line = b"Car 0 0 0 0 0 10 10 1.5 1.6 3.9 1 1 10 0.1 0.5\n"
+    (tmp_path / "results" / "000000.txt").write_bytes(line * 1_000_000)  # 48 MB
+    (tmp_path / "map.txt").write_text("000000 toy-0000\n")
+    r = CliRunner().invoke(main, ["-q", "import-predictions", "kitti", str(tmp_path / "results"), "--dataset", str(toy_data_dir),
+                                  "--out", str(tmp_path / "pred"), "--id-map", str(tmp_path / "map.txt")])
+    assert r.exit_code == 2 and len(r.stderr.splitlines()) == 1 and "000000.txt:501: more than 500 detections" in r.stderr, r.output
+    assert not (tmp_path / "pred").exists()
 
 
 def test_kitti_fields_of_boxes_without_a_camera():

@@ -167,6 +167,9 @@ def export_kitti_cmd(dataset, out, table, augment_seed, allow_x_flip, split_file
     print_summary(summary, ["splits", "boxes", "outside_camera", "empty_scenes", "difficulty_differs_from_table", "ids"])
 
 
+_IMPORT = "ss3dctl.steps.import_predictions:ImportConfig"  # import-predictions' defaults
+
+
 @main.group("import-predictions", context_settings=CONTEXT)
 def import_predictions() -> None:
     """Turn another detector's results into the predictions table."""
@@ -181,15 +184,18 @@ def import_predictions() -> None:
 @click.option("--augment-seed", type=int, default=None, help="Results are on A(P) exported with this seed.")
 @click.option("--id-map", type=click.Path(path_type=Path), help="scene_ids.txt written by export kitti.")
 @click.option("--allow-x-flip", is_flag=True, help="The export used --allow-x-flip.")
+@click.option("--max-per-scene", type=click.IntRange(1), default=ConfigDefault(_IMPORT, "max_per_scene"), show_default=True,
+              help="Refuse a result file with more detections than this.")
 @quiet_option
 @reports_errors
 @engine_options
-def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map, allow_x_flip, executor, force):
+def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map, allow_x_flip, max_per_scene, executor, force):
     """Import KITTI-format result files (OpenPCDet output: 15 label columns + score)."""
-    from ss3dctl.steps.import_predictions import import_kitti_predictions
+    from ss3dctl.steps.import_predictions import ImportConfig, import_kitti_predictions
 
     summary = import_kitti_predictions(result_dir, dataset, out, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map,
-                                       forward_only=not allow_x_flip, executor=executor, force=force)
+                                       forward_only=not allow_x_flip, executor=executor, force=force,
+                                       config=ImportConfig(max_per_scene=max_per_scene))
     if not finished(summary):
         return
     click.echo(f"imported {summary['files']} result files into {out}/predictions")

@@ -17,6 +17,7 @@ naming the file and line.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
@@ -294,6 +295,7 @@ class KittiLabels:
     bbox_2d: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # x1, y1, x2, y2 pixels
     boxes_cam: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # x, y, z, h, w, l, ry
     scores: np.ndarray | None = None  # result files only (the 16th column)
+    lines: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # each row's line number in the file (from 1)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -301,6 +303,27 @@ class KittiLabels:
     @property
     def dont_care(self) -> np.ndarray:
         return np.array([n.lower() == DONT_CARE.lower() for n in self.names], dtype=bool)
+
+
+_LINE_BREAKS = re.compile(rb"[\r\x0b\x0c\x1c\x1d\x1e]|\xc2\x85|\xe2\x80[\xa8\xa9]")
+
+
+def line_beyond(path: Path, limit: int) -> int | None:
+    """The number of the line holding object ``limit + 1`` of a KITTI text file (non-blank lines), or
+    None when it holds at most ``limit``: streamed, so a file of a million lines is refused before it
+    is parsed (parsed, such a file takes about a gigabyte)."""
+    count = 0
+    try:
+        with open(path, "rb") as fh:
+            for lineno, line in enumerate(fh, 1):
+                count += sum(1 for part in _LINE_BREAKS.split(line) if part.strip())  # the breaks str.splitlines knows
+                if count > limit:
+                    return lineno
+    except FileNotFoundError:
+        raise KittiFormatError(f"{path}: no such label file") from None
+    except OSError as exc:
+        raise KittiFormatError(f"{path}: unreadable label file ({type(exc).__name__})") from None
+    return None
 
 
 def read_kitti_objects(path: Path, with_score: bool = False, ignore_extra: bool = False) -> KittiLabels:
@@ -313,6 +336,7 @@ def read_kitti_objects(path: Path, with_score: bool = False, ignore_extra: bool 
     want = LABEL_FIELDS + 1 if with_score else LABEL_FIELDS
     names: list[str] = []
     rows: list[list[float]] = []
+    linenos: list[int] = []
     for lineno, line in enumerate(text.splitlines(), 1):
         fields = line.split()
         if not fields:
@@ -339,6 +363,7 @@ def read_kitti_objects(path: Path, with_score: bool = False, ignore_extra: bool 
                 raise KittiFormatError(f"{where}: {name} box has non-positive size (h={h:g}, w={w:g}, l={l:g})")
         names.append(name)
         rows.append(values)
+        linenos.append(lineno)
     if not rows:
         return KittiLabels(scores=np.zeros(0) if with_score else None)
     v = np.asarray(rows, dtype=np.float64)
@@ -350,6 +375,7 @@ def read_kitti_objects(path: Path, with_score: bool = False, ignore_extra: bool 
         bbox_2d=v[:, 3:7],
         boxes_cam=np.concatenate([v[:, 10:13], v[:, 7:10], v[:, 13:14]], axis=1),
         scores=v[:, 14] if with_score else None,
+        lines=np.asarray(linenos, np.int64),
     )
 
 

@@ -292,10 +292,10 @@ def export_kitti(dataset: Path, out_root: Path, config: ExportConfig = ExportCon
 
 def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
                              augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True,
-                             executor=None, force: bool = False) -> dict:
+                             executor=None, force: bool = False, config=None) -> dict:
     """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards
     (:mod:`ss3dctl.steps.import_predictions`)."""
-    from ss3dctl.steps.import_predictions import import_kitti_predictions as run
+    from ss3dctl.steps.import_predictions import ImportConfig, import_kitti_predictions as run
 
     return run(result_dir, dataset, out_dir, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map,
-               forward_only=forward_only, executor=executor, force=force)
+               forward_only=forward_only, executor=executor, force=force, config=config or ImportConfig())

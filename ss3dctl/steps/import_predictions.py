@@ -8,7 +8,13 @@ model id, augment seed, x-flip); a rerun reuses only shards whose fingerprint ma
 without a result file get no rows. Results are read with the one KITTI parser
 (:func:`ss3dctl.kitti.format.read_kitti_objects`), converted to LiDAR boxes with each
 scene's calib (or :data:`ss3dctl.kitti.interop.DEFAULT_CALIB`), classes other than Car, Pedestrian and
-Cyclist are dropped and counted, and a score outside [0, 1] is refused. With ``augment_seed`` the
+Cyclist are dropped and counted. A result line is refused (one line naming the file and the line,
+nothing written) when its score lies outside [0, 1] or its box, in the LiDAR frame, breaks the value
+rules of the ``predictions`` table (coordinates within 1000 m, sizes > 0, ...), so every reader of the
+output accepts it. A file with more than ``ImportConfig.max_per_scene`` detections is refused before it
+is parsed (``--max-per-scene``): rather than silently keeping the top-scoring ones, which would change
+what break-background deletes at a low threshold, the user raises the cap or filters the results
+(a million lines would otherwise take over a gigabyte to parse). With ``augment_seed`` the
 results are on A(P) (``export kitti --augment-seed``) and each box is stored twice: ``augmented``
 as detected and ``original`` mapped back by A's inverse.
 """
@@ -16,11 +22,12 @@ as detected and ``original`` mapped back by A's inverse.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.errors import InputError
+from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.kitti.interop import DEFAULT_CALIB, read_id_map
 from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
@@ -31,14 +38,29 @@ STEP = "import-predictions"
 PASS_ID = "external"
 
 
+@dataclass(frozen=True)
+class ImportConfig:
+    """Settings of ``import-predictions`` beyond the run's identity (round, model, augmentation)."""
+
+    # OpenPCDet's KITTI configs keep at most 500 boxes a frame after NMS (NMS_POST_MAXSIZE); our own
+    # predict keeps 100. A file beyond that is a detector run without NMS or a broken export.
+    max_per_scene: int = 500
+
+    def validate(self) -> None:
+        if int(self.max_per_scene) < 1:
+            raise ConfigError(f"--max-per-scene must be >= 1, got {self.max_per_scene}")
+
+
 class ImportPredictionsStep(PipelineStep):
     """Shard ``i``: the predictions of the scenes of scenes shard ``i`` (module docstring)."""
 
     name = STEP
 
     def __init__(self, result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
-                 augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True):
+                 augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True,
+                 config: ImportConfig = ImportConfig()):
         super().__init__([out_dir])
+        self.config = config
         self.result_dir, self.dataset, self.id_map = Path(result_dir), Path(dataset), id_map
         self.round, self.augment_seed, self.forward_only = int(round_), augment_seed, bool(forward_only)
         self.model_id = model_id or f"external:{self.result_dir.name}"
@@ -71,7 +93,8 @@ class ImportPredictionsStep(PipelineStep):
         self.input_files = {str(p.resolve()): sha256_file(p) for p in files.values()}
 
     def settings(self) -> dict:
-        return {"round": self.round, "model_id": self.model_id, "augment_seed": self.augment_seed, "forward_only": self.forward_only}
+        return {"round": self.round, "model_id": self.model_id, "augment_seed": self.augment_seed, "forward_only": self.forward_only,
+                "max_per_scene": int(self.config.max_per_scene)}
 
     def tasks(self) -> list[Task]:
         out = []
@@ -83,7 +106,7 @@ class ImportPredictionsStep(PipelineStep):
         return out
 
     def run_shard(self, task: Task) -> dict:
-        from ss3dctl.kitti.format import Calib, camera_to_lidar_boxes, read_kitti_objects
+        from ss3dctl.kitti.format import Calib, camera_to_lidar_boxes, line_beyond, read_kitti_objects
         from ss3dctl.geometry.augment import scene_augment
         from ss3dctl.tables.predictions import predictions_to_table
 
@@ -92,18 +115,23 @@ class ImportPredictionsStep(PipelineStep):
         rows = {k: [] for k in ("scene_id", "label", "boxes", "score", "frame", "augment")}
         counts = {"files": len(task.payload), "boxes": {c: 0 for c in CLASSES}, "dropped_other_classes": 0}
         for sid, result in task.payload:
+            beyond = line_beyond(Path(result), self.config.max_per_scene)
+            if beyond is not None:
+                raise InputError(f"{result}:{beyond}: more than {self.config.max_per_scene} detections for scene '{sid}' "
+                                 "(--max-per-scene); raise it, or keep each scene's top-scoring boxes before importing")
             objects = read_kitti_objects(Path(result), with_score=True)
             labels, cam, scores = objects.names, objects.boxes_cam, objects.scores.astype(np.float32)
             bad = ~((scores >= 0) & (scores <= 1))  # NaN too; every later reader refuses such scores
             if bad.any():
-                raise InputError(f"{result}: object {int(np.argmax(bad)) + 1} has score {scores[bad][0]:g}, "
-                                 "not a probability in [0, 1] (apply a sigmoid to logits before importing)")
+                raise InputError(f"{result}:{objects.lines[bad][0]}: score {scores[bad][0]:g} is not a probability in [0, 1] "
+                                 "(apply a sigmoid to logits before importing)")
             keep = np.array([lbl in CLASSES for lbl in labels], dtype=bool)
             counts["dropped_other_classes"] += int((~keep).sum())
             labels = [lbl for lbl, k in zip(labels, keep) if k]
-            cam, scores = cam[keep], scores[keep]
+            cam, scores, lines = cam[keep], scores[keep], objects.lines[keep]
             calib = Calib.from_dict(json.loads(calib_of[sid]) if calib_of.get(sid) else DEFAULT_CALIB)
             boxes = camera_to_lidar_boxes(cam, calib) if len(cam) else np.zeros((0, 7))
+            check_box_ranges(boxes, lines, result)
             for lbl in labels:
                 counts["boxes"][lbl] += 1
             frames = [("original", boxes, None)]
@@ -135,10 +163,25 @@ class ImportPredictionsStep(PipelineStep):
         return {"predict": {"model_id": self.model_id, "pass_id": PASS_ID, "augment_seed": self.augment_seed}}
 
 
+def check_box_ranges(boxes: np.ndarray, lines: np.ndarray, result) -> None:
+    """Refuse (one InputError naming ``result`` and the line) a LiDAR box outside the value ranges of
+    the predictions table (tables.predictions.RULES), the ones every reader of the output applies."""
+    from ss3dctl.tables.common import BOX_COLUMNS, out_of_range
+    from ss3dctl.tables.predictions import RULES
+
+    for j, column in enumerate(BOX_COLUMNS):
+        ok = RULES.ranges[column].holds(boxes[:, j])
+        if not ok.all():
+            row = int(np.argmin(ok))
+            raise InputError(f"{result}:{lines[row]}: box {out_of_range(column, boxes[row, j], RULES.ranges[column])} "
+                             "in the LiDAR frame (the predictions table's range)")
+
+
 def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
                              augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True,
-                             executor: ExecutorConfig | None = None, force: bool = False) -> dict:
+                             executor: ExecutorConfig | None = None, force: bool = False, config: ImportConfig = ImportConfig()) -> dict:
     """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards; returns the summary."""
+    config.validate()
     step = ImportPredictionsStep(result_dir, dataset, out_dir, round_=round_, model_id=model_id, augment_seed=augment_seed,
-                                 id_map=id_map, forward_only=forward_only)
+                                 id_map=id_map, forward_only=forward_only, config=config)
     return run_step(step, executor or ExecutorConfig(), force=force)

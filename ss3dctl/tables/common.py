@@ -453,9 +453,13 @@ def _check_ranges(table: pa.Table, rules: TableRules, where: str, present: set) 
         if not ok.all():
             row, j = np.unravel_index(int(np.argmin(ok)), ok.shape)
             name = column if values.shape[1] == 1 else f"{column}[{j}]"
-            value = values[row, j]
-            detail = "" if not np.isfinite(value) else f" (not {allowed.text})"  # "dx is NaN" says it all
-            raise SchemaError(_at(table, rules, where, int(row), f"{name} is {_value_text(value)}{detail}"))
+            raise SchemaError(_at(table, rules, where, int(row), out_of_range(name, values[row, j], allowed)))
+
+
+def out_of_range(name: str, value, allowed: Range) -> str:
+    """What is wrong with a value outside ``allowed``: ``x is 1e+30 (not in [-1000, 1000] m)``, ``dx is NaN``."""
+    detail = "" if not np.isfinite(value) else f" (not {allowed.text})"  # "dx is NaN" says it all
+    return f"{name} is {_value_text(value)}{detail}"
 
 
 _POINT_AXES = ("x", "y", "z", "intensity")

@@ -58,6 +58,20 @@ def reports_errors(fn):
     return wrapper
 
 
+class FiniteFloatRange(click.FloatRange):
+    """click's FloatRange, refusing NaN and infinity too (NaN passes every comparison of FloatRange)."""
+
+    name = "finite float range"
+
+    def convert(self, value, param, ctx):
+        import math
+
+        value = super().convert(value, param, ctx)
+        if not math.isfinite(value):
+            self.fail(f"{value} is not a finite number.", param, ctx)
+        return value
+
+
 class ConfigDefault:
     """A click default read from a library config (a dataclass, or a typed instance of one) when
     click needs it, so the library stays the one place for each default and ``ss3dctl --help``

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import click
 
-from ss3dctl.cli.base import CONTEXT, ConfigDefault, StepFailed, _SAMPLING, engine_options, finished, main, print_summary, quiet_option, reports_errors
+from ss3dctl.cli.base import (CONTEXT, ConfigDefault, FiniteFloatRange, StepFailed, _SAMPLING, engine_options, finished, main, print_summary,
+                              quiet_option, reports_errors)
 
 
 # ------------------------------------------------------------------ the loop
@@ -55,14 +56,14 @@ def guard_options(fn):
         return fn(*args, **kwargs)
 
     for c in reversed(_CLASS_NAMES):
-        wrapper = click.option(f"--min-teacher-recall-{c.lower()}", names[c], type=click.FloatRange(0, 1), default=ConfigDefault(_GUARDS, "min_teacher_recall", key=c),
+        wrapper = click.option(f"--min-teacher-recall-{c.lower()}", names[c], type=FiniteFloatRange(0, 1), default=ConfigDefault(_GUARDS, "min_teacher_recall", key=c),
                                show_default=True, help=f"Weak-teacher guard: mine no {c} unless the teacher reproduces this share of the annotated {c} boxes.")(wrapper)
     options = [
         click.option("--no-clutter-guard", is_flag=True, help="Switch off the clutter guard (priors from the annotated instances)."),
-        click.option("--clutter-z", type=click.FloatRange(min=0, min_open=True), default=ConfigDefault(_GUARDS, "clutter_z"), show_default=True,
+        click.option("--clutter-z", type=FiniteFloatRange(min=0, min_open=True), default=ConfigDefault(_GUARDS, "clutter_z"), show_default=True,
                      help="Clutter guard: reject a candidate with a robust z-score above this on any feature."),
         click.option("--no-teacher-guard", is_flag=True, help="Switch off the weak-teacher guard (every class mines)."),
-        click.option("--teacher-guard-score", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault(_GUARDS, "teacher_score"),
+        click.option("--teacher-guard-score", type=FiniteFloatRange(0, 1, min_open=True), default=ConfigDefault(_GUARDS, "teacher_score"),
                      help="Weak-teacher guard: count an annotated box reproduced by a prediction scoring at least this "
                           "(a fixed operating point) instead of at the round's DLF threshold."),
     ]

@@ -82,10 +82,11 @@ def dataset_digest(folder: Path, rehash: bool = True) -> str:
 def follow_table_reference(ref: Path, rehash: bool = True):
     """The verified dataset a table's ``_ref.json`` refers to, once its recorded digest of that table
     holds (StaleReferenceError otherwise)."""
-    from ss3dctl.engine.shards import verify_folder
+    from ss3dctl.engine.shards import table_dir, verify_folder
 
     ref = Path(ref)
     table, folder = ref.parent.name, ref.parent.parent
+    table_dir(folder, table)  # the whole chain first: a reference cycle is one line, not an endless verification
     target, recorded = read_reference(ref, base=folder)
     if not (target / table).is_dir():
         raise InputError(f"{ref}: refers to {target / table}, which does not exist")

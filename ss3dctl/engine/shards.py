@@ -132,9 +132,9 @@ def table_dir(dataset: Path, table: str) -> Path:
     seen = set()
     while (folder / REF_FILE).exists():
         ref_path = folder / REF_FILE
-        if ref_path in seen:
+        if ref_path.resolve() in seen:
             raise InputError(f"{ref_path}: reference cycle")
-        seen.add(ref_path)
+        seen.add(ref_path.resolve())
         from ss3dctl.engine.refs import read_reference
 
         target, _ = read_reference(ref_path, base=folder.parent)  # its digest: verify_folder checks it
@@ -404,6 +404,10 @@ def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None, rehas
         listed = {str(e["path"]): e for e in entries}
         if not isinstance(manifest.get("step", ""), str) or any(not isinstance(e.get("sha256"), str) for e in entries):
             raise TypeError
+        for e in entries:
+            for key in ("bytes", "rows"):  # counts, when given ("abc" or true would fail below with no file named)
+                if key in e and not is_count(e[key]):
+                    raise InputError(f"{path}: entry {e['path']} has {key} {e[key]!r}, not a count")
     except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError, OSError):
         raise InputError(f"{path}: unreadable or malformed manifest") from None
     steps = (step,) if isinstance(step, str) else step
@@ -437,6 +441,11 @@ def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None, rehas
     for ref in sorted(folder.glob(f"*/{REF_FILE}")):  # the referenced table, checked against the digest the reference recorded
         files.update(follow_table_reference(ref, rehash=rehash).files)
     return VerifiedFolder(folder, manifest, files)
+
+
+def is_count(value) -> bool:
+    """A manifest's ``bytes`` or ``rows``: an int >= 0 (not a bool, a string or a float)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 def _sha256_many(paths: Sequence[Path]) -> list[str]:

@@ -139,6 +139,25 @@ class GlobalAugment:
         )
 
 
+def augment_problem(text: str) -> str | None:
+    """What is wrong with a ``predictions.augment`` value (JSON of :meth:`GlobalAugment.to_dict`), else None."""
+    import json
+
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return "is not valid JSON"
+    if not isinstance(data, dict):
+        return "is not a JSON object"
+    if not all(isinstance(data.get(k), bool) for k in ("flip_x", "flip_y")):
+        return "needs flip_x and flip_y true or false"
+    for key in ("scale", "rotation"):
+        v = data.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (key == "scale" and v <= 0):
+            return f"needs a finite {key}" + (" > 0" if key == "scale" else "")
+    return None
+
+
 @dataclass(frozen=True)
 class AugmentConfig:
     """Sampling ranges; defaults are the paper's (p = 0.5 flips, scale [0.8, 1.2], rotation +-pi/4)."""

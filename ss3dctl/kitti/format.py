@@ -124,6 +124,26 @@ class Calib:
         return cls(**{k: (None if d.get(k) is None else np.asarray(d[k], np.float64)) for k in _CALIB_ORDER if k in d})
 
 
+def calib_problem(text: str) -> str | None:
+    """What is wrong with a ``scenes.calib`` value (JSON of :meth:`Calib.to_dict`), else None: the
+    scenes table's rule, so a garbled calib is refused on read rather than where a step projects."""
+    import json
+
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return "is not valid JSON"
+    if not isinstance(data, dict):
+        return "is not a JSON object"
+    try:
+        calib = Calib.from_dict(data)
+    except (ValueError, TypeError) as exc:  # a missing matrix, one of the wrong size, a non-number
+        return str(exc).removeprefix("calib ")
+    if not all(np.isfinite(getattr(calib, k)).all() for k in _CALIB_ORDER if getattr(calib, k) is not None):
+        return "holds NaN or infinite values"
+    return None
+
+
 def _as_calib(calib) -> Calib:
     if isinstance(calib, Calib):
         return calib

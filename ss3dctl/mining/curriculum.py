@@ -125,3 +125,18 @@ def initial_density(labels: np.ndarray, num_points: np.ndarray, classes: tuple[s
         mask = labels == c
         out[c] = float(num_points[mask].mean()) if mask.any() else float(fallback)
     return out
+
+
+def d0_values(data, classes) -> dict[str, float] | None:
+    """d0 per class from the content of an init-density file (``{"d0": {class: value}}``), or None
+    unless every class of ``classes`` has a finite d0 >= 0 (what mine reads and check-run checks)."""
+    d0 = data.get("d0") if isinstance(data, dict) else None
+    if not isinstance(d0, dict):
+        return None
+    values = {}
+    for c in classes:
+        v = d0.get(c)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+            return None
+        values[c] = float(v)
+    return values

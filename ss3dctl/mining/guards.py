@@ -78,6 +78,17 @@ class GuardConfig:
     min_annotated: int = 5  # fewer annotated boxes of a class: too few to judge, the class mines
     teacher_score: float | None = None  # None: reproduced at the round's lambda_u; a score: at this fixed score, whatever lambda_u is
 
+    def __post_init__(self) -> None:
+        from ss3dctl.errors import ConfigError
+
+        if not 0.0 < self.clutter_z < float("inf"):  # NaN fails here too
+            raise ConfigError(f"--clutter-z must be a finite number > 0, got {self.clutter_z}")
+        if self.teacher_score is not None and not 0.0 < self.teacher_score <= 1.0:
+            raise ConfigError(f"--teacher-guard-score must be in (0, 1], got {self.teacher_score}")
+        for c, v in self.min_teacher_recall:
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"--min-teacher-recall-{c.lower()} must be in [0, 1], got {v}")
+
 
 # ---------------------------------------------------------------- features
 

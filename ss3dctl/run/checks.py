@@ -81,7 +81,7 @@ def _is_step_folder(folder: Path, dirs: list[str], files: list[str]) -> bool:
 def check_manifest(folder: Path) -> list[str]:
     """The problems of ``folder/manifest.json`` against the folder's part files (one line each);
     a manifest that does not parse, or is not one, is an InputError."""
-    from ss3dctl.engine.shards import sha256_file
+    from ss3dctl.engine.shards import is_count, sha256_file
 
     path = folder / MANIFEST
     data = read_json(path)
@@ -100,7 +100,10 @@ def check_manifest(folder: Path) -> list[str]:
             problems.append(f"{path}: lists {entry['path']}, which is outside its folder")
         elif not part.is_file():
             problems.append(f"{path}: lists {entry['path']}, which is missing")
-        elif isinstance(entry.get("bytes"), int) and part.stat().st_size != entry["bytes"]:
+        elif any(key in entry and not is_count(entry[key]) for key in ("bytes", "rows")):
+            key = next(key for key in ("bytes", "rows") if key in entry and not is_count(entry[key]))
+            problems.append(f"{path}: file entry {i} has {key} {entry[key]!r}, not a count")
+        elif "bytes" in entry and part.stat().st_size != entry["bytes"]:
             problems.append(f"{part}: has {part.stat().st_size} bytes, {path} recorded {entry['bytes']}")
         elif sha256_file(part) != entry["sha256"]:
             problems.append(f"{part}: its sha256 differs from what {path} recorded")
@@ -158,8 +161,9 @@ def check_json(path: Path) -> None:
                      "train_config.json", "train_summary.json", "report.json") and not isinstance(data, dict):
         raise InputError(f"{path}: is not a JSON object")
     if path.name == "d0.json":
-        d0 = data.get("d0")
-        if not isinstance(d0, dict) or not all(_finite_number(d0.get(c)) and d0[c] >= 0 for c in CLASSES):
+        from ss3dctl.mining.curriculum import d0_values
+
+        if d0_values(data, CLASSES) is None:
             raise InputError(f"{path}: not an init-density file (needs a finite d0 >= 0 for {', '.join(CLASSES)})")
     elif path.name == "thresholds.json" and not isinstance(data.get("classes"), dict):
         raise InputError(f"{path}: not a thresholds file (needs 'classes')")

@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.errors import InputError
+from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.mining.gt_sampling import InstancePool
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
 from ss3dctl.tables.boxes import boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
-from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
+from ss3dctl.tables.common import CLASSES, COORD_LIMIT_M, SOURCE_PSEUDO, SOURCE_SPARSE
 from ss3dctl.engine.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 # Chosen from the removal curve (make bench-removal; README "Measured"): on this detector the paper's
@@ -40,6 +40,12 @@ class BackgroundConfig:
     round: int = 1
     delete_predicted: bool = True  # False: keep every point (the "CMIM only" ablation: no RBMM)
     teacher_id: str | None = None  # model id the predictions must carry
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score_thresh < 1.0:  # NaN fails here too
+            raise ConfigError(f"--score-thresh must be in [0, 1), got {self.score_thresh}")
+        if not 0.0 <= self.margin <= COORD_LIMIT_M:
+            raise ConfigError(f"--margin must be a finite number of metres >= 0, got {self.margin}")
 
 
 def scene_ids_by_shard(scene_files) -> list[list[str]]:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ss3dctl.errors import ConfigError
 from ss3dctl.mining.curriculum import DEFAULT_D_MIN
 from ss3dctl.engine.executor import ExecutorConfig, execute
 from ss3dctl.tables.common import CLASSES
@@ -64,6 +65,8 @@ def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: fl
     from ss3dctl.engine.shards import atomic_write_json, list_shards, read_table, verify_folder
 
     check_density_config(d_min, 1.0)
+    if not 0.0 <= min_score <= 1.0:  # NaN fails here too
+        raise ConfigError(f"--min-score must be in [0, 1], got {min_score}")
     d_min = {c: float(v) for c, v in dict(d_min).items()}
     dataset, predictions = Path(dataset), Path(predictions)
     verify_folder(dataset)

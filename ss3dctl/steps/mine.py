@@ -98,11 +98,13 @@ def read_d0(path: Path) -> dict[str, float]:
     path = Path(path)
     if not path.exists():
         raise StepOrderError(f"{path}: no initial density d0; run `ss3dctl init-density` after pretrain")
-    try:
-        d0 = json.loads(path.read_text())["d0"]
-        return {c: float(d0[c]) for c in CLASSES}
-    except (ValueError, KeyError, TypeError):
-        raise InputError(f"{path}: not an init-density file (needs d0 per class)") from None
+    from ss3dctl.mining.curriculum import d0_values
+    from ss3dctl.run.layout import read_json
+
+    d0 = d0_values(read_json(path), CLASSES)
+    if d0 is None:
+        raise InputError(f"{path}: not an init-density file (needs a finite d0 >= 0 for {', '.join(CLASSES)})")
+    return d0
 
 
 def shard_candidates(scenes, plain: dict, aug: dict, config: MineConfig) -> tuple[Candidates, dict]:

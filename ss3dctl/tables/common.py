@@ -146,6 +146,12 @@ def check_file_schema(schema: pa.Schema, table: str, path: str) -> FileMeta:
     missing = [f.name for f in expected if f.name not in schema.names and f.name not in predates]
     if missing:
         raise SchemaError(f"{path}: '{table}' table lacks column(s) {', '.join(missing)}")
+    # Our writers conform every table to its schema: a column beyond it is a foreign or hand-edited
+    # file (and its shards could not be read as one table).
+    extra = [name for name in schema.names if name not in expected.names]
+    if extra:
+        raise SchemaError(f"{path}: column(s) {', '.join(map(shown, extra))} are not part of the '{table}' table "
+                          f"(schema version {meta.schema_version})")
     for field in expected:
         if field.name not in schema.names:
             continue  # a column this older file predates (read as null)
@@ -291,6 +297,7 @@ class TableRules:
     dont_care_exempt: bool = False
     counts_points: bool = False  # num_points equals the length of points
     names: tuple[str, ...] = ("scene_id",)  # columns whose values obey NAME_RULE (they become file names and KITTI words)
+    text_rules: tuple = ()  # (column, problem of a value or None): JSON text columns (calib, augment) parsed and checked
 
 
 def validate_values(table: pa.Table, name: str, where: str) -> None:
@@ -330,6 +337,14 @@ def validate_values(table: pa.Table, name: str, where: str) -> None:
                 row = _first(unknown)
                 value = table.column(column)[row].as_py()
                 raise SchemaError(_at(table, rules, where, row, f"{column} is '{value}', not one of {', '.join(allowed)}"))
+    for column, problem_of in rules.text_rules:
+        if column in present:
+            values = table.column(column)
+            for value in pc.unique(values).to_pylist():  # per scene, not per row: few distinct values
+                problem = None if value is None else problem_of(value)
+                if problem is not None:
+                    row = _first(pc.fill_null(pc.equal(values, value), False))
+                    raise SchemaError(_at(table, rules, where, row, f"{column} {problem}"))
     _check_ranges(table, rules, where, present)
     for column in rules.points:
         if column in present:

@@ -38,8 +38,15 @@ RULES = TableRules(
     non_empty=("scene_id", "pass_id", "model_id"),
     key=(),  # many boxes per (scene_id, pass_id, frame); load_predictions checks that across shards
     row_label=("scene_id", "scene"),
+    text_rules=(("augment", lambda text: _augment_problem(text)),),
 )
 KEY = RULES.key
+
+
+def _augment_problem(text: str) -> str | None:
+    from ss3dctl.geometry.augment import augment_problem  # imported when first needed (geometry loads numba)
+
+    return augment_problem(text)
 
 
 def _per_row(value, n: int) -> list:

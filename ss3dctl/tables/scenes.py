@@ -33,6 +33,12 @@ SCENES = pa.schema(
     ]
 )
 
+def _calib_problem(text: str) -> str | None:
+    from ss3dctl.kitti.format import calib_problem  # the KITTI format knows the matrices
+
+    return calib_problem(text)
+
+
 RULES = TableRules(
     ranges={"ego_pose": FINITE, "num_points": NON_NEGATIVE},
     allowed={},
@@ -41,6 +47,7 @@ RULES = TableRules(
     row_label=("scene_id", "scene"),
     points=("points",),
     counts_points=True,
+    text_rules=(("calib", _calib_problem),),
 )
 KEY = RULES.key
 

@@ -19,11 +19,11 @@ def find_scene(dataset: Path, scene_id: str | None):
     """The scene ``scene_id`` (or the first scene) of ``dataset``."""
     for path in list_shards(dataset, "scenes"):
         ids = read_shard(path, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
-        if scene_id is None or scene_id in ids:
+        if ids and (scene_id is None or scene_id in ids):
             table = read_shard(path, "scenes")
             row = 0 if scene_id is None else ids.index(scene_id)
             return scenes_from_arrow(table.slice(row, 1))[0]
-    raise InputError(f"{dataset}: no scene '{scene_id}'")
+    raise InputError(f"{dataset}: no scene '{scene_id}'" if scene_id is not None else f"{dataset}: holds no scenes (every scenes shard is empty)")
 
 
 def view_scene(dataset: Path, out: Path, scene_id: str | None = None, tables: Sequence[str] = ("boxes",)) -> Path:

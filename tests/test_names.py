@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from ss3dctl.cli import main
 from ss3dctl.errors import InputError
-from ss3dctl.tables.common import NAME_MAX_LENGTH, _invalid_names, name_problem
+from ss3dctl.tables.names import NAME_MAX_LENGTH, invalid_names, name_problem
 
 VALID = ["000123", "toy-0001", "toy-0001#2", "synth-0-000004", "7fab2350-7eaf-3b7e-a39d-6937a4c1bede_315966265559704000",
          "Person_sitting", "DontCare", "_x", "a.b", "a" * NAME_MAX_LENGTH]
@@ -41,13 +41,13 @@ def one_line_refusal(r, *words) -> str:
 @pytest.mark.parametrize("name", VALID)
 def test_valid_names(name):
     assert name_problem(name) is None
-    assert _invalid_names(pa.chunked_array([[name]])).to_pylist() == [False]
+    assert invalid_names(pa.chunked_array([[name]])).to_pylist() == [False]
 
 
 @pytest.mark.parametrize("name", INVALID)
 def test_invalid_names_are_refused_by_both_forms_of_the_rule(name):
     assert name_problem(name) is not None
-    assert _invalid_names(pa.chunked_array([[name]])).to_pylist() == [True]
+    assert invalid_names(pa.chunked_array([[name]])).to_pylist() == [True]
 
 
 def _resealed(folder: Path, table: str, column: str, value: str, row: int = 1) -> Path:

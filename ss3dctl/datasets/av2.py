@@ -52,7 +52,8 @@ from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, json_digest, run_step
 from ss3dctl.tables.boxes import Boxes, boxes_to_table, check_box_values, make_boxes
 from ss3dctl.tables.scenes import DEFAULT_SCENES_PER_SHARD, Scene, check_scene_points
-from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, check_name, validate_values
+from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, validate_values
+from ss3dctl.tables.names import check_name
 from ss3dctl.engine.shards import sha256_file, shard_name
 from ss3dctl.tracking import rigid_problem
 

@@ -81,7 +81,8 @@ from ss3dctl.geometry.boxes import wrap_angle
 from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
 from ss3dctl.engine.shards import shard_name, write_parquet
 from ss3dctl.tables.boxes import Boxes, boxes_to_table, concat_boxes, make_boxes
-from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH, check_name
+from ss3dctl.tables.common import CLASSES, SOURCE_GROUND_TRUTH
+from ss3dctl.tables.names import check_name
 from ss3dctl.tables.scenes import Scene, scenes_to_table
 
 __all__ = [

@@ -14,7 +14,8 @@ from ss3dctl.tables.dataset import boxes_by_scene, read_boxes, read_scenes, scen
 from ss3dctl.errors import InputError
 from ss3dctl.geometry.augment import GlobalAugment
 from ss3dctl.mining.gt_sampling import InstancePool, SamplingConfig, sample_into_scene
-from ss3dctl.engine.shards import has_table, read_shard
+from ss3dctl.engine.shards import has_table, list_shards, read_shard
+from ss3dctl.tables.names import check_shards_in_scenes
 from ss3dctl.tables.common import CLASS_INDEX, CLASSES
 
 __all__ = ["SceneSource", "gt_sample", "read_bank", "training_labels"]
@@ -94,9 +95,11 @@ class SceneSource:
         for di, ds in enumerate(self.datasets):
             if not Path(ds).exists():
                 raise InputError(f"{ds}: no such dataset folder")
+            known: list[str] = []
             for path in scene_shards(ds):
                 table = read_shard(path, "scenes", columns=["scene_id", "num_points"])
                 ids = table.column("scene_id").to_pylist()
+                known += ids
                 rows = [r for r, sid in enumerate(ids) if self.scene_ids is None or sid in self.scene_ids]
                 if not rows:
                     continue
@@ -108,6 +111,7 @@ class SceneSource:
                 self.shard_dataset.append(di)
                 total_points += int(np.sum(counts))
                 self.entries.extend((di, si, r) for r in rows)
+            check_shards_in_scenes(list_shards(ds, "boxes", required=False), "boxes", known, "holds boxes of", ds)  # never trained as absent
             self.boxes.append(boxes_by_scene(read_boxes(ds)))
             self.banks.append(shared if bank is not None else read_bank(ds))
         if not self.entries:

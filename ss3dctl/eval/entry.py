@@ -12,8 +12,8 @@ import numpy as np
 from ss3dctl.errors import InputError, read_text_file
 from ss3dctl.eval.ap import EvalConfig, EvalInputError, FrameBoxes, evaluate
 from ss3dctl.kitti.format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty, read_kitti_objects
-from ss3dctl.engine.shards import has_table, read_table, verify_folder
-from ss3dctl.tables.common import check_name
+from ss3dctl.engine.shards import has_table, list_shards, read_table, verify_folder
+from ss3dctl.tables.names import check_name, check_scenes_known, check_shards_in_scenes
 
 __all__ = ["evaluate_dataset", "evaluate_kitti_dirs", "frames_from_tables", "ground_truth_table", "read_kitti_label_dir"]
 
@@ -164,11 +164,14 @@ def read_kitti_label_dir(label_dir, split_ids: Sequence | None = None, with_scor
 # ---------------------------------------------------------------- entry points
 
 
+def ground_truth_name(dataset: Path) -> str:
+    """``gt_boxes`` if DATASET has one (a sparse split hides the full truth there), else ``boxes``."""
+    return "gt_boxes" if has_table(Path(dataset), "gt_boxes") else "boxes"
+
+
 def ground_truth_table(dataset: Path):
-    """DATASET/gt_boxes if present (a sparse split hides the full truth there), else DATASET/boxes."""
-    dataset = Path(dataset)
-    name = "gt_boxes" if has_table(dataset, "gt_boxes") else "boxes"
-    return read_table(dataset, name)
+    """DATASET's ground truth (:func:`ground_truth_name`)."""
+    return read_table(Path(dataset), ground_truth_name(dataset))
 
 
 def evaluate_dataset(dataset: Path, pred_dir: Path, pass_id: str | None = None, config=None) -> dict:
@@ -182,9 +185,9 @@ def evaluate_dataset(dataset: Path, pred_dir: Path, pass_id: str | None = None, 
         keep &= np.asarray(pred.column("pass_id").to_pylist(), dtype=object) == pass_id
     pred = pred.filter(keep)
     scene_ids = read_table(Path(dataset), "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
-    unknown = set(pred.column("scene_id").to_pylist()) - set(scene_ids)
-    if unknown:
-        raise InputError(f"{pred_dir}: predictions for scene '{sorted(unknown)[0]}' which is not in {dataset}")
+    truth = ground_truth_name(dataset)
+    check_shards_in_scenes(list_shards(dataset, truth), truth, scene_ids, "holds boxes of", dataset)
+    check_scenes_known(pred.column("scene_id").to_pylist(), scene_ids, pred_dir, "holds predictions for", dataset)
     gt_frames, pred_frames = frames_from_tables(gt, pred, scene_ids=scene_ids)
     return evaluate(gt_frames, pred_frames, config or EvalConfig())
 

@@ -25,7 +25,7 @@ from typing import Mapping
 import numpy as np
 
 from ss3dctl.errors import InputError, read_text_file
-from ss3dctl.tables.common import check_name
+from ss3dctl.tables.names import check_name
 
 __all__ = [
     "DONT_CARE",

@@ -59,7 +59,7 @@ import numpy as np
 from ss3dctl.errors import ConfigError, InputError, read_text_file
 from ss3dctl.kitti.fields import DEFAULT_CALIB, IMAGE_SIZE, KittiFields, computed_fields, difficulty_of
 from ss3dctl.tables.boxes import Boxes
-from ss3dctl.tables.common import check_name
+from ss3dctl.tables.names import check_name
 
 __all__ = ["DEFAULT_CALIB", "IMAGE_SIZE", "EMPTY_SCENE_LINE", "ExportConfig", "export_kitti", "kitti_lines",
            "scene_label_lines", "import_kitti_predictions"]

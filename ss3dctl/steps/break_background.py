@@ -25,6 +25,7 @@ from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
 from ss3dctl.tables.boxes import boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.tables.common import CLASSES, COORD_LIMIT_M, SOURCE_PSEUDO, SOURCE_SPARSE
+from ss3dctl.tables.names import check_scenes_known
 from ss3dctl.engine.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 # Chosen from the removal curve (make bench-removal; README "Measured"): on this detector the paper's
@@ -89,9 +90,7 @@ class BreakBackgroundStep(PipelineStep):
         all_ids = set().union(*map(set, shard_ids))
         c = self.config
         pred_ids, _ = scan_predictions(self.predictions, frame="original", round_=c.round, min_score=c.score_thresh, model_id=c.teacher_id)
-        unknown = pred_ids - all_ids
-        if unknown:
-            raise InputError(f"{self.predictions}: predictions for scene '{sorted(unknown)[0]}' which is not in {self.dataset}")
+        check_scenes_known(pred_ids, all_ids, self.predictions, "holds predictions for", self.dataset)
         # The resolved bank (base chain followed, retired instances out), refused before anything is written if bad.
         self.resolved = resolve_bank(self.bank, self.scene_files, shard_ids)
         self.extra_roots = self.resolved.folders

@@ -27,6 +27,7 @@ from ss3dctl.kitti.fields import computed_fields
 from ss3dctl.tables.boxes import boxes_from_arrow, boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
 from ss3dctl.tables.common import SOURCE_SAMPLED
+from ss3dctl.tables.names import check_scenes_known
 from ss3dctl.engine.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 
@@ -84,6 +85,7 @@ class ComposeStep(PipelineStep):
         pool = cached(("bank", self.bank_digest), lambda: InstancePool.from_bank(self.resolved.table()))
         scenes = scenes_from_arrow(read_shard(Path(task.inputs[0]), "scenes"))
         boxes = boxes_from_arrow(read_shard(Path(task.inputs[1]), "boxes"))
+        check_scenes_known(boxes.scene_id, [s.scene_id for s in scenes], task.inputs[1], "holds boxes of", task.inputs[0])
         totals = {"scenes_in": 0, "scenes_out": 0, "boxes_in_scene": 0, "pasted": {}}
         composed, parts = [], []
         for scene in scenes:

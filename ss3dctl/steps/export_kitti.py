@@ -63,6 +63,7 @@ class ExportKittiStep(PipelineStep):
 
     def prepare(self) -> None:
         from ss3dctl.tables.common import check_unique_across
+        from ss3dctl.tables.names import check_shards_in_scenes
 
         self.inputs = [verify_folder(self.dataset)]
         self.scene_files = list_shards(self.dataset, "scenes")
@@ -78,6 +79,10 @@ class ExportKittiStep(PipelineStep):
         self.name_of, self.use_own = kitti_names(self.all_ids)
         if self.config.augment_seed is None:
             self.table_files = aligned_shards(self.dataset, self.config.table, self.scene_files)
+            # Before any file is written: every box's scene is in the dataset (never dropped silently), and
+            # its label is checked by the table's name rule on read, so it cannot break a label_2 line.
+            check_shards_in_scenes(sorted({p for files in self.table_files for p in files}), self.config.table, self.all_ids,
+                                   "holds boxes of", self.dataset, columns=("label",))
         else:
             self.table_files = [[] for _ in self.scene_files]  # A(P) without labels: no box table is read
 

@@ -20,6 +20,7 @@ from ss3dctl.errors import ConfigError
 from ss3dctl.mining.curriculum import DEFAULT_D_MIN
 from ss3dctl.engine.executor import ExecutorConfig, execute
 from ss3dctl.tables.common import CLASSES
+from ss3dctl.tables.names import check_scenes_known
 
 STEP = "init-density"
 
@@ -71,8 +72,10 @@ def init_density(dataset: Path, predictions: Path, out_path: Path, min_score: fl
     dataset, predictions = Path(dataset), Path(predictions)
     verify_folder(dataset)
     verify_folder(predictions)
-    scan_predictions(predictions, frame="original", round_=round_, min_score=min_score)  # round/model checks (key columns) before any work
+    pred_ids, _ = scan_predictions(predictions, frame="original", round_=round_, min_score=min_score)  # round/model checks before any work
     scene_files = list_shards(dataset, "scenes")
+    known = read_table(dataset, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
+    check_scenes_known(pred_ids, known, predictions, "holds predictions for", dataset)
     pred_files = aligned_shards(predictions, "predictions", scene_files)
     tasks = [DensityTask(str(s), str(predictions), tuple(map(str, p)), float(min_score), round_) for s, p in zip(scene_files, pred_files)]
     totals = {c: [0, 0] for c in CLASSES}

@@ -42,6 +42,7 @@ import pyarrow as pa
 
 from ss3dctl.errors import InputError, StepOrderError
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO
+from ss3dctl.tables.names import check_scenes_known
 from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.steps.init_density import init_density  # noqa: F401  (its command's home; kept importable here)
 from ss3dctl.engine.executor import ExecutorConfig
@@ -304,9 +305,7 @@ class MineStep(PipelineStep):
             raise InputError(f"{self.aug}: predictions of model '{aug_model}', but {self.plain} holds model '{plain_model}': "
                              "both passes must come from the same teacher")
         for where, ids in ((self.plain, plain_ids), (self.aug, aug_ids)):
-            unknown = ids - scene_ids
-            if unknown:
-                raise InputError(f"{where}: predictions for scene '{sorted(unknown)[0]}' which is not in {self.dataset}")
+            check_scenes_known(ids, scene_ids, where, "holds predictions for", self.dataset)
         self.box_files = aligned_shards(self.dataset, "boxes", self.scene_files)
         self.plain_files = aligned_shards(self.plain, "predictions", self.scene_files)
         self.aug_files = aligned_shards(self.aug, "predictions", self.scene_files)

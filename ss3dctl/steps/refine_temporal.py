@@ -47,6 +47,7 @@ from ss3dctl.errors import ConfigError, InputError, StepOrderError
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, cached, json_digest, run_step
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
+from ss3dctl.tables.names import check_scenes_known
 from ss3dctl.sequence_meta import read_scene_meta
 from ss3dctl.engine.shards import shard_name
 from ss3dctl.tracking import TrackerConfig
@@ -431,9 +432,7 @@ class RefineTemporalStep(PipelineStep):
         self.extra_roots = resolved.folders
         bank = resolved.table()
         scene = np.asarray(bank.column("scene_id").to_pylist(), dtype=object)
-        foreign = set(scene.tolist()) - set(meta.column("scene_id").to_pylist())
-        if foreign:
-            raise InputError(f"{self.bank}: bank holds instances of scene '{sorted(foreign)[0]}' which is not in {self.dataset}")
+        check_scenes_known(scene.tolist(), meta.column("scene_id").to_pylist(), self.bank, "bank holds instances of", self.dataset)
         rounds = bank.column("round_added").to_numpy()
         if len(rounds) and rounds.max() > self.config.round:
             raise StepOrderError(f"{self.bank}: bank holds instances of round {int(rounds.max())}; "

@@ -50,6 +50,7 @@ from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import CANDIDATES, CandidatePhase, PipelineStep, Task, aligned_shards, cached, file_sha256
 from ss3dctl.tables.common import BOX_COLUMNS, CLASSES
+from ss3dctl.tables.names import check_scenes_known
 from ss3dctl.tables.review import REVIEW_REASONS
 from ss3dctl.engine.shards import list_shards, read_shard, read_table, shard_name, verify_folder, write_parquet
 
@@ -303,9 +304,7 @@ class ReviewStep(PipelineStep):
             self.resolved = resolved = resolve_bank(self.bank)  # the active bank (base chain followed, retired instances out)
             self.extra_roots = resolved.folders
             table = resolved.table(columns=["scene_id", "label", "difficulty", *BOX_COLUMNS])
-            foreign = set(table.column("scene_id").to_pylist()) - scene_ids
-            if foreign:
-                raise InputError(f"{self.bank}: bank holds instances of scene '{sorted(foreign)[0]}' which is not in {self.dataset}")
+            check_scenes_known(table.column("scene_id").to_pylist(), scene_ids, self.bank, "bank holds instances of", self.dataset)
             self.label_files = None
             self.bank_digest = resolved.digest
         else:

@@ -35,6 +35,7 @@ from ss3dctl.tables.bank import bank_to_table
 from ss3dctl.tables.boxes import Boxes, boxes_from_arrow, boxes_to_table, check_box_values
 from ss3dctl.tables.scenes import scenes_from_arrow
 from ss3dctl.tables.common import CLASSES, SOURCE_SPARSE, check_unique_across
+from ss3dctl.tables.names import check_scenes_known
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, run_step
 from ss3dctl.engine.refs import reference
@@ -147,9 +148,7 @@ def sparsify_shard(scenes_path: Path, boxes_path: Path, labeled: set[str], confi
     ids = scenes_table.column("scene_id").to_pylist()
     gt = boxes_from_arrow(read_shard(boxes_path, "boxes"))
     check_box_values(gt, str(boxes_path))
-    unknown = set(gt.scene_id) - set(ids)
-    if unknown:
-        raise InputError(f"{boxes_path}: boxes of scene '{sorted(unknown)[0]}' which is not in {scenes_path}")
+    check_scenes_known(gt.scene_id, ids, boxes_path, "holds boxes of", scenes_path)
     class_mask = np.array([lbl in CLASSES for lbl in gt.label], dtype=bool)
     by_scene: dict[str, list[int]] = {}
     for i, sid in enumerate(gt.scene_id):

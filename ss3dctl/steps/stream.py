@@ -33,6 +33,7 @@ from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
 from ss3dctl.engine.shards import atomic_write_json, has_table, list_shards, read_shard, shard_name, verify_folder, write_parquet
 from ss3dctl.tables.common import CLASSES, conform
+from ss3dctl.tables.names import check_scenes_known
 
 TABLES = ("scenes", "boxes", "gt_boxes", "bank")
 PER_SHARD = 32
@@ -196,9 +197,7 @@ class MemoryStep(PipelineStep):
         self.bank_files = self.resolved.files()
         annotated = set(pc.unique(self.resolved.table(columns=["scene_id"]).column("scene_id")).to_pylist())
         all_ids = [s for ids in self.origin.ids for s in ids]
-        foreign = annotated - set(all_ids)
-        if foreign:
-            raise InputError(f"{self.bank}: bank holds instances of scene '{sorted(foreign)[0]}' which is not in {self.dataset}")
+        check_scenes_known(annotated, all_ids, self.bank, "bank holds instances of", self.dataset)
         self.candidates = [s for s in all_ids if s in annotated]
         self.chosen = choose_memory(self.candidates, self.size, self.seed, self.batch)
         self.scenes_in = len(all_ids)

@@ -283,6 +283,7 @@ def resolve_bank(bank_dir: Path, scene_files=None, shard_ids: list[list[str]] | 
     from ss3dctl.errors import InputError
     from ss3dctl.engine.shards import list_shards, read_shard
     from ss3dctl.tables.common import SOURCE_SPARSE, check_unique_across
+    from ss3dctl.tables.names import check_scenes_known
     from ss3dctl.tables.registry import TABLES
 
     chain = bank_chain(bank_dir)
@@ -297,8 +298,8 @@ def resolve_bank(bank_dir: Path, scene_files=None, shard_ids: list[list[str]] | 
         for k, path in enumerate(level.bank):
             table = read_shard(path, "bank", columns=columns)
             ids = set(pc.unique(table.column("scene_id")).to_pylist())
-            if all_ids is not None and ids - all_ids:
-                raise InputError(f"{level.folder}: bank holds instances of scene '{sorted(ids - all_ids)[0]}' which is not in this dataset")
+            if all_ids is not None:
+                check_scenes_known(ids, all_ids, level.folder, "bank holds instances of", "this dataset")
             aligned = aligned and ids <= set(shard_ids[k])
             keys.append((str(path), table.select(["instance_id"])))
             history.update(zip(table.column("instance_id").to_pylist(), table.column("source").to_pylist()))

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -31,7 +30,8 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ss3dctl import __version__
-from ss3dctl.errors import InputError, SchemaError, one_line
+from ss3dctl.errors import SchemaError
+from ss3dctl.tables.names import invalid_names, name_problem, shown
 
 
 def _registry():
@@ -236,51 +236,6 @@ OCCLUSION = Range(-1, 3, "in -1..3")
 BOX_RANGES = {"x": COORDINATE, "y": COORDINATE, "z": COORDINATE, "dx": SIZE, "dy": SIZE, "dz": SIZE, "heading": HEADING}
 
 
-# ---------------------------------------------------------------- names: scene ids and labels
-#
-# A scene id or a label becomes a file name (KITTI's label_2/<id>.txt, a label file read back by id), a
-# word of a KITTI label line and of scene_ids.txt or a split file. One rule keeps every such name one
-# harmless word: letters, digits and _ - . # (composed scenes are "<id>#k"), at most NAME_MAX_LENGTH
-# characters, starting with a letter, digit or _ (not a hidden file, an option or a comment), no '..':
-# no whitespace or newline (an injected line, a split word), no path separator (a file elsewhere).
-# Ingest applies it to what it stores, every reader to the scene_id and label columns (TableRules.names).
-NAME_MAX_LENGTH = 128
-NAME_RULE = f"letters, digits and _ - . # only, at most {NAME_MAX_LENGTH}, starting with a letter, digit or _, no '..'"
-_NAME_PATTERN = rf"[A-Za-z0-9_][A-Za-z0-9_.#-]{{0,{NAME_MAX_LENGTH - 1}}}"  # Python's re and Arrow's RE2 read it alike
-_NAME = re.compile(_NAME_PATTERN)
-
-
-def name_problem(name) -> str | None:
-    """Why ``name`` is not a valid scene id or label (:data:`NAME_RULE`), else None."""
-    if not isinstance(name, str):
-        return "is not text"
-    if len(name) > NAME_MAX_LENGTH:
-        return f"is longer than {NAME_MAX_LENGTH} characters"
-    if not _NAME.fullmatch(name) or ".." in name:
-        return f"is not a valid name ({NAME_RULE})"
-    return None
-
-
-def check_name(name, what: str, where, error: type[InputError] = InputError) -> str:
-    """``name`` if it is a valid scene id or label, else one ``error`` line: ``WHERE: WHAT 'NAME' is not ...``
-    (the name shown escaped, so a newline in it cannot break the line)."""
-    problem = name_problem(name)
-    if problem is not None:
-        raise error(f"{one_line(where)}: {what} {shown(name)} {problem}")
-    return name
-
-
-def shown(value) -> str:
-    """A value quoted for a one-line message: control characters and newlines escaped."""
-    return repr(value) if isinstance(value, str) else repr(str(value))
-
-
-def _invalid_names(column) -> "pa.ChunkedArray":
-    """Which values of a string column break :data:`NAME_RULE` (nulls: False), vectorised."""
-    ok = pc.and_(pc.match_substring_regex(column, rf"^{_NAME_PATTERN}\z"), pc.invert(pc.match_substring(column, "..")))
-    return pc.and_kleene(pc.invert(ok), pc.is_valid(column))
-
-
 @dataclass(frozen=True)
 class TableRules:
     """Value rules of one table. ``ranges`` cover numeric and fixed-size-list columns (nulls allowed
@@ -322,7 +277,7 @@ def validate_values(table: pa.Table, name: str, where: str) -> None:
                 raise SchemaError(_at(table, rules, where, _first(empty), f"{column} is empty"))
     for column in rules.names:
         if column in present:
-            bad = _invalid_names(table.column(column))
+            bad = invalid_names(table.column(column))
             if pc.any(bad).as_py():
                 row = _first(bad)
                 value = table.column(column)[row].as_py()

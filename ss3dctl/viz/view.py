@@ -11,6 +11,7 @@ from ss3dctl.errors import InputError
 from ss3dctl.tables.scenes import scenes_from_arrow
 from ss3dctl.engine.shards import has_table, list_shards, read_shard, read_table, verify_folder
 from ss3dctl.tables.common import boxes_from_table
+from ss3dctl.tables.names import check_shards_in_scenes
 
 LINESTYLES = {"boxes": "-", "gt_boxes": ":", "predictions": "--"}
 
@@ -32,12 +33,14 @@ def view_scene(dataset: Path, out: Path, scene_id: str | None = None, tables: Se
     dataset, out = Path(dataset), Path(out)
     verify_folder(dataset)  # a half-written or foreign folder is refused, as every step does
     scene = find_scene(dataset, scene_id)
+    known = read_table(dataset, "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
     layers = []
     for name in tables:
         if name not in LINESTYLES:
             raise InputError(f"--table must be one of {', '.join(LINESTYLES)}, got '{name}'")
         if not has_table(dataset, name):
             raise InputError(f"{dataset}: no '{name}' table")
+        check_shards_in_scenes(list_shards(dataset, name), name, known, f"holds {name} of", dataset)  # never drawn as nothing
         table = read_table(dataset, name)
         ids = np.asarray(table.column("scene_id").to_pylist(), dtype=object)
         labels_all = np.asarray(table.column("label").to_pylist(), dtype=object)

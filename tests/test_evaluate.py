@@ -22,6 +22,7 @@ from ss3dctl.eval.ap import EvalConfig, FrameBoxes, evaluate, format_table
 from ss3dctl.eval.entry import frames_from_tables, read_kitti_label_dir
 from ss3dctl.kitti.format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty
 from ss3dctl.geometry import iou as iou_mod
+from ss3dctl.tables.names import NAME_RULE
 
 LEVELS = ("easy", "moderate", "hard")
 
@@ -682,3 +683,27 @@ def test_200_random_scenes():
         pr.append(FrameBoxes(f"s{s}", dl, db, scores=rng.random(nd)))
     res = evaluate(gt, pr)
     assert any(v for v in all_aps(res, "Car"))
+
+
+@pytest.mark.parametrize("frame_id", ["../secret", "../../secret", "/tmp/secret", "000003/../../secret", "..", "00 03"])
+def test_kitti_split_ids_never_reach_outside_the_folders(tmp_path, frame_id):
+    """eval --format kitti --split: an id is <id>.txt under --gt and --pred, so the id rule (tables.common.NAME_RULE)
+    refuses one that would name a file elsewhere; a valid label file planted outside is never read."""
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    labels, results = tmp_path / "kitti" / "label_2", tmp_path / "kitti" / "results"
+    labels.mkdir(parents=True)
+    results.mkdir()
+    (labels / "000003.txt").write_text(LABEL_LINES[0] + "\n")
+    (tmp_path / "kitti" / "secret.txt").write_text(LABEL_LINES[0] + "\n")  # what '../secret' would read
+    split = tmp_path / "split.txt"
+    split.write_text(f"000003\n{frame_id}\n")
+    r = CliRunner().invoke(main, ["-q", "eval", "--format", "kitti", "--gt", str(labels), "--pred", str(results), "--split", str(split),
+                                  "--json", str(tmp_path / "ap.json")])
+    assert r.exit_code == 2 and r.stderr.strip().splitlines() == [f"error: {split}:2: frame id {frame_id!r} is not a valid name "
+                                                                  f"({NAME_RULE})"], r.output
+    assert not (tmp_path / "ap.json").exists()
+    with pytest.raises(ValueError, match="is not a valid name"):
+        read_kitti_label_dir(labels, split_ids=[frame_id])

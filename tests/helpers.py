@@ -56,3 +56,29 @@ def assert_mine_option_refused(tmp_path: Path, option: str, value: str) -> None:
                                        "--round", "2", "--rounds", "10", option, value])
     assert result.exit_code == 2 and option in result.output and "Traceback" not in result.output, result.output
     assert not out.exists()
+
+
+def invoke(*args):
+    """``ss3dctl --quiet ARGS`` in-process (paths may be Path objects)."""
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+
+    return CliRunner().invoke(main, ["--quiet", *map(str, args)])
+
+
+def tree(folder: Path) -> dict[str, str]:
+    """sha256 of every file under ``folder``: to show a refused command changed nothing."""
+    import hashlib
+
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(Path(folder).rglob("*")) if p.is_file()}
+
+
+def assert_refused(result, *words) -> str:
+    """A refusal as the CLI promises it: exit 2, one line on stderr holding ``words``, no unexpected exception."""
+    lines = result.stderr.strip().splitlines()
+    assert result.exit_code == 2 and len(lines) == 1, result.output
+    assert "unexpected" not in lines[0] and "Traceback" not in result.output, lines[0]
+    for word in words:
+        assert word in lines[0], lines[0]
+    return lines[0]

@@ -4,34 +4,15 @@ nothing written and the inputs unchanged."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from click.testing import CliRunner
 
-from ss3dctl.cli import main
+from helpers import assert_refused as refused, invoke, tree
 from test_reliability import reseal
-
-
-def invoke(*args):
-    return CliRunner().invoke(main, ["--quiet", *map(str, args)])
-
-
-def tree(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def refused(r, *words) -> str:
-    lines = r.stderr.strip().splitlines()
-    assert r.exit_code == 2 and len(lines) == 1, r.output
-    assert "unexpected" not in lines[0], lines[0]
-    for word in words:
-        assert word in lines[0], lines[0]
-    return lines[0]
 
 
 def first_part(folder: Path, table: str) -> Path:

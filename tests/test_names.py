@@ -3,15 +3,13 @@ they become KITTI text (label_2 lines, scene_ids.txt) or file names (eval --form
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pytest
-from click.testing import CliRunner
 
-from ss3dctl.cli import main
+from helpers import assert_refused as one_line_refusal, invoke, tree
 from ss3dctl.errors import InputError
 from ss3dctl.tables.names import NAME_MAX_LENGTH, invalid_names, name_problem
 
@@ -19,23 +17,6 @@ VALID = ["000123", "toy-0001", "toy-0001#2", "synth-0-000004", "7fab2350-7eaf-3b
          "Person_sitting", "DontCare", "_x", "a.b", "a" * NAME_MAX_LENGTH]
 INVALID = ["", "a b", "a\tb", "a\nb", "a\n", "\nCar", "a/b", "a\\b", "..", "../x", "x..y", ".hidden", "-o", "#1",
            "a" * (NAME_MAX_LENGTH + 1), "caf\u00e9", "a;b", "a'b"]
-
-
-def invoke(*args):
-    return CliRunner().invoke(main, ["--quiet", *map(str, args)])
-
-
-def tree(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-def one_line_refusal(r, *words) -> str:
-    lines = r.stderr.strip().splitlines()
-    assert r.exit_code == 2 and len(lines) == 1, r.output
-    assert "unexpected" not in lines[0]
-    for word in words:
-        assert word in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.mark.parametrize("name", VALID)

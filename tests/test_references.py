@@ -3,26 +3,16 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
 
-from ss3dctl.cli import main
+from helpers import assert_refused as refused, invoke, tree
 from ss3dctl.engine.refs import dataset_digest
 from ss3dctl.errors import StaleReferenceError
 from ss3dctl.run.layout import RunLayout, init_run
-
-
-def invoke(*args):
-    return CliRunner().invoke(main, ["--quiet", *map(str, args)])
-
-
-def tree(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def write_toy(out: Path, seed: int, n_scenes: int = 6) -> Path:
@@ -47,12 +37,9 @@ def split(tmp_path) -> Path:
 
 
 def assert_refused(r, *words, out: Path | None = None) -> str:
-    lines = r.stderr.strip().splitlines()
-    assert r.exit_code == 2 and len(lines) == 1, r.output
-    for word in words:
-        assert word in lines[0], lines[0]
+    line = refused(r, *words)
     assert out is None or not out.exists()
-    return lines[0]
+    return line
 
 
 def test_the_reference_records_the_scenes_digest(split):

@@ -3,24 +3,14 @@ it the same way, with one line naming the file; none drops it silently (export a
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from click.testing import CliRunner
 
-from ss3dctl.cli import main
+from helpers import invoke, tree
 from test_reliability import reseal
-
-
-def invoke(*args):
-    return CliRunner().invoke(main, ["--quiet", *map(str, args)])
-
-
-def tree(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def foreign_scene(folder: Path, table: str, row: int = 0) -> Path:

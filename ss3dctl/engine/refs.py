@@ -39,7 +39,8 @@ def reference(target: Path, base: Path, digest: str) -> dict:
 
 def read_reference(path: Path, base: Path | None = None, what: str = "table reference") -> tuple[Path, str | None]:
     """``(target, recorded digest or None)`` of the reference file ``path``; a relative target is
-    taken from ``base`` (default: the folder holding ``path``). A garbled file is one InputError line."""
+    taken from ``base`` (default: the folder holding the table folder ``path`` lies in, ``DATASET`` of
+    ``DATASET/TABLE/_ref.json`` and of ``DATASET/bank/_base.json``). A garbled file is one InputError line."""
     path = Path(path)
     try:
         record = json.loads(path.read_text())
@@ -50,7 +51,7 @@ def read_reference(path: Path, base: Path | None = None, what: str = "table refe
     except (ValueError, KeyError, TypeError, AttributeError, OSError, UnicodeDecodeError):
         raise InputError(f"{path}: unreadable {what}") from None
     if not target.is_absolute():
-        target = (Path(base if base is not None else path.parent) / target).resolve()
+        target = (Path(base if base is not None else path.parent.parent) / target).resolve()
     return target, digest
 
 

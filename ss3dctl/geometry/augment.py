@@ -139,16 +139,8 @@ class GlobalAugment:
         )
 
 
-def augment_problem(text: str) -> str | None:
-    """What is wrong with a ``predictions.augment`` value (JSON of :meth:`GlobalAugment.to_dict`), else None."""
-    import json
-
-    try:
-        data = json.loads(text)
-    except ValueError:
-        return "is not valid JSON"
-    if not isinstance(data, dict):
-        return "is not a JSON object"
+def augment_problem(data: dict) -> str | None:
+    """What is wrong with a ``predictions.augment`` value (the JSON object of :meth:`GlobalAugment.to_dict`), else None."""
     if not all(isinstance(data.get(k), bool) for k in ("flip_x", "flip_y")):
         return "needs flip_x and flip_y true or false"
     for key in ("scale", "rotation"):

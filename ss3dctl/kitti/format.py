@@ -124,17 +124,9 @@ class Calib:
         return cls(**{k: (None if d.get(k) is None else np.asarray(d[k], np.float64)) for k in _CALIB_ORDER if k in d})
 
 
-def calib_problem(text: str) -> str | None:
-    """What is wrong with a ``scenes.calib`` value (JSON of :meth:`Calib.to_dict`), else None: the
-    scenes table's rule, so a garbled calib is refused on read rather than where a step projects."""
-    import json
-
-    try:
-        data = json.loads(text)
-    except ValueError:
-        return "is not valid JSON"
-    if not isinstance(data, dict):
-        return "is not a JSON object"
+def calib_problem(data: dict) -> str | None:
+    """What is wrong with a ``scenes.calib`` value (the JSON object of :meth:`Calib.to_dict`), else None:
+    the scenes table's rule, so a garbled calib is refused on read rather than where a step projects."""
     try:
         calib = Calib.from_dict(data)
     except (ValueError, TypeError) as exc:  # a missing matrix, one of the wrong size, a non-number

@@ -252,7 +252,7 @@ class TableRules:
     dont_care_exempt: bool = False
     counts_points: bool = False  # num_points equals the length of points
     names: tuple[str, ...] = ("scene_id",)  # columns whose values obey NAME_RULE (they become file names and KITTI words)
-    text_rules: tuple = ()  # (column, problem of a value or None): JSON text columns (calib, augment) parsed and checked
+    json_rules: tuple = ()  # (column, problem of its JSON object or None): JSON text columns (calib, augment), parsed and checked
 
 
 def validate_values(table: pa.Table, name: str, where: str) -> None:
@@ -292,11 +292,11 @@ def validate_values(table: pa.Table, name: str, where: str) -> None:
                 row = _first(unknown)
                 value = table.column(column)[row].as_py()
                 raise SchemaError(_at(table, rules, where, row, f"{column} is '{value}', not one of {', '.join(allowed)}"))
-    for column, problem_of in rules.text_rules:
+    for column, problem_of in rules.json_rules:
         if column in present:
             values = table.column(column)
             for value in pc.unique(values).to_pylist():  # per scene, not per row: few distinct values
-                problem = None if value is None else problem_of(value)
+                problem = None if value is None else _json_object_problem(value, problem_of)
                 if problem is not None:
                     row = _first(pc.fill_null(pc.equal(values, value), False))
                     raise SchemaError(_at(table, rules, where, row, f"{column} {problem}"))
@@ -424,6 +424,14 @@ def _check_ranges(table: pa.Table, rules: TableRules, where: str, present: set) 
             row, j = np.unravel_index(int(np.argmin(ok)), ok.shape)
             name = column if values.shape[1] == 1 else f"{column}[{j}]"
             raise SchemaError(_at(table, rules, where, int(row), out_of_range(name, values[row, j], allowed)))
+
+
+def _json_object_problem(text: str, problem_of) -> str | None:
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return "is not valid JSON"
+    return problem_of(data) if isinstance(data, dict) else "is not a JSON object"
 
 
 def out_of_range(name: str, value, allowed: Range) -> str:

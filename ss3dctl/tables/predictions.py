@@ -38,15 +38,15 @@ RULES = TableRules(
     non_empty=("scene_id", "pass_id", "model_id"),
     key=(),  # many boxes per (scene_id, pass_id, frame); load_predictions checks that across shards
     row_label=("scene_id", "scene"),
-    text_rules=(("augment", lambda text: _augment_problem(text)),),
+    json_rules=(("augment", lambda data: _augment_problem(data)),),
 )
 KEY = RULES.key
 
 
-def _augment_problem(text: str) -> str | None:
+def _augment_problem(data: dict) -> str | None:
     from ss3dctl.geometry.augment import augment_problem  # imported when first needed (geometry loads numba)
 
-    return augment_problem(text)
+    return augment_problem(data)
 
 
 def _per_row(value, n: int) -> list:

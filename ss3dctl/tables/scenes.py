@@ -33,10 +33,10 @@ SCENES = pa.schema(
     ]
 )
 
-def _calib_problem(text: str) -> str | None:
+def _calib_problem(data: dict) -> str | None:
     from ss3dctl.kitti.format import calib_problem  # the KITTI format knows the matrices
 
-    return calib_problem(text)
+    return calib_problem(data)
 
 
 RULES = TableRules(
@@ -47,7 +47,7 @@ RULES = TableRules(
     row_label=("scene_id", "scene"),
     points=("points",),
     counts_points=True,
-    text_rules=(("calib", _calib_problem),),
+    json_rules=(("calib", _calib_problem),),
 )
 KEY = RULES.key
 

@@ -2,10 +2,14 @@
 
 Run: ``make bench-faults`` or ``python bench/bench_faults.py [--verbose]``. The cases are those of
 ``tests/test_reliability.py`` (``fault_cases()``): one corrupted value (or a duplicated row or shard,
-or a corrupted KITTI point cloud) in a copy of a small valid workspace, and one CLI command that must
-refuse it. A case *holds* when the command exits 2 with one line on stderr naming the file, writes
-no output and leaves its inputs unchanged. Cases that are known not to hold yet are counted as tried
-and listed under the table with the reason.
+or a corrupted KITTI point cloud; or, from ``validation_cases()``, a referenced folder regenerated or
+swapped, a name that would break KITTI text or leave a folder, an external detector's absurd output,
+a malformed file, a row of a scene the dataset does not hold) in a copy of a small valid workspace,
+and one CLI command that must refuse it. A case *holds* when the command exits 2 with one line on
+stderr naming the file (and holding the words the case expects), writes no output and leaves its
+inputs unchanged. The totals line counts tracebacks, partial outputs and changed inputs (each makes
+its case fail). Cases that are known not to hold yet are counted as tried and listed under the
+table with the reason.
 
 Then (unless ``--no-kill``) the kill-rerun cases of ``tests/test_kill_rerun.py``: each sharded
 step run as a subprocess, SIGKILLed at a random shard and rerun; a case holds when the rerun's
@@ -37,6 +41,14 @@ class _KillFailure:
 
     def __init__(self, name: str):
         self.name = name
+
+
+def print_totals(failures) -> None:
+    """The three counts the corpus exists to keep at zero, over every case that did not hold."""
+    problems = [getattr(outcome, "problem", "") or "" for _, outcome in failures]
+    counts = {label: sum(key in p for p in problems) for label, key in
+              (("tracebacks", "an unexpected exception"), ("partial outputs", "output written"), ("changed inputs", "inputs changed"))}
+    print(", ".join(f"{n} {label}" for label, n in counts.items()))
 
 
 def main() -> int:
@@ -77,6 +89,7 @@ def main() -> int:
     for kind in sorted(tried):
         print(f"{kind:<{width}}  {tried[kind]:>5}  {held[kind]:>4}")
     print(f"{'all':<{width}}  {sum(tried.values()):>5}  {sum(held.values()):>4}   ({time.perf_counter() - start:.0f} s)")
+    print_totals(failures)
     for case, outcome in failures:
         reason = f" [known gap: {case.known_gap}]" if case.known_gap else ""
         print(f"not held: {case.name}: {outcome.problem}{reason}")

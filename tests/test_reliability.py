@@ -5,6 +5,11 @@ workspace, runs one CLI command on it, and expects: exit code 2, exactly one lin
 corrupted file, no output written, and the input files unchanged. ``fault_cases()`` yields the cases and
 ``run_case()`` runs one, so ``bench/bench_faults.py`` (``make bench-faults``) reuses the corpus.
 
+``validation_cases()`` adds corruptions of more than one value, each with the words its line must hold:
+a referenced folder regenerated or swapped (a stale ``_ref.json``, ``_base.json`` or run.json), a name that
+would break KITTI text or leave a folder, an external detector's absurd output, a malformed file, and a row
+of a scene the dataset does not hold.
+
 A content-checking step engine may refuse a corrupted shard earlier, because its sha256 no longer
 matches the folder's manifest; that refusal is accepted too (one line, naming the manifest).
 The value corruptions are *resealed* (the manifest updated to the bad file, as if the producing step
@@ -110,6 +115,21 @@ def reseal(path: Path) -> None:
     entry.update({"rows": pq.ParquetFile(path).metadata.num_rows, "bytes": path.stat().st_size,
                   "sha256": hashlib.sha256(path.read_bytes()).hexdigest()})
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+    _reseal_references(folder)
+
+
+def _reseal_references(folder: Path) -> None:
+    """Re-record the digest in every ``_ref.json`` of the workspace that refers to ``folder`` (as if the
+    step that made the referring folder had run again on the resealed one), so a reader reaches the
+    bad value itself rather than stopping at the stale reference (ss3dctl.engine.refs)."""
+    from ss3dctl.engine.refs import read_reference
+    from ss3dctl.engine.shards import verify_folder
+
+    for ref in sorted(folder.parent.glob("*/*/_ref.json")):
+        target, _ = read_reference(ref)
+        if target.resolve() == folder.resolve():
+            record = json.loads(ref.read_text())
+            ref.write_text(json.dumps({**record, "digest": verify_folder(folder).table_digest(ref.parent.name)}))
 
 
 def tampered(corrupt: Callable[[Path], Path]) -> Callable[[Path], Path]:
@@ -276,6 +296,7 @@ class FaultCase:
     corrupt: Callable[[Path], Path]  # workspace -> the corrupted file
     command: Callable[[Path, Path], list[str]]  # (workspace, out) -> argv
     known_gap: str = ""  # why this case does not hold yet (the test expects it to fail until fixed)
+    expect: str = ""  # the expected outcome beyond the refusal itself: words its one line must hold
 
 
 def fault_cases() -> Iterator[FaultCase]:
@@ -348,6 +369,248 @@ def fault_cases() -> Iterator[FaultCase]:
                               ("intensity out of range", 3, 1e30), ("absurd coordinate", 0, 3e38),
                               ("absurd coordinate", 1, -3e38), ("NaN point", 2, NAN)]:
         yield from case("kitti", f"point[{axis}]={value}", kind, kitti_point(axis, value), ["ingest"])
+    yield from validation_cases()  # references, names, imports, malformed files, unknown scenes (below)
+
+
+# ---------------------------------------------------------------- references, names, imports, malformed files, unknown scenes
+#
+# Cases whose corruption is more than one resealed value: a referenced folder regenerated or swapped,
+# a name that would break KITTI text or leave a folder, an external detector's absurd output, files
+# that once reached users as exception names, and rows of a scene the dataset does not hold. Each
+# case says what its one line must hold (``expect``).
+
+INJECTED_LABEL = "Car\nCar 0.00 0 0.00 0.00 0.00 10.00 10.00 1.50 1.60 3.90 1.00 1.50 20.00 0.00"
+RESULT_LINE = "Car 0 0 0 0 0 10 10 1.5 1.6 3.9 1 1 {z} 0.1 0.5\n"
+
+
+def _toy(folder: Path, seed: int) -> Path:
+    """A toy dataset of other content (another seed) written as a finished step output."""
+    from conftest import toy_dataset
+    from ss3dctl.engine.shards import StepOutput
+    from ss3dctl.tables.dataset import write_dataset
+
+    scenes, boxes = toy_dataset(n_scenes=6, seed=seed)
+    with StepOutput(folder, "synth") as step:
+        write_dataset(step, scenes, boxes, per_shard=3)
+        step.finish()
+    return folder
+
+
+def scenes_regenerated(ws: Path) -> Path:
+    """data (the scenes sparse/scenes refers to) made again with other settings."""
+    shutil.rmtree(ws / "data")
+    _toy(ws / "data", seed=11)
+    return ws / "sparse" / "scenes" / "_ref.json"
+
+
+def reference_swapped(ws: Path) -> Path:
+    """sparse/scenes/_ref.json pointed at another dataset (its recorded digest kept)."""
+    _toy(ws / "other", seed=12)
+    ref = ws / "sparse" / "scenes" / "_ref.json"
+    ref.write_text(json.dumps({**json.loads(ref.read_text()), "dataset": "../other"}))
+    return ref
+
+
+def reference_without_digest(ws: Path) -> Path:
+    ref = ws / "sparse" / "scenes" / "_ref.json"
+    ref.write_text(json.dumps({"dataset": json.loads(ref.read_text())["dataset"]}))  # as written before digests
+    return ref
+
+
+def reference_to_itself(ws: Path) -> Path:
+    ref = ws / "sparse" / "scenes" / "_ref.json"
+    ref.write_text(json.dumps({**json.loads(ref.read_text()), "dataset": "."}))
+    return ref
+
+
+def base_without_digest(ws: Path) -> Path:
+    """A bank grown from sparse's (``grown``) whose _base.json records no digest."""
+    from ss3dctl.engine.shards import StepOutput, read_table
+
+    with StepOutput(ws / "grown", "mine", round_=2) as out:
+        out.write("bank", 0, read_table(ws / "sparse", "bank").slice(0, 0))
+        out.finish()
+    base = ws / "grown" / "bank" / "_base.json"
+    base.write_text(json.dumps({"dataset": "../sparse"}))
+    return base
+
+
+def run_json(digests: bool):
+    def corrupt(ws: Path) -> Path:
+        from ss3dctl.run.layout import init_run
+
+        init_run(ws / "run", ws / "sparse", ws / "data", rounds=1, size="micro")
+        path = ws / "run" / "run.json"
+        meta = json.loads(path.read_text())
+        if digests:
+            meta["digests"]["sparse"] = "0" * 64  # the sparse split remade since the run began
+        else:
+            meta.pop("digests")  # written before run.json carried digests
+        path.write_text(json.dumps(meta))
+        return path
+
+    return corrupt
+
+
+def kitti_renamed(name: str) -> Callable[[Path], Path]:
+    """Frame 000001 of the KITTI root renamed to ``name`` (velodyne, label and calib)."""
+
+    def corrupt(ws: Path) -> Path:
+        training = ws / "kitti" / "training"
+        for sub, ext in (("velodyne", "bin"), ("label_2", "txt"), ("calib", "txt")):
+            (training / sub / f"000001.{ext}").rename(training / sub / f"{name}.{ext}")
+        return training / "velodyne" / f"{name}.bin"
+
+    return corrupt
+
+
+def kitti_label_named(label: str) -> Callable[[Path], Path]:
+    def corrupt(ws: Path) -> Path:
+        path = ws / "kitti" / "training" / "label_2" / "000001.txt"
+        lines = path.read_text().splitlines()
+        lines[0] = f"{label} " + lines[0].split(" ", 1)[1]
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
+    return corrupt
+
+
+def result_file(lines: list[str]) -> Callable[[Path], Path]:
+    """An external detector's result file for KITTI frame 000000 (``results/``, ids as export wrote them)."""
+
+    def corrupt(ws: Path) -> Path:
+        (ws / "results").mkdir(exist_ok=True)
+        path = ws / "results" / "000000.txt"
+        path.write_text("".join(lines))
+        return path
+
+    return corrupt
+
+
+def extra_column(table_dir: str) -> Callable[[Path], Path]:
+    def corrupt(ws: Path) -> Path:
+        path = _table_file(ws, table_dir)
+        table = pq.read_table(path)
+        _write_like(path, table.append_column("extra", pa.array([1] * table.num_rows)))
+        reseal(path)
+        return path
+
+    return corrupt
+
+
+def every_table_empty(ws: Path) -> Path:
+    for path in sorted((ws / "data").glob("*/part-*.parquet")):
+        _write_like(path, pq.read_table(path).slice(0, 0))
+        reseal(path)
+    return ws / "data"
+
+
+def manifest_count(value) -> Callable[[Path], Path]:
+    def corrupt(ws: Path) -> Path:
+        path = ws / "data" / "manifest.json"
+        manifest = json.loads(path.read_text())
+        manifest["files"][0]["bytes"] = value
+        path.write_text(json.dumps(manifest))
+        return path
+
+    return corrupt
+
+
+def split_file(text: str) -> Callable[[Path], Path]:
+    """``split.txt`` for eval --format kitti, and an empty result folder (no detections) beside it."""
+
+    def corrupt(ws: Path) -> Path:
+        (ws / "results").mkdir(exist_ok=True)
+        return text_file("split.txt", text)(ws)
+
+    return corrupt
+
+
+def in_folder(corrupt: Callable[[Path], Path]) -> Callable[[Path], Path]:
+    """``corrupt``, naming the folder of the file it changed (what a folder-wide check names)."""
+    return lambda ws: corrupt(ws).parent.parent
+
+
+def text_file(name: str, text: str) -> Callable[[Path], Path]:
+    def corrupt(ws: Path) -> Path:
+        (ws / name).write_text(text)
+        return ws / name
+
+    return corrupt
+
+
+VALIDATION_COMMANDS: dict[str, Callable[[Path, Path], list[str]]] = {
+    "export": _ws_args("export", "kitti", _in("data"), "--out", _out),
+    "export sparse": _ws_args("export", "kitti", _in("sparse"), "--out", _out),
+    "view": _ws_args("view", _in("data"), "--out", lambda ws, out: out / "scene.png"),
+    "view sparse": _ws_args("view", _in("sparse"), "--out", lambda ws, out: out / "scene.png"),
+    "compose grown": _ws_args("compose", _in("broken"), "--bank", _in("grown"), "--out", _out, "--round", "1"),
+    "report": _ws_args("report", _in("run")),
+    "import": _ws_args("import-predictions", "kitti", _in("results"), "--dataset", _in("data"), "--out", _out,
+                       "--id-map", lambda ws, out: ws / "kitti" / "scene_ids.txt"),
+    "eval kitti": _ws_args("eval", "--format", "kitti", "--gt", lambda ws, out: ws / "kitti" / "training" / "label_2",
+                           "--pred", _in("results"), "--split", _in("split.txt"),
+                           "--json", lambda ws, out: out / "ap.json"),
+}
+COMMANDS.update(VALIDATION_COMMANDS)
+
+
+def validation_cases() -> Iterator[FaultCase]:
+    """Every case of this block with each command that must refuse it, and what its line says."""
+
+    def case(what: str, kind: str, corrupt, commands, expect: str):
+        for command in commands:
+            yield FaultCase(f"{what}->{command}", kind, corrupt, COMMANDS[command], expect=expect)
+
+    # A reference between folders is tied to the content it refers to (ss3dctl.engine.refs).
+    yield from case("scenes regenerated under a sparse split", "stale reference", scenes_regenerated,
+                    ["export sparse", "view sparse", "pretrain", "break-background"], "changed since this reference was made")
+    yield from case("_ref.json pointed at another dataset", "stale reference", reference_swapped, ["export sparse", "pretrain"],
+                    "changed since this reference was made")
+    yield from case("_ref.json without a digest", "stale reference", reference_without_digest, ["export sparse", "mine"],
+                    "records no content digest")
+    yield from case("_ref.json to its own dataset", "stale reference", reference_to_itself, ["export sparse"], "reference cycle")
+    yield from case("bank _base.json without a digest", "stale reference", base_without_digest, ["compose grown"], "records no content digest")
+    yield from case("run.json digest of another sparse split", "stale reference", run_json(digests=True), ["report"], "changed since")
+    yield from case("run.json without digests", "stale reference", run_json(digests=False), ["report"], "ss3dctl run-init")
+    # Scene ids and labels obey one rule before they become KITTI text or file names (ss3dctl.tables.names).
+    yield from case("label holding a KITTI line", "unsafe name", set_value("data/boxes", "label", INJECTED_LABEL), ["export", "sparsify"],
+                    "is not a valid name")
+    yield from case("scene id with a space", "unsafe name", set_value("data/scenes", "scene_id", "toy 0001"), ["export", "sparsify"],
+                    "is not a valid name")
+    for name in ("000001 x", "000001\nx", "-000001"):
+        yield from case(f"KITTI file name {name!r}", "unsafe name", kitti_renamed(name), ["ingest"], "file name (the scene id)")
+    yield from case("KITTI label 'Car/../x'", "unsafe name", kitti_label_named("Car/../x"), ["ingest"], "label 'Car/../x' is not a valid name")
+    for frame in ("../secret", "/etc/passwd", "000000/../../x"):  # eval --format kitti reads <id>.txt under --gt and --pred
+        yield from case(f"split id {frame!r}", "path escape", split_file(f"000000\n{frame}\n"), ["eval kitti"], "is not a valid name")
+    # An external detector's output is checked against the predictions table's ranges and capped per scene.
+    for field, value in ((13, "1e30"), (11, "-2e3"), (8, "2e3")):
+        fields = RESULT_LINE.format(z=10).split()
+        fields[field] = value
+        yield from case(f"result field {field} = {value}", "import out of range", result_file([RESULT_LINE.format(z=10), " ".join(fields) + "\n"]),
+                        ["import"], "000000.txt:2: box ")
+    yield from case("501 results for one scene", "import over the cap", result_file([RESULT_LINE.format(z=5 + i % 30) for i in range(501)]),
+                    ["import"], "more than 500 detections")
+    # Files that reached users as exception names.
+    yield from case("extra column in one shard", "malformed file", extra_column("data/boxes"), ["view", "sparsify"], "are not part of the")
+    yield from case("every table empty", "malformed file", every_table_empty, ["view"], "holds no scenes")
+    for value in ("abc", True, -3):
+        yield from case(f"manifest bytes {value!r}", "malformed file", manifest_count(value), ["sparsify"], "not a count")
+    yield from case("calib not JSON", "malformed file", set_value("data/scenes", "calib", "{not json"), ["export"], "calib is not valid JSON")
+    yield from case("augment not JSON", "malformed file", set_value("aug2/predictions", "augment", "{"), ["mine"], "augment is not valid JSON")
+    yield from case("d0 NaN", "malformed file", text_file("d0.json", '{"d0": {"Car": NaN, "Pedestrian": 1, "Cyclist": 1}}'), ["mine"],
+                    "not an init-density file")
+    # A row of a scene the dataset does not hold is refused by every reader (ss3dctl.tables.names.check_scenes_known).
+    yield from case("box of an unknown scene", "unknown scene", set_value("data/boxes", "scene_id", "nosuch", row=0),
+                    ["export", "view", "sparsify"], "which is not in")
+    yield from case("label of an unknown scene", "unknown scene", set_value("sparse/boxes", "scene_id", "nosuch", row=0), ["pretrain"],
+                    "which is not in")
+    yield from case("broken box of an unknown scene", "unknown scene", set_value("broken/boxes", "scene_id", "nosuch", row=0), ["compose"],
+                    "which is not in")
+    yield from case("truth of an unknown scene", "unknown scene", set_value("sparse/gt_boxes", "scene_id", "nosuch", row=0), ["eval"],
+                    "which is not in")
+    yield from case("prediction of an unknown scene", "unknown scene", in_folder(set_value("pred1/predictions", "scene_id", "nosuch", row=0)),
+                    ["eval", "init-density", "break-background"], "which is not in")
 
 
 # ---------------------------------------------------------------- running one case
@@ -375,6 +638,7 @@ def run_case(case: FaultCase, workspace: Path, scratch: Path) -> Outcome:
 
     from ss3dctl.cli import main
     from ss3dctl.engine.progress import set_quiet
+    from ss3dctl.errors import one_line
 
     ws, out = Path(scratch) / "ws", Path(scratch) / "out"
     for folder in (ws, out):
@@ -387,8 +651,13 @@ def run_case(case: FaultCase, workspace: Path, scratch: Path) -> Outcome:
     result = CliRunner().invoke(main, ["--quiet", *case.command(ws, out)])
     lines = result.stderr.strip().splitlines()
     message = lines[0] if lines else ""
-    named = f"{bad_file.parent.name}/{bad_file.name}" in message or "manifest" in message
+    where = f"{bad_file.parent.name}/{bad_file.name}"
+    named = where in message or one_line(where) in message or "manifest" in message  # a newline in a name is shown escaped
     problems = []
+    if "unexpected " in message or "Traceback" in result.output:
+        problems.append("an unexpected exception")
+    if case.expect and case.expect not in message:
+        problems.append(f"the message does not say {case.expect!r}")
     if result.exit_code != 2:
         problems.append(f"exit code {result.exit_code}")
     if len(lines) != 1:
@@ -433,4 +702,27 @@ def test_valid_workspace_is_accepted(workspace, tmp_path):
     for name in ("sparsify", "compose", "break-background", "mine", "init-density", "eval", "ingest"):
         out = tmp_path / f"out-{name}"
         result = CliRunner().invoke(main, ["--quiet", *COMMANDS[name](ws, out)])
+        assert result.exit_code == 0, (name, result.output)
+
+
+def test_valid_workspace_passes_the_validation_commands(workspace, tmp_path):
+    """The control of validation_cases(): each of their commands succeeds on the uncorrupted workspace
+    (with a valid run.json, result file, split and grown bank), so each refusal is about its corruption."""
+    from click.testing import CliRunner
+
+    from ss3dctl.cli import main
+    from ss3dctl.engine.refs import reference
+    from ss3dctl.run.layout import init_run
+    from ss3dctl.tables.bank import resolve_bank
+
+    ws = tmp_path / "ws"
+    shutil.copytree(workspace, ws)
+    init_run(ws / "run", ws / "sparse", ws / "data", rounds=1, size="micro")
+    split_file("000000\n000002\n")(ws)
+    base = base_without_digest(ws)
+    result_file([RESULT_LINE.format(z=10)])(ws)
+    base.write_text(json.dumps(reference(ws / "sparse", ws / "grown", resolve_bank(ws / "sparse").digest)))
+    for name in VALIDATION_COMMANDS:
+        out = tmp_path / f"out-{name.replace(' ', '-')}"
+        result = CliRunner().invoke(main, ["--quiet", *map(str, COMMANDS[name](ws, out))])
         assert result.exit_code == 0, (name, result.output)

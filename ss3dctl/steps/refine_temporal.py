@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from ss3dctl.errors import ConfigError, InputError, StepOrderError
+from ss3dctl.errors import ConfigError, StepOrderError
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, cached, json_digest, run_step
 from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import re
 
-import pyarrow as pa
 import pyarrow.compute as pc
 
 from ss3dctl.errors import InputError, one_line
@@ -48,7 +47,7 @@ def shown(value) -> str:
     return repr(value) if isinstance(value, str) else repr(str(value))
 
 
-def invalid_names(column) -> "pa.ChunkedArray":
+def invalid_names(column):
     """Which values of a string column break :data:`NAME_RULE` (nulls: False), vectorised."""
     ok = pc.and_(pc.match_substring_regex(column, rf"^{_NAME_PATTERN}\z"), pc.invert(pc.match_substring(column, "..")))
     return pc.and_kleene(pc.invert(ok), pc.is_valid(column))

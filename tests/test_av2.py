@@ -532,6 +532,18 @@ def _stray_folder(root: Path) -> str:
     return "notes: no sensors/lidar folder, so not an Argoverse 2 log"
 
 
+def _category_name(root: Path) -> str:
+    path = root / PAIR / "annotations.feather"
+    row = _row_of(path, SWEEPS[PAIR][0])
+    _rewrite(path, lambda t: _set(t, "category", row, "BOX TRUCK\nCar 0 0"))  # would split a KITTI label line
+    return "annotations.feather: category 'BOX TRUCK\\nCar 0 0' is not"
+
+
+def _log_name(root: Path) -> str:
+    (root / SINGLE).rename(root / f"{SINGLE} copy")
+    return f"{SINGLE} copy/sensors/lidar/"
+
+
 BAD_INPUTS = {
     "annotations-missing-column": _missing_annotations_column,
     "sweep-missing-column": _missing_sweep_column,
@@ -542,6 +554,8 @@ BAD_INPUTS = {
     "corrupt-sweep": _corrupt_sweep,
     "feather-v1": _feather_v1,
     "empty-sweep": _empty_sweep,
+    "category-name": _category_name,
+    "log-folder-name": _log_name,
     "missing-pose": _missing_pose,
     "two-poses": _two_poses,
     "pose-not-rigid": _pose_not_rigid,

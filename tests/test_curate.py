@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from ss3dctl.cli import main
 from ss3dctl.engine.shards import read_table, table_dir
 from ss3dctl.run.bank_quality import IOU_THRESH, accuracy_by_source, box_accuracy
-from ss3dctl.run.layout import RunLayout
+from ss3dctl.run.layout import RunLayout, init_run
 from ss3dctl.steps.curate import CurateConfig, curate, harvest
 from ss3dctl.steps.mine import MineConfig, init_density, mine
 from ss3dctl.steps.sparsify import SparsifyConfig, sparsify
@@ -43,7 +43,7 @@ def mined_run(tmp_path, toy_data_dir) -> Path:
     run = tmp_path / "run"
     sparse = run / "sparse"
     sparsify(toy_data_dir, sparse, SparsifyConfig(seed=0))
-    write_json(run / "run.json", {"sparse": str(sparse), "val": str(toy_data_dir), "rounds": 2, "size": "micro"})
+    init_run(run, sparse, toy_data_dir, 2, "micro")  # run.json with the datasets' digests, as the loop writes it
     layout = RunLayout(run)
     augment = {"flip_x": True, "flip_y": False, "scale": 1.1, "rotation": 0.3}
     plain = truth_predictions(sparse, tmp_path, "plain", round_=2, augment=augment, score=0.95, drop_every=3)
@@ -233,13 +233,13 @@ def test_curate_refuses_a_bank_of_another_split_and_writes_nothing(tmp_path, min
     # run.json now names another sparse split of the same data: the round's bank grew from the first one
     other = tmp_path / "other-sparse"
     sparsify(toy_data_dir, other, SparsifyConfig(seed=5))
-    write_json(layout.run_json, {"sparse": str(other), "val": str(toy_data_dir), "rounds": 2})
+    init_run(mined_run, other, toy_data_dir, 2, None, force=True)
     r = invoke("curate", mined_run, "--out", out)
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1
     assert r.output.startswith(f"error: {layout.round(2).mined}: its bank does not belong to the run's sparse split {other}")
     assert _state(out) == before
     # a split of other scenes: the bank names scenes the split does not hold
-    write_json(layout.run_json, {"sparse": str(foreign_sparse(tmp_path / "elsewhere"))})
+    init_run(mined_run, foreign_sparse(tmp_path / "elsewhere"), None, None, None, force=True)
     r = invoke("curate", mined_run, "--out", tmp_path / "fresh")
     assert r.exit_code == 2 and r.output.strip() == (f"error: {layout.round(2).mined}: its bank does not belong to the run's sparse split "
                                                      f"{tmp_path / 'elsewhere' / 'sparse'} (it holds scene 'toy-0000', which the split does not)")

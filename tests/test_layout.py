@@ -46,7 +46,7 @@ def outputs(commands: list[list[str]], val: Path) -> dict[tuple, str]:
                 out[(step, round_, "nonms")] = option(argv, "--no-nms-out")
         elif step == "eval":
             out[(step, round_ if round_ else _round_of(option(argv, "--json")), "")] = option(argv, "--json")
-        elif step not in ("synth", "report"):
+        elif step not in ("synth", "report", "run-init"):  # run-init writes run.json (test_run_json_is_written_by_run_init)
             round_ = round_ if step != "train" else _round_of(option(argv, "--out"))
             out[(step, round_, "")] = option(argv, "--out")
             if "--bank" in argv:
@@ -176,3 +176,11 @@ def test_layout_banks_prints_the_rule_as_make_spells_it(tmp_path):
         got = result.output.split()
         assert [Path(g) for g in got] == want
         assert got[0] == "./data//sp" and all(g.startswith("runs/x//round-") for g in got[1:] if g != "./data//sp")
+
+
+def test_run_json_is_written_by_run_init(tmp_path):
+    """loop.mk's run.json rule is `ss3dctl run-init` with the run's datasets, T and SIZE (it records their digests)."""
+    layout = RunLayout(tmp_path / "run")
+    commands = [a for a in loop_commands(layout.root, [layout.run_json], T=3, SIZE="micro") if a[0] == "run-init"]
+    assert commands == [["run-init", str(layout.root), "--sparse", str(layout.default_sparse), "--val", str(tmp_path / "val"),
+                         "--rounds", "3", "--size", "micro"]]

@@ -20,7 +20,9 @@ class StepFailed(click.ClickException):
     exit_code = 2
 
     def show(self, file=None) -> None:
-        click.echo(f"error: {self.format_message()}", err=True)
+        from ss3dctl.errors import one_line
+
+        click.echo(f"error: {one_line(self.format_message())}", err=True)
 
 
 def reports_errors(fn):
@@ -54,6 +56,20 @@ def reports_errors(fn):
                              "(SS3DCTL_TRACEBACK=1 shows the traceback)") from None
 
     return wrapper
+
+
+class FiniteFloatRange(click.FloatRange):
+    """click's FloatRange, refusing NaN and infinity too (NaN passes every comparison of FloatRange)."""
+
+    name = "finite float range"
+
+    def convert(self, value, param, ctx):
+        import math
+
+        value = super().convert(value, param, ctx)
+        if not math.isfinite(value):
+            self.fail(f"{value} is not a finite number.", param, ctx)
+        return value
 
 
 class ConfigDefault:

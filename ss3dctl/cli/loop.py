@@ -9,7 +9,8 @@ from pathlib import Path
 
 import click
 
-from ss3dctl.cli.base import CONTEXT, ConfigDefault, StepFailed, _SAMPLING, engine_options, finished, main, print_summary, quiet_option, reports_errors
+from ss3dctl.cli.base import (CONTEXT, ConfigDefault, FiniteFloatRange, StepFailed, _SAMPLING, engine_options, finished, main, print_summary,
+                              quiet_option, reports_errors)
 
 
 # ------------------------------------------------------------------ the loop
@@ -55,14 +56,14 @@ def guard_options(fn):
         return fn(*args, **kwargs)
 
     for c in reversed(_CLASS_NAMES):
-        wrapper = click.option(f"--min-teacher-recall-{c.lower()}", names[c], type=click.FloatRange(0, 1), default=ConfigDefault(_GUARDS, "min_teacher_recall", key=c),
+        wrapper = click.option(f"--min-teacher-recall-{c.lower()}", names[c], type=FiniteFloatRange(0, 1), default=ConfigDefault(_GUARDS, "min_teacher_recall", key=c),
                                show_default=True, help=f"Weak-teacher guard: mine no {c} unless the teacher reproduces this share of the annotated {c} boxes.")(wrapper)
     options = [
         click.option("--no-clutter-guard", is_flag=True, help="Switch off the clutter guard (priors from the annotated instances)."),
-        click.option("--clutter-z", type=click.FloatRange(min=0, min_open=True), default=ConfigDefault(_GUARDS, "clutter_z"), show_default=True,
+        click.option("--clutter-z", type=FiniteFloatRange(min=0, min_open=True), default=ConfigDefault(_GUARDS, "clutter_z"), show_default=True,
                      help="Clutter guard: reject a candidate with a robust z-score above this on any feature."),
         click.option("--no-teacher-guard", is_flag=True, help="Switch off the weak-teacher guard (every class mines)."),
-        click.option("--teacher-guard-score", type=click.FloatRange(0, 1, min_open=True), default=ConfigDefault(_GUARDS, "teacher_score"),
+        click.option("--teacher-guard-score", type=FiniteFloatRange(0, 1, min_open=True), default=ConfigDefault(_GUARDS, "teacher_score"),
                      help="Weak-teacher guard: count an annotated box reproduced by a prediction scoring at least this "
                           "(a fixed operating point) instead of at the round's DLF threshold."),
     ]
@@ -75,7 +76,7 @@ def guard_options(fn):
 @click.argument("predictions", type=click.Path(path_type=Path))
 @click.option("--dataset", required=True, type=click.Path(path_type=Path), help="The sparse dataset the predictions are of.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="d0.json to write.")
-@click.option("--min-score", type=click.FloatRange(0, 1), default=ConfigDefault("ss3dctl.steps.init_density:MIN_SCORE"), show_default=True,
+@click.option("--min-score", type=float, default=ConfigDefault("ss3dctl.steps.init_density:MIN_SCORE"), show_default=True,
               help="Boxes counted in the mean (0: every box of the predictions).")
 @click.option("--round", "round_", type=int, default=None, help="Require predictions of this round.")
 @click.option("--force", is_flag=True, help="Replace an existing --out file.")
@@ -275,6 +276,22 @@ def curate(run_dir, out, round_, harvest_score, device, executor, force):
         click.echo(format_curated(summary))
 
 
+@main.command("run-init", context_settings=CONTEXT)
+@click.argument("run_dir", type=click.Path(path_type=Path))
+@click.option("--sparse", required=True, type=click.Path(path_type=Path), help="The run's sparse dataset (sparsify's output).")
+@click.option("--val", type=click.Path(path_type=Path), help="The run's validation dataset.")
+@click.option("--rounds", type=click.IntRange(0), help="Rounds of the run (T).")
+@click.option("--size", help="Detector size of the run.")
+@click.option("--force", is_flag=True, help="Replace a run.json whose rounds were made from datasets of other content.")
+@reports_errors
+def run_init(run_dir, sparse, val, rounds, size, force):
+    """Write RUN/run.json: the run's datasets with their content digests (report and check-run refuse a changed one)."""
+    from ss3dctl.run.layout import init_run
+
+    init_run(run_dir, sparse, val, rounds, size, force=force)
+    click.echo(f"wrote {run_dir}/run.json")
+
+
 _STREAM = "ss3dctl.run.stream:StreamConfig"  # the stream's defaults
 
 
@@ -338,11 +355,12 @@ def loop_cmd(config, sets, target, dry_run, print_config, fmt):
 @reports_errors
 def check_run_cmd(run_dir):
     """Verify a run: manifests and checksums, every file's schema, JSON files, checkpoints, a bank that only grows."""
+    from ss3dctl.errors import one_line
     from ss3dctl.run.checks import check_run
 
     result = check_run(run_dir)
     for problem in result["problems"]:
-        click.echo(f"problem: {problem}", err=True)
+        click.echo(f"problem: {one_line(problem)}", err=True)
     if result["problems"]:
         raise StepFailed(f"{run_dir}: {len(result['problems'])} problem(s) found")
     click.echo(f"run {run_dir} is sound: {result['parquet_files']} Parquet files, {result['manifests']} manifests, "

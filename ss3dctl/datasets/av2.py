@@ -56,6 +56,7 @@ from ss3dctl.datasets.av2_feather import Cuboids, check_sweep_file, read_annotat
 from ss3dctl.datasets.stats import stats_of
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, json_digest, run_step
+from ss3dctl.tables.names import check_name
 from ss3dctl.engine.shards import sha256_file, shard_name
 from ss3dctl.errors import ConfigError, InputError, read_text_file
 from ss3dctl.kitti.ingest import write_frames_shard
@@ -193,6 +194,10 @@ class _FrameTask:
                 "pose": self.pose.reshape(-1).tolist()}
 
 
+def scene_id_of(log_id: str, timestamp_ns: int) -> str:
+    return f"{log_id}_{timestamp_ns}"
+
+
 def _log_tasks(log: Path, keep_unlabeled: bool) -> list[_FrameTask]:
     stamps = sweep_timestamps(log)
     for ts in stamps:
@@ -212,6 +217,9 @@ def _log_tasks(log: Path, keep_unlabeled: bool) -> list[_FrameTask]:
     for position, ts in enumerate(stamps):
         if ts not in poses:
             raise InputError(f"{log / POSES}: no pose for sweep {ts} ({LIDAR_DIR / f'{ts}.feather'})")
+        check_name(scene_id_of(log.name, ts), "scene id (log folder and timestamp)", log / LIDAR_DIR / f"{ts}.feather")
+        for category in sorted(set(cuboids[ts].categories)) if ts in cuboids else ():
+            check_name(category, "category", labels)  # kept as the label of other classes: one rule for labels
         tasks.append(_FrameTask(log.name, position, ts, str(log / LIDAR_DIR / f"{ts}.feather"), str(labels), poses[ts], cuboids.get(ts)))
     return tasks
 
@@ -245,7 +253,7 @@ def frame_boxes(scene_id: str, cuboids: Cuboids | None, points: np.ndarray) -> B
 def _load_frame(task: _FrameTask) -> tuple[Scene, Boxes]:
     """One sweep in, its scene and boxes out (pure: reads only the task's sweep file)."""
     points = read_sweep(Path(task.sweep_path))
-    scene_id = f"{task.log_id}_{task.timestamp_ns}"
+    scene_id = scene_id_of(task.log_id, task.timestamp_ns)
     boxes = frame_boxes(scene_id, task.cuboids, points)
     where = f"{task.label_path} (timestamp {task.timestamp_ns})"
     check_box_values(boxes, where)

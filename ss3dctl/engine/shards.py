@@ -1,9 +1,10 @@
 """Parquet shard I/O: dataset layout, atomic writes, manifests, references and table readers.
 
 A dataset is a folder of tables, ``DIR/TABLE/part-NNNNN.parquet``. A table folder may instead hold
-``_ref.json`` (``{"dataset": "<path>"}``, relative to the folder holding the dataset) meaning "this
-table is the one of that other dataset"; readers follow it. ``sparsify`` uses that for ``scenes``
-so point clouds are not copied.
+``_ref.json`` (``{"dataset": "<path>", "digest": ...}``, the path relative to the folder holding the
+dataset) meaning "this table is the one of that other dataset, with this content"
+(:mod:`ss3dctl.engine.refs`); readers follow it. ``sparsify`` uses that for ``scenes`` so point
+clouds are not copied.
 
 Writes go to a temp file in the same folder and are renamed into place (:mod:`ss3dctl.engine.files`),
 so a shard file that exists is complete. Every step output folder is written by the one step engine
@@ -75,26 +76,26 @@ def table_dir(dataset: Path, table: str) -> Path:
     seen = set()
     while (folder / REF_FILE).exists():
         ref_path = folder / REF_FILE
-        if ref_path in seen:
+        if ref_path.resolve() in seen:
             raise InputError(f"{ref_path}: reference cycle")
-        seen.add(ref_path)
-        try:
-            ref = json.loads(ref_path.read_text())
-            target = Path(ref["dataset"])
-        except (ValueError, KeyError, TypeError):
-            raise InputError(f"{ref_path}: unreadable table reference") from None
-        if not target.is_absolute():
-            target = (folder.parent / target).resolve()
+        seen.add(ref_path.resolve())
+        from ss3dctl.engine.refs import read_reference
+
+        target, _ = read_reference(ref_path, base=folder.parent)  # its digest: verify_folder checks it
         folder = target / table
     return folder
 
 
-def write_reference(out: Path, table: str, dataset: Path) -> Path:
+def write_reference(out: Path, table: str, dataset: Path, digest: str | None = None) -> Path:
     """Make ``OUT/table`` a reference to ``dataset``'s table (no copy): ``OUT/table/_ref.json``, its
-    path relative to ``out``."""
-    target = Path(os.path.relpath(Path(dataset).resolve(), Path(out).resolve()))
+    path relative to ``out`` and the table's content digest (:mod:`ss3dctl.engine.refs`; ``digest``:
+    already known from the caller's verified input, else taken here)."""
+    from ss3dctl.engine.refs import reference
+
+    if digest is None:
+        digest = verify_folder(dataset).table_digest(table)
     path = Path(out) / table / REF_FILE
-    atomic_write_json(path, {"dataset": str(target)})
+    atomic_write_json(path, reference(dataset, out, digest))
     return path
 
 
@@ -232,6 +233,10 @@ def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None, rehas
         listed = {str(e["path"]): e for e in entries}
         if not isinstance(manifest.get("step", ""), str) or any(not isinstance(e.get("sha256"), str) for e in entries):
             raise TypeError
+        for e in entries:
+            for key in ("bytes", "rows"):  # counts, when given ("abc" or true would fail below with no file named)
+                if key in e and not is_count(e[key]):
+                    raise InputError(f"{path}: entry {e['path']} has {key} {e[key]!r}, not a count")
     except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError, OSError):
         raise InputError(f"{path}: unreadable or malformed manifest") from None
     steps = (step,) if isinstance(step, str) else step
@@ -260,11 +265,16 @@ def verify_folder(folder: Path, step: str | tuple[str, ...] | None = None, rehas
                 raise InputError(f"{folder}: {Path(resolved).relative_to(folder.resolve())} does not match manifest.json (sha256 differs)")
         _VERIFIED[key] = True
     files = {s[0]: s[3] for s in stats}
-    for ref in sorted(folder.glob(f"*/{REF_FILE}")):
-        table = ref.parent.name
-        target = table_dir(folder, table).parent
-        files.update(verify_folder(target, rehash=rehash).files)
+    from ss3dctl.engine.refs import follow_table_reference
+
+    for ref in sorted(folder.glob(f"*/{REF_FILE}")):  # the referenced table, checked against the digest the reference recorded
+        files.update(follow_table_reference(ref, rehash=rehash).files)
     return VerifiedFolder(folder, manifest, files)
+
+
+def is_count(value) -> bool:
+    """A manifest's ``bytes`` or ``rows``: an int >= 0 (not a bool, a string or a float)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
 def _sha256_many(paths: Sequence[Path]) -> list[str]:

@@ -64,8 +64,8 @@ class TablesStep(PipelineStep):
 
     def finalize(self, counts: list[dict]) -> dict:
         out = self.outs[0]
-        for table, dataset in self.references.items():
-            write_reference(out, table, dataset)
+        for (table, dataset), folder in zip(self.references.items(), self.inputs):
+            write_reference(out, table, dataset, folder.table_digest(table))
         totals: dict[str, int] = {}
         for c in counts:
             for t, n in c["rows"].items():

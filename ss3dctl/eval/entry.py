@@ -10,11 +10,12 @@ from typing import Sequence
 import numpy as np
 import pyarrow as pa
 
-from ss3dctl.errors import InputError
+from ss3dctl.errors import InputError, read_text_file
 from ss3dctl.eval.ap import EvalConfig, EvalInputError, FrameBoxes, evaluate
 from ss3dctl.kitti.format import UNCALIBRATED, camera_to_lidar_boxes, kitti_difficulty, read_kitti_objects
-from ss3dctl.engine.shards import has_table, read_table, verify_folder
+from ss3dctl.engine.shards import has_table, list_shards, read_table, verify_folder
 from ss3dctl.tables.dataset import scenes_without_labels
+from ss3dctl.tables.names import check_name, check_scenes_known, check_shards_in_scenes
 
 __all__ = ["evaluate_dataset", "evaluate_kitti_dirs", "frames_from_tables", "ground_truth_table", "read_kitti_label_dir"]
 
@@ -149,7 +150,7 @@ def read_kitti_label_dir(label_dir, split_ids: Sequence | None = None, with_scor
     d = Path(label_dir)
     if not d.is_dir():
         raise EvalInputError(f"{d}: not a directory")
-    ids = sorted(p.stem for p in d.glob("*.txt")) if split_ids is None else [_split_id(s) for s in split_ids]
+    ids = sorted(p.stem for p in d.glob("*.txt")) if split_ids is None else [check_name(_split_id(s), "frame id", d, EvalInputError) for s in split_ids]
     frames = []
     for sid in ids:
         path = d / f"{sid}.txt"
@@ -165,11 +166,14 @@ def read_kitti_label_dir(label_dir, split_ids: Sequence | None = None, with_scor
 # ---------------------------------------------------------------- entry points
 
 
+def ground_truth_name(dataset: Path) -> str:
+    """``gt_boxes`` if DATASET has one (a sparse split hides the full truth there), else ``boxes``."""
+    return "gt_boxes" if has_table(Path(dataset), "gt_boxes") else "boxes"
+
+
 def ground_truth_table(dataset: Path):
-    """DATASET/gt_boxes if present (a sparse split hides the full truth there), else DATASET/boxes."""
-    dataset = Path(dataset)
-    name = "gt_boxes" if has_table(dataset, "gt_boxes") else "boxes"
-    return read_table(dataset, name)
+    """DATASET's ground truth (:func:`ground_truth_name`)."""
+    return read_table(Path(dataset), ground_truth_name(dataset))
 
 
 def evaluate_dataset(dataset: Path, pred_dir: Path, pass_id: str | None = None, config=None) -> dict:
@@ -185,9 +189,9 @@ def evaluate_dataset(dataset: Path, pred_dir: Path, pass_id: str | None = None, 
         keep &= np.asarray(pred.column("pass_id").to_pylist(), dtype=object) == pass_id
     pred = pred.filter(keep)
     scene_ids = read_table(Path(dataset), "scenes", columns=["scene_id"]).column("scene_id").to_pylist()
-    unknown = set(pred.column("scene_id").to_pylist()) - set(scene_ids)
-    if unknown:
-        raise InputError(f"{pred_dir}: predictions for scene '{sorted(unknown)[0]}' which is not in {dataset}")
+    truth = ground_truth_name(dataset)
+    check_shards_in_scenes(list_shards(dataset, truth), truth, scene_ids, "holds boxes of", dataset)
+    check_scenes_known(pred.column("scene_id").to_pylist(), scene_ids, pred_dir, "holds predictions for", dataset)
     without = scenes_without_labels(dataset)  # no truth to score against: left out, with their detections
     if without:
         scene_ids = [sid for sid in scene_ids if sid not in without]
@@ -203,10 +207,9 @@ def evaluate_kitti_dirs(label_dir: Path, result_dir: Path, split: Path | None = 
             raise InputError(f"{folder}: no such folder")
     ids = None
     if split is not None:
-        try:
-            ids = [line.strip() for line in Path(split).read_text().splitlines() if line.strip()]
-        except FileNotFoundError:
-            raise InputError(f"{split}: no such split file") from None
+        text = read_text_file(split, "split file")
+        # An id names the files <id>.txt under --gt and --pred: the name rule keeps it there ('../x' is refused).
+        ids = [check_name(line.strip(), "frame id", f"{split}:{n}") for n, line in enumerate(text.splitlines(), 1) if line.strip()]
     if ids is None:
         ids = sorted(p.stem for p in label_dir.glob("*.txt"))
     try:

@@ -81,7 +81,7 @@ def _is_step_folder(folder: Path, dirs: list[str], files: list[str]) -> bool:
 def check_manifest(folder: Path) -> list[str]:
     """The problems of ``folder/manifest.json`` against the folder's part files (one line each);
     a manifest that does not parse, or is not one, is an InputError."""
-    from ss3dctl.engine.shards import sha256_file
+    from ss3dctl.engine.shards import is_count, sha256_file
 
     path = folder / MANIFEST
     data = read_json(path)
@@ -100,7 +100,10 @@ def check_manifest(folder: Path) -> list[str]:
             problems.append(f"{path}: lists {entry['path']}, which is outside its folder")
         elif not part.is_file():
             problems.append(f"{path}: lists {entry['path']}, which is missing")
-        elif isinstance(entry.get("bytes"), int) and part.stat().st_size != entry["bytes"]:
+        elif any(key in entry and not is_count(entry[key]) for key in ("bytes", "rows")):
+            key = next(key for key in ("bytes", "rows") if key in entry and not is_count(entry[key]))
+            problems.append(f"{path}: file entry {i} has {key} {entry[key]!r}, not a count")
+        elif "bytes" in entry and part.stat().st_size != entry["bytes"]:
             problems.append(f"{part}: has {part.stat().st_size} bytes, {path} recorded {entry['bytes']}")
         elif sha256_file(part) != entry["sha256"]:
             problems.append(f"{part}: its sha256 differs from what {path} recorded")
@@ -125,13 +128,18 @@ def _parquet_rows(path: Path) -> int:
 
 
 def _check_reference(folder: Path, table: str, run: Path, problems: Problems, outside: set[Path]) -> None:
-    """A table referenced by ``_ref.json`` exists; a referenced dataset outside the run has a sound manifest."""
+    """A table referenced by ``_ref.json`` exists and still has the content the reference recorded; a
+    referenced dataset outside the run has a sound manifest."""
+    from ss3dctl.engine.refs import follow_table_reference, stale_line
     from ss3dctl.engine.shards import table_dir
 
     target = table_dir(folder, table)
     if not target.is_dir():
         raise InputError(f"{folder / table / REF_FILE}: refers to {target}, which does not exist")
     _check_outside(target.parent, folder / table / REF_FILE, run, problems, outside)
+    stale = stale_line(lambda: follow_table_reference(folder / table / REF_FILE, rehash=False))
+    if stale is not None:
+        problems.add(stale)
 
 
 def _check_outside(dataset: Path, named_by: Path, run: Path, problems: Problems, outside: set[Path]) -> None:
@@ -153,8 +161,9 @@ def check_json(path: Path) -> None:
                      "train_config.json", "train_summary.json", "report.json") and not isinstance(data, dict):
         raise InputError(f"{path}: is not a JSON object")
     if path.name == "d0.json":
-        d0 = data.get("d0")
-        if not isinstance(d0, dict) or not all(_finite_number(d0.get(c)) and d0[c] >= 0 for c in CLASSES):
+        from ss3dctl.mining.curriculum import d0_values
+
+        if d0_values(data, CLASSES) is None:
             raise InputError(f"{path}: not an init-density file (needs a finite d0 >= 0 for {', '.join(CLASSES)})")
     elif path.name == "thresholds.json" and not isinstance(data.get("classes"), dict):
         raise InputError(f"{path}: not a thresholds file (needs 'classes')")
@@ -244,12 +253,19 @@ def check_run(run: Path) -> dict:
 
 
 def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> list[tuple[int, int]]:
-    """The sparse dataset of run.json is sound, the bank's history only grows (retired instances
+    """The datasets of run.json are sound and unchanged, the bank's history only grows (retired instances
     stay in it) and has unique ids, and every trained round was evaluated."""
     from ss3dctl.engine.shards import has_table
     from ss3dctl.tables.bank import changed_base, resolve_bank
 
-    sparse = layout.sparse()
+    from ss3dctl.engine.refs import stale_line
+    from ss3dctl.run.layout import RUN_INPUTS
+
+    for name in RUN_INPUTS:  # each dataset still has the content run.json recorded
+        stale = stale_line(lambda: layout.check_input(name))
+        if stale is not None:
+            problems.add(stale)
+    sparse = layout.input_path("sparse")
     if sparse is not None and not sparse.is_dir():
         problems.add(f"{layout.run_json}: its sparse dataset {sparse} does not exist")
         sparse = None

@@ -18,13 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ss3dctl.errors import InputError
+from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.mining.gt_sampling import InstancePool
 from ss3dctl.engine.executor import ExecutorConfig
 from ss3dctl.engine.pipeline import PipelineStep, Task, aligned_shards, run_step
 from ss3dctl.tables.boxes import boxes_to_table, concat_boxes, make_boxes
 from ss3dctl.tables.scenes import Scene, scenes_from_arrow, scenes_to_table
-from ss3dctl.tables.common import CLASSES, SOURCE_PSEUDO, SOURCE_SPARSE
+from ss3dctl.tables.common import CLASSES, COORD_LIMIT_M, SOURCE_PSEUDO, SOURCE_SPARSE
+from ss3dctl.tables.names import check_scenes_known
 from ss3dctl.engine.shards import list_shards, read_shard, shard_name, verify_folder, write_parquet
 
 # Chosen from the removal curve (make bench-removal; bench/RESULTS.md): at the paper's 0.01 the
@@ -41,6 +42,12 @@ class BackgroundConfig:
     round: int = 1
     delete_predicted: bool = True  # False: keep every point (the "CMIM only" ablation: no RBMM)
     teacher_id: str | None = None  # model id the predictions must carry
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.score_thresh < 1.0:  # NaN fails here too
+            raise ConfigError(f"--score-thresh must be in [0, 1), got {self.score_thresh}")
+        if not 0.0 <= self.margin <= COORD_LIMIT_M:
+            raise ConfigError(f"--margin must be a finite number of metres >= 0, got {self.margin}")
 
 
 def scene_ids_by_shard(scene_files) -> list[list[str]]:
@@ -84,9 +91,7 @@ class BreakBackgroundStep(PipelineStep):
         all_ids = set().union(*map(set, shard_ids))
         c = self.config
         pred_ids, _ = scan_predictions(self.predictions, frame="original", round_=c.round, min_score=c.score_thresh, model_id=c.teacher_id)
-        unknown = pred_ids - all_ids
-        if unknown:
-            raise InputError(f"{self.predictions}: predictions for scene '{sorted(unknown)[0]}' which is not in {self.dataset}")
+        check_scenes_known(pred_ids, all_ids, self.predictions, "holds predictions for", self.dataset)
         # The resolved bank (base chain followed, retired instances out), refused before anything is written if bad.
         self.resolved = resolve_bank(self.bank, self.scene_files, shard_ids)
         self.extra_roots = self.resolved.folders

@@ -31,6 +31,7 @@ import pyarrow.compute as pc
 
 from ss3dctl import __version__
 from ss3dctl.errors import SchemaError
+from ss3dctl.tables.names import invalid_names, name_problem, shown
 
 
 def _registry():
@@ -150,6 +151,12 @@ def check_file_schema(schema: pa.Schema, table: str, path: str) -> FileMeta:
     missing = [f.name for f in expected if f.name not in schema.names and f.name not in predates]
     if missing:
         raise SchemaError(f"{path}: '{table}' table lacks column(s) {', '.join(missing)}")
+    # Our writers conform every table to its schema: a column beyond it is a foreign or hand-edited
+    # file (and its shards could not be read as one table).
+    extra = [name for name in schema.names if name not in expected.names]
+    if extra:
+        raise SchemaError(f"{path}: column(s) {', '.join(map(shown, extra))} are not part of the '{table}' table "
+                          f"(schema version {meta.schema_version})")
     for field in expected:
         if field.name not in schema.names:
             continue  # a column this older file predates (read as null)
@@ -249,6 +256,8 @@ class TableRules:
     points: tuple[str, ...] = ()
     dont_care_exempt: bool = False
     counts_points: bool = False  # num_points equals the length of points
+    names: tuple[str, ...] = ("scene_id",)  # columns whose values obey NAME_RULE (they become file names and KITTI words)
+    json_rules: tuple = ()  # (column, problem of its JSON object or None): JSON text columns (calib, augment), parsed and checked
 
 
 def validate_values(table: pa.Table, name: str, where: str) -> None:
@@ -271,6 +280,13 @@ def validate_values(table: pa.Table, name: str, where: str) -> None:
             empty = pc.equal(pc.utf8_length(table.column(column)), 0)
             if pc.any(empty).as_py():
                 raise SchemaError(_at(table, rules, where, _first(empty), f"{column} is empty"))
+    for column in rules.names:
+        if column in present:
+            bad = invalid_names(table.column(column))
+            if pc.any(bad).as_py():
+                row = _first(bad)
+                value = table.column(column)[row].as_py()
+                raise SchemaError(_at(table, rules, where, row, f"{column} {shown(value)} {name_problem(value)}"))
     for column, allowed in rules.allowed.items():
         if column in present:
             values = table.column(column)
@@ -281,6 +297,14 @@ def validate_values(table: pa.Table, name: str, where: str) -> None:
                 row = _first(unknown)
                 value = table.column(column)[row].as_py()
                 raise SchemaError(_at(table, rules, where, row, f"{column} is '{value}', not one of {', '.join(allowed)}"))
+    for column, problem_of in rules.json_rules:
+        if column in present:
+            values = table.column(column)
+            for value in pc.unique(values).to_pylist():  # per scene, not per row: few distinct values
+                problem = None if value is None else _json_object_problem(value, problem_of)
+                if problem is not None:
+                    row = _first(pc.fill_null(pc.equal(values, value), False))
+                    raise SchemaError(_at(table, rules, where, row, f"{column} {problem}"))
     _check_ranges(table, rules, where, present)
     for column in rules.points:
         if column in present:
@@ -358,7 +382,7 @@ def _at(table: pa.Table, rules: TableRules, where: str, row: int, problem: str) 
     column, word = rules.row_label
     label = ""
     if column in table.column_names:
-        label = f" ({word} '{table.column(column)[row].as_py()}')"
+        label = f" ({word} {shown(table.column(column)[row].as_py())})"
     return f"{where}: row {row}{label}: {problem}"
 
 
@@ -404,9 +428,21 @@ def _check_ranges(table: pa.Table, rules: TableRules, where: str, present: set) 
         if not ok.all():
             row, j = np.unravel_index(int(np.argmin(ok)), ok.shape)
             name = column if values.shape[1] == 1 else f"{column}[{j}]"
-            value = values[row, j]
-            detail = "" if not np.isfinite(value) else f" (not {allowed.text})"  # "dx is NaN" says it all
-            raise SchemaError(_at(table, rules, where, int(row), f"{name} is {_value_text(value)}{detail}"))
+            raise SchemaError(_at(table, rules, where, int(row), out_of_range(name, values[row, j], allowed)))
+
+
+def _json_object_problem(text: str, problem_of) -> str | None:
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return "is not valid JSON"
+    return problem_of(data) if isinstance(data, dict) else "is not a JSON object"
+
+
+def out_of_range(name: str, value, allowed: Range) -> str:
+    """What is wrong with a value outside ``allowed``: ``x is 1e+30 (not in [-1000, 1000] m)``, ``dx is NaN``."""
+    detail = "" if not np.isfinite(value) else f" (not {allowed.text})"  # "dx is NaN" says it all
+    return f"{name} is {_value_text(value)}{detail}"
 
 
 _POINT_AXES = ("x", "y", "z", "intensity")

@@ -146,6 +146,7 @@ def export() -> None:
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="KITTI object root to write.")
 @click.option("--table", default="boxes", show_default=True, help="Box table to write as labels.")
+@click.option("--no-labels", is_flag=True, help="Write no labels (every label file the empty-scene line): a root only predicted on.")
 @click.option("--augment-seed", type=int, default=None, help="Write A(P) (no labels) for an external augmented pass.")
 @click.option("--allow-x-flip", is_flag=True, help="Let A flip x (only for a 360-degree external detector).")
 @click.option("--split", "split_file", type=click.Path(path_type=Path), help="Lines '<scene_id> train|val|test', every scene once.")
@@ -154,12 +155,12 @@ def export() -> None:
 @quiet_option
 @reports_errors
 @engine_options
-def export_kitti_cmd(dataset, out, table, augment_seed, allow_x_flip, split_file, val_fraction, fov, executor, force):
+def export_kitti_cmd(dataset, out, table, no_labels, augment_seed, allow_x_flip, split_file, val_fraction, fov, executor, force):
     """Export scenes and boxes as training/{velodyne,label_2,calib,image_2} + ImageSets (OpenPCDet)."""
     from ss3dctl.steps.export_kitti import ExportConfig, export_kitti
 
     given = {"val_fraction": val_fraction, "fov": fov, "split_file": None if split_file is None else str(split_file)}
-    config = ExportConfig(table=table, augment_seed=augment_seed, forward_only=not allow_x_flip, **{k: v for k, v in given.items() if v is not None})
+    config = ExportConfig(table=None if no_labels else table, augment_seed=augment_seed, forward_only=not allow_x_flip, **{k: v for k, v in given.items() if v is not None})
     summary = export_kitti(dataset, out, config, executor=executor, force=force)
     if not finished(summary):
         return
@@ -181,16 +182,18 @@ def import_predictions() -> None:
 @click.option("--augment-seed", type=int, default=None, help="Results are on A(P) exported with this seed.")
 @click.option("--id-map", type=click.Path(path_type=Path), help="scene_ids.txt written by export kitti.")
 @click.option("--allow-x-flip", is_flag=True, help="The export used --allow-x-flip.")
+@click.option("--pass-id", default="external", show_default=True, help="Pass name stored with each row.")
+@click.option("--min-score", type=click.FloatRange(0, 1), default=0.0, show_default=True, help="Drop boxes scored below this.")
 @quiet_option
 @reports_errors
 @engine_options
-def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map, allow_x_flip, executor, force):
+def import_predictions_kitti(result_dir, dataset, out, round_, model_id, augment_seed, id_map, allow_x_flip, pass_id, min_score, executor, force):
     """Import KITTI-format result files (OpenPCDet output: 15 label columns + score)."""
     from ss3dctl.steps.import_predictions import import_kitti_predictions
 
     summary = import_kitti_predictions(result_dir, dataset, out, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map,
-                                       forward_only=not allow_x_flip, executor=executor, force=force)
+                                       forward_only=not allow_x_flip, executor=executor, force=force, pass_id=pass_id, min_score=min_score)
     if not finished(summary):
         return
     click.echo(f"imported {summary['files']} result files into {out}/predictions")
-    print_summary(summary, ["boxes", "dropped_other_classes"])
+    print_summary(summary, ["boxes", "dropped_other_classes", "below_min_score"])

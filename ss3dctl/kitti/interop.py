@@ -29,7 +29,8 @@ test.txt is empty. A group is a sequence when the dataset has several (frames of
 together), else a source scene (composed variants ``<id>#k`` stay together); groups are drawn by
 a hash of their name, so the split does not depend on order.
 
-Files get mode ``0o666 & ~umask``. With ``augment_seed`` the points are A(P) with the same
+Files get mode ``0o666 & ~umask``. ``table=None`` writes no labels (every label file is the empty
+scene line): a root a detector only predicts on. With ``augment_seed`` the points are A(P) with the same
 per-scene A as ``predict --augment-seed S`` and labels are omitted (every label file is the empty
 scene line): run the external detector on it and import its results with the same seed to get the
 augmented pass the consistency criterion needs. As for the built-in detector, A never flips x for a
@@ -60,7 +61,7 @@ from ss3dctl.errors import ConfigError, InputError, read_text_file
 from ss3dctl.kitti.fields import DEFAULT_CALIB, IMAGE_SIZE, KittiFields, computed_fields, difficulty_of
 from ss3dctl.tables.boxes import Boxes
 
-__all__ = ["DEFAULT_CALIB", "IMAGE_SIZE", "EMPTY_SCENE_LINE", "ExportConfig", "export_kitti", "kitti_lines",
+__all__ = ["DEFAULT_CALIB", "IMAGE_SIZE", "EMPTY_SCENE_LINE", "ExportConfig", "export_kitti", "kitti_lines", "result_lines",
            "scene_label_lines", "import_kitti_predictions"]
 
 SPLITS = ("train", "val", "test")
@@ -74,9 +75,10 @@ _KITTI_ID = re.compile(r"^\d{6}$")
 
 @dataclass(frozen=True)
 class ExportConfig:
-    """Settings of ``export kitti`` (module docstring)."""
+    """Settings of ``export kitti`` (module docstring). ``table`` None: no labels (every label file the
+    empty-scene line), as for a root a detector only predicts on."""
 
-    table: str = "boxes"
+    table: str | None = "boxes"
     augment_seed: int | None = None
     forward_only: bool = True
     fov: str = "camera"
@@ -90,6 +92,11 @@ class ExportConfig:
             raise ConfigError(f"--fov must be one of {', '.join(FOV_CHOICES)}, got '{self.fov}'")
         if not 0.0 <= float(self.val_fraction) <= 1.0:
             raise ConfigError(f"--val-fraction must be in [0, 1], got {self.val_fraction}")
+
+    @property
+    def labelled(self) -> bool:
+        """Whether label files carry the table's boxes (not with ``table`` None, nor on A(P))."""
+        return self.table is not None and self.augment_seed is None
 
 
 @dataclass
@@ -122,10 +129,11 @@ def _as_written(values) -> np.ndarray:
     return np.array([float(f"{v:.2f}") for v in arr.reshape(-1)]).reshape(arr.shape)
 
 
-def _line(label, truncation, occlusion, alpha, bbox, cam, score=None) -> str:
+def _line(label, truncation, occlusion, alpha, bbox, cam, score=None, decimals: int = 2) -> str:
     x, y, z, h, w, l, ry = cam
-    fields = [label, f"{truncation:.2f}", str(int(occlusion)), f"{alpha:.2f}", *(f"{v:.2f}" for v in bbox),
-              f"{h:.2f}", f"{w:.2f}", f"{l:.2f}", f"{x:.2f}", f"{y:.2f}", f"{z:.2f}", f"{ry:.2f}"]
+    d = decimals
+    fields = [label, f"{truncation:.2f}", str(int(occlusion)), f"{alpha:.{d}f}", *(f"{v:.2f}" for v in bbox),
+              f"{h:.{d}f}", f"{w:.{d}f}", f"{l:.{d}f}", f"{x:.{d}f}", f"{y:.{d}f}", f"{z:.{d}f}", f"{ry:.{d}f}"]
     if score is not None:
         fields.append(f"{score:.4f}")
     return " ".join(fields)
@@ -155,6 +163,18 @@ def kitti_lines(labels, boxes: np.ndarray, calib, scores=None, fields: KittiFiel
     cam, alpha = _camera(boxes, calib)
     return [_line(label, fields.truncation[i], fields.occlusion[i], alpha[i], fields.bbox_2d[i], cam[i],
                   None if scores is None else scores[i]) for i, label in enumerate(labels)]
+
+
+def result_lines(labels, boxes: np.ndarray, calib, scores) -> list[str]:
+    """KITTI result lines (16 columns) of LiDAR boxes ``(N, 7)`` as a detector writes them: truncation
+    and occlusion -1 (a detection has none), the 2D box of the projected 3D box, the 3D values with
+    four decimals (OpenPCDet's ``--save_to_file`` precision), the score last."""
+    from ss3dctl.kitti.fields import image_extent
+
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    bbox, _ = image_extent(boxes, calib)
+    cam, alpha = _camera(boxes, calib)
+    return [_line(label, -1.0, -1, alpha[i], bbox[i], cam[i], float(scores[i]), decimals=4) for i, label in enumerate(labels)]
 
 
 def _optional(values, n: int, width: int | None = None) -> np.ndarray:
@@ -287,10 +307,10 @@ def export_kitti(dataset: Path, out_root: Path, config: ExportConfig = ExportCon
 
 def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
                              augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True,
-                             executor=None, force: bool = False) -> dict:
+                             executor=None, force: bool = False, **options) -> dict:
     """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards
-    (:mod:`ss3dctl.steps.import_predictions`)."""
+    (:mod:`ss3dctl.steps.import_predictions`; ``options``: its ``pass_id`` and ``min_score``)."""
     from ss3dctl.steps.import_predictions import import_kitti_predictions as run
 
     return run(result_dir, dataset, out_dir, round_=round_, model_id=model_id, augment_seed=augment_seed, id_map=id_map,
-               forward_only=forward_only, executor=executor, force=force)
+               forward_only=forward_only, executor=executor, force=force, **options)

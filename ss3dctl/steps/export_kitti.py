@@ -76,10 +76,10 @@ class ExportKittiStep(PipelineStep):
             sequences = [q for t in metas for q in t.column("sequence_id").to_pylist()]
             self.split_of = fraction_split(self.all_ids, sequences, self.config.val_fraction)
         self.name_of, self.use_own = kitti_names(self.all_ids)
-        if self.config.augment_seed is None:
+        if self.config.labelled:
             self.table_files = aligned_shards(self.dataset, self.config.table, self.scene_files)
         else:
-            self.table_files = [[] for _ in self.scene_files]  # A(P) without labels: no box table is read
+            self.table_files = [[] for _ in self.scene_files]  # no labels (A(P), or a root only predicted on): no box table is read
 
     def settings(self) -> dict:
         c = self.config
@@ -110,7 +110,7 @@ class ExportKittiStep(PipelineStep):
         scenes = read_scenes(Path(task.inputs[0]))
         if [s.scene_id for s in scenes] != [r[0] for r in task.payload]:
             raise InputError(f"{task.inputs[0]}: scenes changed while the step ran")
-        boxes = None if config.augment_seed is not None else self._boxes(task, {s.scene_id for s in scenes})
+        boxes = self._boxes(task, {s.scene_id for s in scenes}) if config.labelled else None
         rows_of: dict[str, list[int]] = {}
         if boxes is not None:
             for i, sid in enumerate(boxes.scene_id):
@@ -152,11 +152,11 @@ class ExportKittiStep(PipelineStep):
         for c in counts:
             for lbl, n in c["boxes"].items():
                 boxes[lbl] = boxes.get(lbl, 0) + n
-        labelled = config.augment_seed is None
+        labelled = config.labelled
         return {"step": STEP, "input": str(self.dataset), "output": str(out), "scenes": sum(c["scenes"] for c in counts),
                 "splits": {s: sum(1 for v in self.split_of.values() if v == s) for s in SPLITS}, "boxes": boxes,
                 **{k: sum(c[k] for c in counts) for k in COUNTS},
-                "outside_camera_written": config.fov == "all", "labels": config.table if labelled else "omitted (augmented pass)",
+                "outside_camera_written": config.fov == "all", "labels": config.table if labelled else ("omitted (augmented pass)" if config.augment_seed is not None else "omitted"),
                 "augment_seed": config.augment_seed, "ids": "scene ids" if self.use_own else "sequential (see scene_ids.txt)"}
 
     def manifest_extra(self) -> dict:

@@ -10,7 +10,10 @@ without a result file get no rows. Results are read with the one KITTI parser
 scene's calib (or :data:`ss3dctl.kitti.interop.DEFAULT_CALIB`), classes other than Car, Pedestrian and
 Cyclist are dropped and counted, and a score outside [0, 1] is refused. With ``augment_seed`` the
 results are on A(P) (``export kitti --augment-seed``) and each box is stored twice: ``augmented``
-as detected and ``original`` mapped back by A's inverse.
+as detected and ``original`` mapped back by A's inverse. ``min_score`` drops (and counts) boxes
+scored below it, so a pass holds what its threshold says whatever the detector wrote; ``pass_id``
+names the pass the rows belong to (default ``external``; the loop's external detector stores
+``plain``, ``aug`` and ``nonms`` as ``predict`` does).
 """
 
 from __future__ import annotations
@@ -37,10 +40,12 @@ class ImportPredictionsStep(PipelineStep):
     name = STEP
 
     def __init__(self, result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
-                 augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True):
+                 augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True, pass_id: str = PASS_ID,
+                 min_score: float = 0.0):
         super().__init__([out_dir])
         self.result_dir, self.dataset, self.id_map = Path(result_dir), Path(dataset), id_map
         self.round, self.augment_seed, self.forward_only = int(round_), augment_seed, bool(forward_only)
+        self.pass_id, self.min_score = str(pass_id), float(min_score)
         self.model_id = model_id or f"external:{self.result_dir.name}"
 
     def prepare(self) -> None:
@@ -71,7 +76,8 @@ class ImportPredictionsStep(PipelineStep):
         self.input_files = {str(p.resolve()): sha256_file(p) for p in files.values()}
 
     def settings(self) -> dict:
-        return {"round": self.round, "model_id": self.model_id, "augment_seed": self.augment_seed, "forward_only": self.forward_only}
+        return {"round": self.round, "model_id": self.model_id, "augment_seed": self.augment_seed, "forward_only": self.forward_only,
+                "pass_id": self.pass_id, "min_score": self.min_score}
 
     def tasks(self) -> list[Task]:
         out = []
@@ -90,7 +96,7 @@ class ImportPredictionsStep(PipelineStep):
         table = read_shard(Path(task.inputs[0]), "scenes", columns=["scene_id", "calib"])
         calib_of = dict(zip(table.column("scene_id").to_pylist(), table.column("calib").to_pylist()))
         rows = {k: [] for k in ("scene_id", "label", "boxes", "score", "frame", "augment")}
-        counts = {"files": len(task.payload), "boxes": {c: 0 for c in CLASSES}, "dropped_other_classes": 0}
+        counts = {"files": len(task.payload), "boxes": {c: 0 for c in CLASSES}, "dropped_other_classes": 0, "below_min_score": 0}
         for sid, result in task.payload:
             objects = read_kitti_objects(Path(result), with_score=True)
             labels, cam, scores = objects.names, objects.boxes_cam, objects.scores.astype(np.float32)
@@ -100,6 +106,9 @@ class ImportPredictionsStep(PipelineStep):
                                  "not a probability in [0, 1] (apply a sigmoid to logits before importing)")
             keep = np.array([lbl in CLASSES for lbl in labels], dtype=bool)
             counts["dropped_other_classes"] += int((~keep).sum())
+            low = keep & (scores < self.min_score)
+            counts["below_min_score"] += int(low.sum())
+            keep &= ~low
             labels = [lbl for lbl, k in zip(labels, keep) if k]
             cam, scores = cam[keep], scores[keep]
             calib = Calib.from_dict(json.loads(calib_of[sid]) if calib_of.get(sid) else DEFAULT_CALIB)
@@ -120,7 +129,7 @@ class ImportPredictionsStep(PipelineStep):
                 rows["augment"] += [aug_json] * len(b)
         boxes = np.concatenate(rows["boxes"]) if rows["boxes"] else np.zeros((0, 7))
         scores = np.concatenate(rows["score"]) if rows["score"] else np.zeros(0, np.float32)
-        out = predictions_to_table(rows["scene_id"], rows["label"], boxes, scores, round_=self.round, pass_id=PASS_ID,
+        out = predictions_to_table(rows["scene_id"], rows["label"], boxes, scores, round_=self.round, pass_id=self.pass_id,
                                    frame=rows["frame"], augment=rows["augment"], model_id=self.model_id)
         write_parquet(self.outs[0] / task.outputs[0][1], out, "predictions", STEP, self.round)
         return counts
@@ -128,17 +137,19 @@ class ImportPredictionsStep(PipelineStep):
     def finalize(self, counts: list[dict]) -> dict:
         return {"step": STEP, "results": str(self.result_dir), "dataset": str(self.dataset), "output": str(self.outs[0]),
                 "files": sum(c["files"] for c in counts), "boxes": {cls: sum(c["boxes"][cls] for c in counts) for cls in CLASSES},
-                "dropped_other_classes": sum(c["dropped_other_classes"] for c in counts), "round": self.round,
-                "pass_id": PASS_ID, "model_id": self.model_id, "augmented": self.augment_seed is not None}
+                "dropped_other_classes": sum(c["dropped_other_classes"] for c in counts),
+                "below_min_score": sum(c["below_min_score"] for c in counts), "min_score": self.min_score, "round": self.round,
+                "pass_id": self.pass_id, "model_id": self.model_id, "augmented": self.augment_seed is not None}
 
     def manifest_extra(self) -> dict:
-        return {"predict": {"model_id": self.model_id, "pass_id": PASS_ID, "augment_seed": self.augment_seed}}
+        return {"predict": {"model_id": self.model_id, "pass_id": self.pass_id, "augment_seed": self.augment_seed}}
 
 
 def import_kitti_predictions(result_dir: Path, dataset: Path, out_dir: Path, round_: int = 0, model_id: str | None = None,
                              augment_seed: int | None = None, id_map: Path | None = None, forward_only: bool = True,
-                             executor: ExecutorConfig | None = None, force: bool = False) -> dict:
+                             executor: ExecutorConfig | None = None, force: bool = False, pass_id: str = PASS_ID,
+                             min_score: float = 0.0) -> dict:
     """KITTI result files -> ``OUT/predictions`` aligned with the dataset's scene shards; returns the summary."""
     step = ImportPredictionsStep(result_dir, dataset, out_dir, round_=round_, model_id=model_id, augment_seed=augment_seed,
-                                 id_map=id_map, forward_only=forward_only)
+                                 id_map=id_map, forward_only=forward_only, pass_id=pass_id, min_score=min_score)
     return run_step(step, executor or ExecutorConfig(), force=force)

@@ -106,3 +106,15 @@ STREAM_INITIAL_ROUNDS ?= 2
 STREAM_SEED ?= 0
 STREAM_BATCHES ?= 10
 STREAM_OFFLINE_ROUNDS ?= 3
+
+# The detector in the loop: builtin (ss3dctl's pillar detector), or external: every round's training
+# and prediction passes run TRAIN_CMD and PREDICT_CMD on KITTI roots under RUN/kitti
+# (pipelines/external.mk; the contract: README "Your own detector", ss3dctl/detector/external.py).
+# With DETECTOR=external and no TRAIN_CMD / PREDICT_CMD, the built-in detector runs behind the
+# contract (ss3dctl/adapters/builtin.py) with the settings above. EXTERNAL_FOV: the training labels
+# of every box (all), or only those in the camera image (camera: a detector that crops its points to
+# the image, e.g. OpenPCDet with FOV_POINTS_ONLY: True).
+DETECTOR ?= builtin
+TRAIN_CMD ?=
+PREDICT_CMD ?=
+EXTERNAL_FOV ?= all

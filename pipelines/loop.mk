@@ -36,6 +36,17 @@ endif
 train_data = $(if $(filter-out broken+bank,$(TRAIN_SOURCE)),$(1)/composed) $(if $(filter-out composed,$(TRAIN_SOURCE)),$(1)/broken)
 train_bank = $(if $(filter-out composed,$(TRAIN_SOURCE)),$(call bank_of,$(1)))
 
+# The detector (DETECTOR): builtin, or external (pipelines/external.mk: TRAIN_CMD and PREDICT_CMD through
+# KITTI files, which sets these hooks and adds its own training rules). PREDICT: the prediction command;
+# TEACHER_FILE: the file of a model folder the next round predicts, mines and breaks with; MODEL_DONE:
+# the file that says a model folder is finished; EVAL_FILE: the file of a model folder eval scores;
+# DETECTOR_ROUND_RULES: the detector's own rules of round t (none for the built-in one).
+PREDICT = $(SS3DCTL) $(QUIET) predict
+TEACHER_FILE = teacher.pt
+MODEL_DONE = student.pt
+EVAL_FILE = $(EVAL_MODEL).pt
+include pipelines/external.mk
+
 $(DATA)/manifest.json:
 	$(SS3DCTL) $(QUIET) synth $(ENGINE) --scenes $(TRAIN_SCENES) --seed $(DATA_SEED) --out $(DATA) --azimuth-fov $(SYNTH_FOV) --world $(WORLD)
 
@@ -54,26 +65,26 @@ $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \
 	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
 
-$(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_MODEL).pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
+$(RUN)/round-00/eval.json: $(RUN)/round-00/model/$(MODEL_DONE) $(VAL)/manifest.json
+	$(PREDICT) $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_FILE) --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
 	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $(RUN)/round-00/val-pred --json $@ --force
 
 # The rules of round t ($(1)), made for t = 1..T.
 define ROUND_RULES
 R$(1) := $(RUN)/round-$(call pad,$(1))
-M$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model/teacher.pt
+M$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model/$(TEACHER_FILE)
 # Student and teacher both carry on from the previous round (Algorithm 1: one F_s, one F_m).
 I$(1) := $(RUN)/round-$(call pad,$(call prev,$(1)))/model
 
 # One forward pass writes the plain and the no-NMS predictions (they differ only after the network).
-PLAIN_NONMS$(1) = $(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/plain --round $(1) \
+PLAIN_NONMS$(1) = $(PREDICT) $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/plain --round $(1) \
 	  --score-thresh $(SCORE_THRESH) --no-nms-out $$(R$(1))/pred/nonms --no-nms-score-thresh $(TAU_LOW)
 
 $$(R$(1))/pred/plain/manifest.json: | $$(M$(1))
 	$$(PLAIN_NONMS$(1))
 
 $$(R$(1))/pred/aug/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1)
+	$(PREDICT) $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/aug --round $(1) --score-thresh $(SCORE_THRESH) --augment-seed $(1)
 
 # Made with the plain pass where a later step reads the plain one (init-density in round 1, mine);
 # the same command again (all shards reused) only if it went missing. Otherwise (MINE=0, t > 1) alone.
@@ -82,7 +93,7 @@ $$(R$(1))/pred/nonms/manifest.json: $$(R$(1))/pred/plain/manifest.json
 	$$(PLAIN_NONMS$(1))
 ,
 $$(R$(1))/pred/nonms/manifest.json: | $$(M$(1))
-	$(SS3DCTL) $(QUIET) predict $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/nonms --round $(1) --no-nms --score-thresh $(TAU_LOW)
+	$(PREDICT) $(SPARSE) $(ENGINE) --model $$(M$(1)) --out $$(R$(1))/pred/nonms --round $(1) --no-nms --score-thresh $(TAU_LOW)
 )
 
 $(if $(filter 1,$(1)),
@@ -116,8 +127,8 @@ $$(R$(1))/model/student.pt: $$(addsuffix /manifest.json,$$(TD$(1)) $$(TB$(1)))
 	  --epochs $(TRAIN_EPOCHS) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1) \
 	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
 
-$$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
-	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/$(EVAL_MODEL).pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
+$$(R$(1))/eval.json: $$(R$(1))/model/$(MODEL_DONE) $(VAL)/manifest.json
+	$(PREDICT) $(VAL) $(ENGINE) --model $$(R$(1))/model/$(EVAL_FILE) --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)
 	$(SS3DCTL) $(QUIET) eval --gt $(VAL) --pred $$(R$(1))/val-pred --json $$@ --force
 
 $$(R$(1))/model/teacher.pt: $$(R$(1))/model/student.pt
@@ -132,6 +143,7 @@ endef
 # Rounds 1..max(T, 12) get rules, so `make round-N` works for any N up to that without setting T.
 ROUND_NUMBERS := $(shell seq 1 $(shell echo $$(( $(T) > 12 ? $(T) : 12 ))))
 $(foreach n,$(ROUND_NUMBERS),$(eval $(call ROUND_RULES,$(n))))
+$(foreach n,$(ROUND_NUMBERS),$(eval $(call DETECTOR_ROUND_RULES,$(n))))
 
 # The teacher of round 1 is the pretrained detector: pretrain writes student.pt and teacher.pt together.
 $(RUN)/round-00/model/teacher.pt: $(RUN)/round-00/model/student.pt

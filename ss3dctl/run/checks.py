@@ -258,7 +258,7 @@ def _check_rounds(layout: RunLayout, problems: Problems, outside: set[Path]) -> 
     previous_ids: list[str] | None = None
     bank_sizes = []
     for t, r in layout.rounds().items():
-        if r.student.exists() and not r.eval_json.exists():
+        if r.trained and not r.eval_json.exists():
             problems.add(f"{r.folder}: has a model but no eval.json")
         if t == 0:
             continue

@@ -15,6 +15,8 @@
     RUN/round-TT/broken                  break-background
     RUN/round-TT/composed                compose (not made with TRAIN_SOURCE=broken+bank)
     RUN/round-TT/model/{student,teacher}.pt   train
+    RUN/round-TT/model/{external.json, checkpoint/}   or, with DETECTOR=external, external train (also round 0)
+    RUN/kitti, RUN/round-TT/pred/<pass>-results  DETECTOR=external: the KITTI exports and the raw results
     RUN/round-TT/{val-pred, eval.json}   the round's student on VAL
     RUN/report                           report (report.json and PNGs)
 
@@ -110,6 +112,16 @@ class RoundLayout:
     @property
     def teacher(self) -> Path:
         return self.model / "teacher.pt"
+
+    @property
+    def external(self) -> Path:
+        """The record of an external detector's checkpoint (:mod:`ss3dctl.detector.external`)."""
+        return self.model / "external.json"
+
+    @property
+    def trained(self) -> bool:
+        """Whether the round's training finished, by the built-in or an external detector."""
+        return self.student.exists() or self.external.exists()
 
     @property
     def val_pred(self) -> Path:

@@ -227,3 +227,14 @@ def test_commands_reach_ss3dctl_through_the_environment(tmp_path, toy_data_dir):
     assert result.exit_code == 0, result.output
     assert len(calls(tmp_path)) == 1
     assert os.environ.get("SS3DCTL_TRAIN_CMD") is None
+
+
+def test_the_loop_settings_of_the_external_detector_default_to_the_library():
+    from test_defaults import make_defaults
+
+    from ss3dctl.detector.external import ExternalConfig
+
+    found = make_defaults()
+    assert found["DETECTOR"] == "builtin" and found["TRAIN_CMD"] == "" and found["PREDICT_CMD"] == ""
+    fov = next(p for p in main.commands["external"].commands["train"].params if p.name == "fov").default
+    assert found["EXTERNAL_FOV"] == ExternalConfig().fov == fov()

@@ -51,13 +51,12 @@ def train(root: Path, init: str, out: Path, args: argparse.Namespace) -> None:
         # OpenPCDet's create_groundtruth_database collects them from the training labels).
         db = work / "gt-database"
         sparsify(data, db, SparsifyConfig(per_scene=1 << 30))
-        config = TrainConfig(epochs=args.pretrain_epochs, size=args.size, batch_size=args.batch_size, lr=args.pretrain_lr,
-                             device=args.device)
-        pretrain(db, out, config)
+        given = {"epochs": args.pretrain_epochs, "size": args.size, "batch_size": args.batch_size, "lr": args.pretrain_lr}
+        pretrain(db, out, TrainConfig(device=args.device, **{k: v for k, v in given.items() if v is not None}))
     else:
         seed = args.seed if args.seed is not None else int(os.environ.get("SS3DCTL_ROUND", "0"))
-        config = dataclasses.replace(ROUND_TRAINING, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, ema_alpha=args.ema,
-                                     seed=seed, device=args.device)
+        given = {"epochs": args.epochs, "batch_size": args.batch_size, "lr": args.lr, "ema_alpha": args.ema}
+        config = dataclasses.replace(ROUND_TRAINING, seed=seed, device=args.device, **{k: v for k, v in given.items() if v is not None})
         train_round([data], out, Path(init), config, source="composed")
 
 
@@ -94,13 +93,14 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("root", type=Path)
     t.add_argument("init")
     t.add_argument("out", type=Path)
-    t.add_argument("--size", default="small", choices=["micro", "tiny", "small"])
-    t.add_argument("--pretrain-epochs", type=int, default=20)
-    t.add_argument("--pretrain-lr", type=float, default=3e-3)
-    t.add_argument("--epochs", type=int, default=6, help="Epochs of a round (with INIT).")
-    t.add_argument("--lr", type=float, default=1.5e-3, help="Learning rate of a round (with INIT).")
-    t.add_argument("--batch-size", type=int, default=4)
-    t.add_argument("--ema", type=float, default=0.99)
+    # Unset options take pretrain's defaults (TrainConfig) and a round's (steps.train.ROUND_TRAINING).
+    t.add_argument("--size", default=None, choices=["micro", "tiny", "small"])
+    t.add_argument("--pretrain-epochs", type=int, default=None)
+    t.add_argument("--pretrain-lr", type=float, default=None)
+    t.add_argument("--epochs", type=int, default=None, help="Epochs of a round (with INIT).")
+    t.add_argument("--lr", type=float, default=None, help="Learning rate of a round (with INIT).")
+    t.add_argument("--batch-size", type=int, default=None)
+    t.add_argument("--ema", type=float, default=None, help="Teacher EMA coefficient of a round.")
     t.add_argument("--seed", type=int, default=None, help="Seed of a round (default: SS3DCTL_ROUND).")
     p = sub.add_parser("predict", help="PREDICT_CMD: CHECKPOINT ROOT OUT")
     p.add_argument("checkpoint", type=Path)

@@ -238,3 +238,13 @@ def test_the_loop_settings_of_the_external_detector_default_to_the_library():
     assert found["DETECTOR"] == "builtin" and found["TRAIN_CMD"] == "" and found["PREDICT_CMD"] == ""
     fov = next(p for p in main.commands["external"].commands["train"].params if p.name == "fov").default
     assert found["EXTERNAL_FOV"] == ExternalConfig().fov == fov()
+
+
+def test_check_run_finds_an_external_checkpoint_that_changed(tmp_path, toy_data_dir):
+    from ss3dctl.run.checks import check_run
+
+    model = tmp_path / "run" / "round-00" / "model"
+    external_train([toy_data_dir], model, script(tmp_path, "train", TRAIN), tmp_path / "kitti")
+    assert not [p for p in check_run(tmp_path / "run")["problems"] if "checkpoint" in p]
+    (model / "checkpoint" / "weights.bin").write_text("other weights")
+    assert [p for p in check_run(tmp_path / "run")["problems"] if "changed since" in p and str(model / "checkpoint") in p]

@@ -8,7 +8,8 @@
   ones the loop reads have the shape it reads; every ``train_log.jsonl`` line is a JSON object with a
   finite loss;
 - every checkpoint loads with ss3dctl's checkpoint reader (torch is imported only if there is one);
-  a model folder holds both student.pt and teacher.pt;
+  a model folder holds both student.pt and teacher.pt; an external detector's checkpoint folder
+  holds the files its ``external.json`` records;
 - the bank only grows: each round's bank holds every instance of the previous round's, unchanged;
 - every round that has a model also has its eval.json.
 
@@ -160,6 +161,10 @@ def check_json(path: Path) -> None:
         raise InputError(f"{path}: not a thresholds file (needs 'classes')")
     elif path.name == "run.json" and path.parent.name != "report" and "sparse" in data and not isinstance(data["sparse"], str):
         raise InputError(f"{path}: 'sparse' is not a path")
+    elif path.name == "external.json" and path.parent.name == "model":
+        from ss3dctl.detector.external import read_model
+
+        read_model(path)  # an external detector's checkpoint: its files are the ones recorded
 
 
 def _finite_number(value) -> bool:

@@ -15,6 +15,8 @@
 #     train (student + EMA teacher)     -> RUN/round-t/model          (lines 10-14; TRAIN_SOURCE says on what)
 #     eval on VAL (EVAL_MODEL: teacher) -> RUN/round-t/eval.json
 #   report                              -> RUN/report
+# With DETECTOR=external (pipelines/external.mk) pretrain and train are `external train` (model folder:
+# checkpoint/ + external.json) and predict is `external predict`, through KITTI roots under RUN/kitti.
 
 $(if $(filter student teacher,$(EVAL_MODEL)),,$(error EVAL_MODEL must be student or teacher, not '$(EVAL_MODEL)'))
 

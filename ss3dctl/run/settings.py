@@ -137,6 +137,16 @@ SETTINGS: tuple[Setting, ...] = (
        "~100-step window)", "detector", minimum=0, maximum=1),
     _s("eval_model", "EVAL_MODEL", str, "teacher", "which detector each round's eval scores on VAL: the EMA teacher (the one the round hands "
        "on) or the student", "detector", choices=("teacher", "student")),
+    _s("detector", "DETECTOR", str, "builtin", "the detector in the loop: builtin (ss3dctl's pillar detector), or external: every "
+       "round's training and prediction passes run train_cmd and predict_cmd through KITTI roots under RUN/kitti", "detector",
+       choices=("builtin", "external")),
+    _s("train_cmd", "TRAIN_CMD", str, "", "DETECTOR=external: TRAIN_CMD ROOT INIT OUT trains on a KITTI root (empty: the built-in "
+       "detector behind the contract, ss3dctl/adapters/builtin.py)", "detector"),
+    _s("predict_cmd", "PREDICT_CMD", str, "", "DETECTOR=external: PREDICT_CMD CHECKPOINT ROOT OUT writes KITTI result files "
+       "(empty: the built-in detector behind the contract)", "detector"),
+    _s("external_fov", "EXTERNAL_FOV", str, Ref("ss3dctl.detector.external:ExternalConfig", "fov"), "DETECTOR=external: training "
+       "labels of every box (all), or only those in the camera image (camera: a detector that crops its points to it)", "detector",
+       choices=Ref("ss3dctl.detector.external:FOV_CHOICES")),
     # mining (Algorithm 2)
     _s("score_thresh", "SCORE_THRESH", float, Ref("ss3dctl.detector.infer:PredictConfig", "score_thresh"),
        "predict's score threshold (the plain and augmented passes, and eval)", "mining", minimum=0, maximum=1),

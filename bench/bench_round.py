@@ -5,6 +5,13 @@
     python bench/bench_round.py --train-scenes 20 --val-scenes 10 --pretrain-epochs 1 --train-epochs 1 --out runs/bench-round-tiny
     python bench/bench_round.py --train-source composed broken+bank both   # the round with each TRAIN_SOURCE
 
+After the round, round 2's training is measured against the machine (``bench/train_cost.py``): its
+FLOPs per training scene (forward + backward, counted on a batch of its own training data), the
+FLOP/s it achieved, the fp32 GEMM peak and copy bandwidth measured in this process with torch's
+thread count, their ratio, the share of BEV cells holding a point, its seconds per phase (from
+train_summary.json) and one step timed by layer type (``--no-cost``: skip all that).
+``--kernels K [K ...]`` trains with PillarConfig.kernels (KERNELS of the loop).
+
 Everything runs through the Makefile (``make pretrain-round round-1 round-2`` of pipelines/loop.mk)
 into ``--out``/run, with the settings of pipelines/defaults.mk unless given here, so an interrupted
 bench resumes where it stopped (and a finished one only prints). Round 2 is the one measured: it is
@@ -37,6 +44,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench.bench_loop import CLASSES, ap_row, fmt, make, seed_round0  # noqa: E402
+from bench.train_cost import run_cost, run_cost_lines  # noqa: E402
 from ss3dctl.run.layout import RunLayout  # noqa: E402
 
 
@@ -99,8 +107,9 @@ def moderate_ap(eval_json: Path) -> dict:
     return {c: ap.get(c, {}).get("3d", {}).get("R40", {}).get("moderate") for c in CLASSES}
 
 
-def bench_run(run: Path, settings: dict) -> dict:
-    """``make pretrain-round round-1 round-2`` into ``run``; the table lines and the measurements."""
+def bench_run(run: Path, settings: dict, cost: bool = True) -> dict:
+    """``make pretrain-round round-1 round-2`` into ``run``; the table lines and the measurements
+    (with ``cost``: round 2's training against the machine, ``bench/train_cost.py``)."""
     timings = {}
     for target in ("pretrain-round", "round-1", "round-2"):
         started = time.time()
@@ -130,7 +139,12 @@ def bench_run(run: Path, settings: dict) -> dict:
     for t, ap in aps.items():
         lines.append(f"{'round ' + str(t):26s}" + "".join(f"| {fmt(ap.get(c))} " for c in CLASSES))
     train = next((r for r in steps if r["step"] == "train"), {})
-    return {"lines": lines, "make_seconds": {k: v["seconds"] for k, v in timings.items()},
+    costs = None
+    if cost and (RunLayout(run).round(2).model / "train_summary.json").exists():
+        costs = run_cost(RunLayout(run).round(2).model)
+        lines += ["", f"round 2's training against this machine ({settings.get('SIZE', 'small')} detector"
+                  + (f", kernels {' '.join(costs['kernels'])}" if costs["kernels"] else "") + ")"] + run_cost_lines(costs)
+    return {"lines": lines, "make_seconds": {k: v["seconds"] for k, v in timings.items()}, "cost": costs,
             "round2_steps": [{k: v for k, v in r.items() if k not in ("command", "end")} for r in steps],
             "round2_seconds": total, "train": {k: train.get(k) for k in ("seconds", "train_seconds", "scenes", "epochs", "steps", "seconds_per_step")},
             "moderate_ap_3d_r40": {str(t): ap for t, ap in aps.items()}}
@@ -166,6 +180,9 @@ def main() -> int:
     parser.add_argument("--data", type=Path, help="existing training dataset (default: synthesise into OUT/data/train)")
     parser.add_argument("--val", type=Path, help="existing validation dataset (default: synthesise into OUT/data/val)")
     parser.add_argument("--pretrained", type=Path, help="run folder of a detector pretrained on this sparse split: seeds round 0")
+    parser.add_argument("--kernels", nargs="+", choices=("gemm-wgrad", "sparse-first-conv"),
+                        help="KERNELS of the loop: PillarConfig.kernels for pretrain and train (default: none)")
+    parser.add_argument("--no-cost", action="store_true", help="skip the FLOP/peak/phase/layer measurement of round 2's training")
     parser.add_argument("--ss3dctl", help="the command make runs as SS3DCTL (default: defaults.mk's), e.g. another checkout's")
     args = parser.parse_args()
 
@@ -173,13 +190,13 @@ def main() -> int:
     settings = {"DATA": args.data or out / "data" / "train", "VAL": args.val or out / "data" / "val",
                 "TRAIN_SCENES": args.train_scenes, "VAL_SCENES": args.val_scenes, "SIZE": args.size, "T": 2}
     for key, value in (("PRETRAIN_EPOCHS", args.pretrain_epochs), ("TRAIN_EPOCHS", args.train_epochs), ("WORKERS", args.workers),
-                       ("SS3DCTL", args.ss3dctl)):
+                       ("SS3DCTL", args.ss3dctl), ("KERNELS", " ".join(args.kernels) if args.kernels else None)):
         if value is not None:
             settings[key] = value
     if not args.train_source:
         run = out / "run"
         seed_round0(args.pretrained, run)
-        result = bench_run(run, settings)
+        result = bench_run(run, settings, not args.no_cost)
         print("\n".join(result["lines"]))
         report = {"settings": {k: str(v) for k, v in {"RUN": run, **settings}.items()}, **{k: v for k, v in result.items() if k != "lines"}}
     else:
@@ -190,7 +207,7 @@ def main() -> int:
         results = {}
         for src in sources:
             share_source_independent(runs[sources[0]], runs[src], src)
-            results[src] = bench_run(runs[src], {**shared, "TRAIN_SOURCE": src})
+            results[src] = bench_run(runs[src], {**shared, "TRAIN_SOURCE": src}, not args.no_cost)
             print(f"\n=== TRAIN_SOURCE={src}" + "\n".join(results[src]["lines"]))
         lines = ["", "round 2 by TRAIN_SOURCE (train: round 2's training; AP: moderate 3D R40 on VAL after rounds 1 and 2)",
                  f"{'source':12s} {'round s':>8s} {'train s':>8s} {'steps':>6s} {'s/step':>7s}  "

@@ -43,6 +43,10 @@ TRAIN_LR ?= 1.5e-3
 # A round trains ~1000 steps here (the paper's runs are far longer): with alpha = 0.999 the teacher
 # would still be 37% the pretrained weights after round 1, so the default window is ~100 steps.
 EMA ?= 0.99
+# Alternative CPU kernels of the pillar detector for pretrain and train (the same arithmetic up to
+# rounding; bench/train_cost.py measures them), e.g. KERNELS="gemm-wgrad sparse-first-conv". None by default.
+KERNELS ?=
+KERNEL_FLAGS = $(foreach k,$(KERNELS), --kernel $(k))
 # Which of a round's two detectors eval scores on VAL: the EMA teacher, the one the round hands on
 # (the next round mines with it), or the student. The teacher is the steadier one: two seeds of one
 # round put the students further apart than the teachers (bench/RESULTS.md, "Which detector a round

@@ -52,7 +52,7 @@ $(RUN)/run.json: $(SPARSE)/manifest.json
 
 $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \
-	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)
+	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR)$(KERNEL_FLAGS)
 
 $(RUN)/round-00/eval.json: $(RUN)/round-00/model/student.pt $(VAL)/manifest.json
 	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_MODEL).pt --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH)
@@ -114,7 +114,7 @@ TB$(1) := $(call train_bank,$(1))
 $$(R$(1))/model/student.pt: $$(addsuffix /manifest.json,$$(TD$(1)) $$(TB$(1)))
 	$(SS3DCTL) $(QUIET) train $$(TD$(1)) --init $$(I$(1)) --out $$(R$(1))/model --source $(TRAIN_SOURCE)$$(if $$(TB$(1)), --bank $$(TB$(1))) \
 	  --epochs $(TRAIN_EPOCHS) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(1) \
-	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)
+	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS)$(KERNEL_FLAGS)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/student.pt $(VAL)/manifest.json
 	$(SS3DCTL) $(QUIET) predict $(VAL) $(ENGINE) --model $$(R$(1))/model/$(EVAL_MODEL).pt --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH)

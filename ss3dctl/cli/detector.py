@@ -15,6 +15,10 @@ from ss3dctl.cli.base import CONTEXT, ConfigDefault, engine_options, finished, m
 _PRETRAIN = "ss3dctl.detector.fit:TrainConfig"  # pretrain's defaults
 _TRAIN = "ss3dctl.steps.train:ROUND_TRAINING"  # a round's training defaults
 _ROUND_INPUT = "ss3dctl.steps.train:ROUND_INPUT"  # what a round trains on
+# PillarConfig.kernels (detector/conv_ops.py's KERNELS, named here so --help imports no torch).
+_KERNELS = click.option("--kernel", "kernels", multiple=True, type=click.Choice(["gemm-wgrad", "sparse-first-conv"]),
+                        help="An alternative CPU kernel of the pillar detector (repeatable): gemm-wgrad (weight gradients as "
+                             "GEMMs), sparse-first-conv (the first convolution from the occupied pillars). Same arithmetic up to rounding.")
 
 
 @main.command(context_settings=CONTEXT)
@@ -28,13 +32,15 @@ _ROUND_INPUT = "ss3dctl.steps.train:ROUND_INPUT"  # what a round trains on
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default=ConfigDefault(_PRETRAIN, "precision"), show_default=True)
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=ConfigDefault(_PRETRAIN, "device"), show_default=True,
               help="auto: CUDA when torch sees one.")
+@_KERNELS
 @quiet_option
 @reports_errors
-def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precision, device):
+def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precision, device, kernels):
     """Train the detector from scratch on a (sparse) dataset (Algorithm 1, line 2)."""
     from ss3dctl.steps.pretrain import TrainConfig, pretrain as run
 
-    config = TrainConfig(epochs=epochs, size=detector_size, batch_size=batch_size, lr=lr, seed=seed, precision=precision, device=device)
+    config = TrainConfig(epochs=epochs, size=detector_size, batch_size=batch_size, lr=lr, seed=seed, precision=precision, device=device,
+                         detector_options={"kernels": kernels} if kernels else ())
     summary = run(dataset, out, config)
     click.echo(f"pretrained detector in {out}")
     print_summary(summary)
@@ -64,15 +70,18 @@ def pretrain(dataset, out, epochs, detector_size, batch_size, lr, seed, precisio
               help="Cars wanted per scene after GT-sampling.")
 @click.option("--pedestrians", type=click.IntRange(0), default=ConfigDefault(_TRAIN, "gt_sampling", "Pedestrian"), show_default=True)
 @click.option("--cyclists", type=click.IntRange(0), default=ConfigDefault(_TRAIN, "gt_sampling", "Cyclist"), show_default=True)
+@_KERNELS
 @quiet_option
 @reports_errors
-def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precision, device, source, bank, min_points, cars, pedestrians, cyclists):
+def train(datasets, init, out, epochs, batch_size, lr, ema_alpha, seed, precision, device, source, bank, min_points, cars, pedestrians, cyclists,
+          kernels):
     """Train the student on a round's scenes, keeping the teacher as its EMA (architecture from --init)."""
     from ss3dctl.steps.train import ROUND_TRAINING, train as run
 
     config = dataclasses.replace(ROUND_TRAINING, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, precision=precision,
                                  ema_alpha=ema_alpha, device=device, gt_min_points=min_points,
-                                 gt_sampling={"Car": cars, "Pedestrian": pedestrians, "Cyclist": cyclists})
+                                 gt_sampling={"Car": cars, "Pedestrian": pedestrians, "Cyclist": cyclists},
+                                 detector_options={"kernels": kernels} if kernels else ())
     summary = run(list(datasets), out, init, config, bank=bank, source=source)
     click.echo(f"trained student/teacher in {out}")
     print_summary(summary)

@@ -100,6 +100,10 @@ class TrainConfig:
     prefetch: int = 2  # batches a background thread prepares ahead of the model (0: none); with num_workers 0
     device: str = "auto"  # auto | cpu | cuda (auto: CUDA when torch sees one)
     grad_clip: float = 10.0
+    # Seconds per phase of a step in train_log.jsonl and train_summary.json (data, forward, backward,
+    # optimizer, ema, other). A clock read per phase on CPU; on CUDA each phase first waits for its
+    # kernels, which costs a little overlap, so it can be switched off.
+    time_phases: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "gt_sampling", tuple((k, int(v)) for k, v in _pairs(self.gt_sampling, "gt_sampling")))
@@ -211,7 +215,26 @@ def _make_scheduler(optimizer, config: TrainConfig, total_steps: int):
     return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
-_RUNTIME_KEYS = ("num_workers", "prefetch", "device")
+_RUNTIME_KEYS = ("num_workers", "prefetch", "device", "time_phases")
+
+
+class _PhaseClock:
+    """Seconds per phase of the training steps: ``lap(name)`` charges the time since the last lap
+    to ``name``. Off, a lap does nothing; on CUDA it first waits for the queued kernels."""
+
+    def __init__(self, enabled: bool, cuda: bool):
+        self.enabled, self.cuda = enabled, cuda
+        self.seconds: dict[str, float] = {}
+        self.last = time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        if not self.enabled:
+            return
+        if self.cuda:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.seconds[phase] = self.seconds.get(phase, 0.0) + now - self.last
+        self.last = now
 
 
 def _identity(kind: str, detector: BaseDetector, datasets, init, config: TrainConfig, bank: Path | None = None,
@@ -337,28 +360,36 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
         parts_sum: dict[str, float] = {}
         bar = tqdm(loader, total=len(data), desc=f"{kind} {epoch + 1}/{config.epochs}", unit="batch",
                    disable=is_quiet(), file=sys.stderr, leave=False, dynamic_ncols=True)
+        clock = _PhaseClock(config.time_phases, device == "cuda")
         try:
             for batch in bar:
+                clock.lap("data")  # waiting for the batch (with prefetch: what the data thread did not hide)
                 loss, parts = student.loss(batch)
+                clock.lap("forward")
                 if not torch.isfinite(loss):
                     skipped += 1
                     optimizer.zero_grad(set_to_none=True)
                     scheduler.step()
+                    clock.lap("other")
                     continue
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+                clock.lap("backward")
                 if config.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
                 optimizer.step()
                 scheduler.step()
+                clock.lap("optimizer")
                 if teacher is not None:
                     ema_update(teacher.module, student.module, config.ema_alpha)
+                    clock.lap("ema")
                 value = float(loss.detach())
                 total += value
                 count += 1
                 for k, v in parts.items():
                     parts_sum[k] = parts_sum.get(k, 0.0) + v
                 bar.set_postfix(loss=f"{total / count:.3f}")
+                clock.lap("other")
         finally:
             if isinstance(loader, Prefetch):
                 loader.close()
@@ -373,6 +404,10 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
             "scenes_per_s": len(order) / max(seconds, 1e-9),
             "skipped_steps": skipped,
         }
+        if config.time_phases:
+            entry["phase_seconds"] = {k: round(v, 3) for k, v in clock.seconds.items()}
+            if isinstance(loader, Prefetch):
+                entry["data_cpu_seconds"] = round(loader.cpu_seconds, 3)  # making the batches, mostly hidden behind the steps
         with open(log_path, "a") as fh:
             fh.write(json.dumps(entry) + "\n")
         state = {
@@ -408,12 +443,27 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
         "train_seconds": seconds,
         "wall_seconds_this_call": time.time() - t_run,
         "scenes_per_s": scenes_seen / max(seconds, 1e-9),
+        **_phase_totals(log),
         "student": str(student_path),
         "teacher": str(teacher_path),
         "skipped": False,
     }
     atomic_write_json(run_dir / "train_summary.json", summary)
     return summary
+
+
+def _phase_totals(log: list[dict]) -> dict:
+    """The phases' seconds summed over the epochs (only when every epoch of the log timed them)."""
+    if not log or not all("phase_seconds" in e for e in log):
+        return {}
+    phases: dict[str, float] = {}
+    for e in log:
+        for k, v in e["phase_seconds"].items():
+            phases[k] = phases.get(k, 0.0) + v
+    out = {"phase_seconds": {k: round(v, 3) for k, v in phases.items()}}
+    if all("data_cpu_seconds" in e for e in log):
+        out["data_cpu_seconds"] = round(sum(e["data_cpu_seconds"] for e in log), 3)
+    return out
 
 
 def pretrain(dataset: Path, run_dir: Path, config: TrainConfig = TrainConfig(), scene_ids: frozenset[str] | None = None) -> dict:
@@ -432,9 +482,11 @@ def train(datasets: Sequence[Path], run_dir: Path, init: Path, config: TrainConf
     init = Path(init)
     ckpt_path = init / "student.pt" if init.is_dir() else init
     ckpt = read_checkpoint(ckpt_path)
-    from ss3dctl.detector.base import load_detector
+    from ss3dctl.detector.base import get_detector, load_detector
 
-    detector = load_detector(ckpt_path, precision=config.precision)
+    # The detector's runtime settings among detector_options (e.g. its kernels) apply; its architecture is the checkpoint's.
+    runtime = {k: v for k, v in config.detector_options if k in get_detector(ckpt.detector).runtime_fields}
+    detector = load_detector(ckpt_path, precision=config.precision, **runtime)
     if ckpt.detector != config.detector:
         raise InputError(f"{ckpt_path}: checkpoint is of detector '{ckpt.detector}', the train config names '{config.detector}'")
     if isinstance(datasets, (str, Path)):

@@ -11,6 +11,8 @@ Pillar max-pooling: per-point features -> one feature row per occupied pillar ->
 (``point_pillar`` gives each point's pillar, ``len(pillar_rows)`` marks padding points) and zero
 elsewhere. ``src >= 0`` (it follows a ReLU), so the maximum starts from 0. The gradient of a
 pillar's channel goes to every point that equals its maximum (ties, common in bf16, all get it).
+``pillar_pool(src, point_pillar, n_pillars)`` returns the ``(n_pillars, C)`` maxima themselves,
+without the canvas (what the sparse first convolution of ``conv_ops`` reads).
 
 On CPU both directions are single-pass numba kernels over the tensors' bit patterns: non-negative
 floats (bf16 as int16, fp32 as int32) order like their bits, and equal values have equal bits
@@ -26,7 +28,7 @@ import numba
 import numpy as np
 import torch
 
-__all__ = ["pillar_features", "pillar_max"]
+__all__ = ["pillar_features", "pillar_max", "pillar_pool"]
 
 _BITS = {torch.bfloat16: torch.int16, torch.float16: torch.int16, torch.float32: torch.int32}
 
@@ -117,28 +119,50 @@ def pillar_features(clouds, lo, hi, pillar_size: float, grid: tuple[int, int]):
     return _features(pts, batch_of, len(clouds), lo, half, float(pillar_size), int(nx), int(ny))
 
 
+def _pool_cpu(src, point_pillar, n_pillars):
+    """-> (src contiguous, (n_pillars, C) maxima): the numba forward kernel."""
+    src = src.contiguous()
+    bits = _BITS[src.dtype]
+    pillars = src.new_zeros(n_pillars, src.shape[1])
+    _max_forward(src.view(bits).numpy(), point_pillar.numpy(), pillars.view(bits).numpy())
+    return src, pillars
+
+
+def _unpool_cpu(src, point_pillar, pillars, grad_pillars):
+    """The gradient by the points of the maxima's gradient ``grad_pillars``: the numba backward kernel."""
+    bits = _BITS[src.dtype]
+    grad_pillars = grad_pillars.to(src.dtype).contiguous()
+    out = torch.empty_like(src)
+    _max_backward(src.view(bits).numpy(), point_pillar.numpy(), pillars.view(bits).numpy(), grad_pillars.view(bits).numpy(), out.view(bits).numpy())
+    return out
+
+
 class _PillarMaxCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, src, point_pillar, pillar_rows, rows):
-        bits_type = _BITS[src.dtype]
-        src = src.contiguous()
-        pillars = src.new_zeros(len(pillar_rows), src.shape[1])
-        _max_forward(src.view(bits_type).numpy(), point_pillar.numpy(), pillars.view(bits_type).numpy())
+        src, pillars = _pool_cpu(src, point_pillar, len(pillar_rows))
         canvas = src.new_zeros(rows, src.shape[1])
         canvas.index_copy_(0, pillar_rows, pillars)
         ctx.save_for_backward(src, point_pillar, pillar_rows, pillars)
-        ctx.bits_type = bits_type
         return canvas
 
     @staticmethod
     def backward(ctx, grad):
         src, point_pillar, pillar_rows, pillars = ctx.saved_tensors
-        bits = ctx.bits_type
-        grad_pillars = grad.index_select(0, pillar_rows).to(src.dtype).contiguous()
-        out = torch.empty_like(src)
-        _max_backward(src.view(bits).numpy(), point_pillar.numpy(), pillars.view(bits).numpy(),
-                      grad_pillars.view(bits).numpy(), out.view(bits).numpy())
-        return out, None, None, None
+        return _unpool_cpu(src, point_pillar, pillars, grad.index_select(0, pillar_rows)), None, None, None
+
+
+class _PillarPoolCPU(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, src, point_pillar, n_pillars):
+        src, pillars = _pool_cpu(src, point_pillar, n_pillars)
+        ctx.save_for_backward(src, point_pillar, pillars)
+        return pillars
+
+    @staticmethod
+    def backward(ctx, grad):
+        src, point_pillar, pillars = ctx.saved_tensors
+        return _unpool_cpu(src, point_pillar, pillars, grad), None, None
 
 
 class _PillarMaxTorch(torch.autograd.Function):
@@ -161,6 +185,14 @@ class _PillarMaxTorch(torch.autograd.Function):
         grad_points = torch.cat([grad_pillars, pad]).index_select(0, point_pillar)
         is_max = src == torch.cat([pillars, pad]).index_select(0, point_pillar)
         return grad_points.masked_fill_(~is_max, 0), None, None, None  # padding rows: 0 (pad is zero)
+
+
+def pillar_pool(src: torch.Tensor, point_pillar: torch.Tensor, n_pillars: int) -> torch.Tensor:
+    """The ``(n_pillars, C)`` pillar maxima themselves (the rows ``pillar_max`` scatters into its canvas)."""
+    if src.device.type == "cpu" and src.dtype in _BITS:
+        return _PillarPoolCPU.apply(src, point_pillar, n_pillars)
+    rows = torch.arange(n_pillars, device=src.device)
+    return _PillarMaxTorch.apply(src, point_pillar, rows, n_pillars)
 
 
 def pillar_max(src: torch.Tensor, point_pillar: torch.Tensor, pillar_rows: torch.Tensor, rows: int) -> torch.Tensor:

@@ -38,7 +38,8 @@ from torch import nn
 
 from ss3dctl.detector.base import BaseDetector, Detections, Sample, register_detector
 from ss3dctl.detector.center_targets import DIR_OFFSET, N_DIR, N_REG, encode_targets
-from ss3dctl.detector.pillar_ops import pillar_features, pillar_max
+from ss3dctl.detector.conv_ops import WgradConv2d, check_kernels, sparse_conv
+from ss3dctl.detector.pillar_ops import pillar_features, pillar_max, pillar_pool
 from ss3dctl.errors import ConfigError, InputError
 from ss3dctl.tables.common import CLASSES
 
@@ -99,6 +100,10 @@ class PillarConfig:
     dir_weight: float = 0.2
     pre_max: int = 1000  # candidates taken from the heatmap before NMS
     precision: str = "auto"  # auto | bf16 | fp32 (runtime: not part of the weights' identity)
+    # Alternative CPU kernels (conv_ops), the same arithmetic up to the order of the sums: "gemm-wgrad"
+    # (convolutions' weight gradients as GEMMs, fp32), "sparse-first-conv" (the first convolution from
+    # the occupied pillars, no canvas). Runtime, like precision.
+    kernels: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.size not in SIZES:
@@ -111,6 +116,7 @@ class PillarConfig:
                 raise ConfigError(f"pillars: {name} must be (low, high) with high > low, got {(lo, hi)}")
             object.__setattr__(self, name, (float(lo), float(hi)))
         object.__setattr__(self, "classes", tuple(self.classes))
+        object.__setattr__(self, "kernels", check_kernels(self.kernels))
         if not self.pillar_size > 0:
             raise ConfigError("pillars: pillar_size must be > 0")
         if self.head_stride not in (1, 2, 4, 8):
@@ -135,8 +141,8 @@ class PillarConfig:
 # ---------------------------------------------------------------- network
 
 
-def _conv_bn(cin, cout, stride=1, k=3):
-    return [nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1), nn.ReLU(inplace=True)]
+def _conv_bn(cin, cout, stride=1, k=3, conv=nn.Conv2d):
+    return [conv(cin, cout, k, stride=stride, padding=k // 2, bias=False), nn.BatchNorm2d(cout, eps=1e-3, momentum=0.1), nn.ReLU(inplace=True)]
 
 
 class PillarNet(nn.Module):
@@ -144,6 +150,8 @@ class PillarNet(nn.Module):
         super().__init__()
         spec = SIZES[cfg.size]
         self.cfg = cfg
+        self.sparse_first = "sparse-first-conv" in cfg.kernels
+        conv = WgradConv2d if "gemm-wgrad" in cfg.kernels else nn.Conv2d
         layers = []
         cin = n_features
         for width in spec["pfn"]:
@@ -155,9 +163,9 @@ class PillarNet(nn.Module):
         ups = []
         stride = 1
         for n_convs, width, s in spec["blocks"]:
-            mods = _conv_bn(cin, width, stride=s)
+            mods = _conv_bn(cin, width, stride=s, conv=conv)
             for _ in range(n_convs - 1):
-                mods += _conv_bn(width, width)
+                mods += _conv_bn(width, width, conv=conv)
             blocks.append(nn.Sequential(*mods))
             cin = width
             stride *= s
@@ -166,7 +174,7 @@ class PillarNet(nn.Module):
                 f = stride // head
                 up = [nn.ConvTranspose2d(width, spec["up"], f, stride=f, bias=False), nn.BatchNorm2d(spec["up"], eps=1e-3, momentum=0.1), nn.ReLU(inplace=True)]
             elif stride == head:
-                up = _conv_bn(width, spec["up"], k=1)
+                up = _conv_bn(width, spec["up"], k=1, conv=conv)
             else:
                 f = head // stride  # kernel f, stride f, no padding
                 up = [nn.Conv2d(width, spec["up"], f, stride=f, bias=False), nn.BatchNorm2d(spec["up"], eps=1e-3, momentum=0.1), nn.ReLU(inplace=True)]
@@ -174,10 +182,10 @@ class PillarNet(nn.Module):
         self.blocks = nn.ModuleList(blocks)
         self.ups = nn.ModuleList(ups)
         hc = spec["head"]
-        self.shared = nn.Sequential(*_conv_bn(spec["up"] * len(ups), hc))
+        self.shared = nn.Sequential(*_conv_bn(spec["up"] * len(ups), hc, conv=conv))
         n_cls = len(cfg.classes)
-        self.hm = nn.Sequential(*_conv_bn(hc, hc), nn.Conv2d(hc, n_cls, 1))
-        self.reg = nn.Sequential(*_conv_bn(hc, hc), nn.Conv2d(hc, N_REG + N_DIR, 1))
+        self.hm = nn.Sequential(*_conv_bn(hc, hc, conv=conv), conv(hc, n_cls, 1))
+        self.reg = nn.Sequential(*_conv_bn(hc, hc, conv=conv), conv(hc, N_REG + N_DIR, 1))
         nn.init.constant_(self.hm[-1].bias, -2.19)  # prior 0.1 (CenterPoint)
         nn.init.zeros_(self.reg[-1].bias)
         nn.init.normal_(self.reg[-1].weight, std=0.001)
@@ -185,12 +193,15 @@ class PillarNet(nn.Module):
     def forward(self, feats: torch.Tensor, point_pillar: torch.Tensor, pillar_rows: torch.Tensor, batch_size: int):
         ny, nx = self.cfg.grid
         h = self.pfn(feats)
-        canvas = pillar_max(h, point_pillar, pillar_rows, batch_size * ny * nx)
-        x = canvas.view(batch_size, ny, nx, -1).permute(0, 3, 1, 2)  # channels_last NCHW
+        if self.sparse_first:  # the first convolution straight from the pillars (same sums, no canvas)
+            x = sparse_conv(pillar_pool(h, point_pillar, len(pillar_rows)), pillar_rows, batch_size, (ny, nx), self.blocks[0][0])
+        else:
+            canvas = pillar_max(h, point_pillar, pillar_rows, batch_size * ny * nx)
+            x = canvas.view(batch_size, ny, nx, -1).permute(0, 3, 1, 2)  # channels_last NCHW
         oy, ox = self.cfg.out_grid
         outs = []
-        for block, up in zip(self.blocks, self.ups):
-            x = block(x)
+        for k, (block, up) in enumerate(zip(self.blocks, self.ups)):
+            x = block[1:](x) if k == 0 and self.sparse_first else block(x)
             u = up(x)
             if u.shape[2:] != (oy, ox):
                 # A transposed conv overshoots odd grids by a row/column. Crop with a negative pad: a
@@ -225,7 +236,7 @@ class PillarDetector(BaseDetector):
     """PointPillars-style encoder, CenterPoint-style head; see the module docstring."""
 
     config_class = PillarConfig
-    runtime_fields = ("precision", "max_points", "hard_max_points", "point_bucket", "pre_max")
+    runtime_fields = ("precision", "max_points", "hard_max_points", "point_bucket", "pre_max", "kernels")
 
     def __init__(self, config: PillarConfig = PillarConfig()):
         super().__init__(config)

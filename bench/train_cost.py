@@ -165,8 +165,10 @@ class _OpTimer(TorchDispatchMode):
         self.clock = clock
         self.rows: dict[tuple[str, str], list[float]] = defaultdict(lambda: [0, 0.0, 0.0, 0.0])
         self.region: str | None = None
+        self.overhead = 0.0
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        entered = self.clock()
         kwargs = kwargs or {}
         t0 = self.clock()
         out = func(*args, **kwargs)
@@ -185,15 +187,17 @@ class _OpTimer(TorchDispatchMode):
         row[1] += seconds
         row[2] += flops
         row[3] += moved
+        self.overhead += self.clock() - entered - seconds  # this bookkeeping: not part of the step
         return out
 
 
 def _timed_region(timer: _OpTimer, name: str, fn, extra: dict):
     """``fn`` with every aten operation inside it filed under ``name``; the time it spends outside
-    aten (numba kernels) is added as ``(name, "numba/python")``."""
+    aten (numba kernels, Python; not the timer's own bookkeeping) is added as ``(name, "numba/python")``."""
 
     def wrapped(*args, **kwargs):
         before = {k: v[1] for k, v in timer.rows.items()}
+        overhead = timer.overhead
         previous, timer.region = timer.region, name
         t0 = timer.clock()
         try:
@@ -201,7 +205,7 @@ def _timed_region(timer: _OpTimer, name: str, fn, extra: dict):
         finally:
             seconds = timer.clock() - t0
             timer.region = previous
-            inner = sum(v[1] - before.get(k, 0.0) for k, v in timer.rows.items())
+            inner = sum(v[1] - before.get(k, 0.0) for k, v in timer.rows.items()) + timer.overhead - overhead
             extra[name] = extra.get(name, 0.0) + max(0.0, seconds - inner)
 
     return wrapped
@@ -256,10 +260,11 @@ def breakdown(detector, batch, ema_alpha: float = 0.99, grad_clip: float = 10.0,
         g = groups.setdefault(op["group"], {"seconds": 0.0, "flops": 0.0, "bytes": 0.0, "calls": 0})
         for k in ("seconds", "flops", "bytes", "calls"):
             g[k] += op[k]
+    wall -= timer.overhead  # the step as it runs without the timer
     timed = sum(g["seconds"] for g in groups.values())
     groups["python/autograd overhead"] = {"seconds": max(0.0, wall - timed), "flops": 0.0, "bytes": 0.0, "calls": 0}
     return {"groups": groups, "ops": sorted(ops, key=lambda o: -o["seconds"]), "step_seconds": wall, "batch_size": batch.batch_size,
-            "clock": clock, "threads": torch.get_num_threads()}
+            "clock": clock, "threads": torch.get_num_threads(), "timer_overhead_seconds": timer.overhead}
 
 
 def format_breakdown(result: dict, peak: float | None = None, bandwidth: float | None = None, top: int = 12) -> list[str]:

@@ -169,3 +169,23 @@ def test_training_with_kernels_records_them_and_times_its_phases(tmp_path):
     # Timing is how a run is executed, not what it is: the same run either way.
     again = pretrain(toy, tmp_path / "native", tiny_train_config(epochs=1, time_phases=True))
     assert again["skipped"] is True
+
+
+def test_the_multi_tensor_adamw_is_the_per_parameter_loop_bit_for_bit():
+    # fit.py asks for foreach=True (on CPU torch would pick the loop): it must not change a weight.
+    base = PillarDetector(PillarConfig(size="micro", **TINY))
+    batch = base.make_batch(_samples())
+    weights = []
+    for foreach in (False, True):
+        det = PillarDetector(base.config)
+        det.module.load_state_dict(base.module.state_dict())
+        params = list(det.module.parameters())
+        groups = [{"params": [p for p in params if p.ndim > 1], "weight_decay": 0.01}, {"params": [p for p in params if p.ndim <= 1], "weight_decay": 0.0}]
+        opt = torch.optim.AdamW(groups, lr=3e-3, betas=(0.9, 0.99), foreach=foreach)
+        for _ in range(3):
+            loss, _ = det.loss(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        weights.append(det.module.state_dict())
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])

@@ -8,10 +8,9 @@ FLOPs. For tap ``(i, j)`` of a stride-``s`` convolution, ``dW[:, :, i, j] = dY^T
 ``X_ij`` holds the input pixel each output pixel reads through that tap. With the upstream gradient
 zero-padded to the padded input's pixel grid (of each stride phase), every ``X_ij`` is one contiguous
 block of the padded input's rows shifted by ``(i // s) * width + j // s``: a plain GEMM, no im2col
-copy. Each tap's product runs as one batched GEMM over chunks of rows (a few parallel regions per
-convolution: with two threads on a busy machine every region waits for both threads, so a loop of
-small products over cache-sized chunks, a little faster on one thread, is not used). The forward
-pass and the gradient by the input stay oneDNN's.
+copy; each tap's product runs as one batched GEMM over chunks of the rows (a few parallel regions
+per convolution: on a busy machine each region of two threads waits for both). The forward pass
+and the gradient by the input stay oneDNN's.
 
 ``sparse-first-conv`` (:func:`sparse_conv`): the first backbone convolution computed from the
 occupied pillars only, instead of over the BEV canvas they are scattered into (a few percent of
@@ -31,7 +30,7 @@ from torch import nn
 __all__ = ["KERNELS", "WgradConv2d", "conv_weight_grad", "sparse_conv", "check_kernels"]
 
 KERNELS = ("gemm-wgrad", "sparse-first-conv")
-_CHUNK = 8192  # rows of one product of the weight gradient's batches
+_CHUNK = 8192  # rows of one product in the weight gradient's batches (about)
 
 
 def check_kernels(kernels) -> tuple[str, ...]:
@@ -54,7 +53,9 @@ def conv_weight_grad(grad: torch.Tensor, x: torch.Tensor, kernel: int, stride: i
     co, ho, wo = grad.shape[1], grad.shape[2], grad.shape[3]
     k, s, p = kernel, stride, padding
     d = (k - 1) // s  # the largest shift, in phase pixels
-    hq, wq = ho + d, wo + d  # each phase's grid: every tap of every output pixel inside
+    # Each phase's grid: every tap of every output pixel inside, and a spare zero row at the bottom
+    # so the chunked rows below may run a little past the last output pixel.
+    hq, wq = ho + d + 1, wo + d
     xh = x.permute(0, 2, 3, 1)
     # The padded input, big enough for s phases of (hq, wq) pixels (cropped or zero-padded at the end).
     xp = F.pad(xh, (0, 0, p, s * wq - xh.shape[2] - p, p, s * hq - xh.shape[1] - p))
@@ -63,24 +64,21 @@ def conv_weight_grad(grad: torch.Tensor, x: torch.Tensor, kernel: int, stride: i
     gp = grad.new_zeros(n, hq, wq, co)
     gp[:, :ho, :wo] = grad.permute(0, 2, 3, 1)
     gflat = gp.view(-1, co)
-    rows = gflat.shape[0] - (d * wq + d)  # the rows past this are zero in gp (hq >= ho + d, wq >= wo + d)
+    # Rows of gp up to its last output pixel, in nch equal chunks; a chunk's shifted input rows stay
+    # inside the phase (the spare row gives wq rows of room, one per chunk is enough).
+    need = (n - 1) * hq * wq + (ho - 1) * wq + wo
+    nch = max(1, min(-(-need // _CHUNK), wq + 1))
+    size = -(-need // nch)
+    # Each tap's product as one batched GEMM over the chunks, summed after: the batch splits its
+    # threads over the chunks. One GEMM per tap (a 64 x 64 result, a reduction over 10^5 rows) was
+    # slower on two threads than on one.
+    gb = gflat[:nch * size].view(nch, size, co).transpose(1, 2)
     out = grad.new_empty(k, k, co, c)
-    # Each tap's product as a batch of row chunks, summed after: the batched GEMM splits its threads
-    # over the chunks. One GEMM per tap (a 64 x 64 result, a reduction over 10^5 rows) was slower on
-    # two threads than on one.
-    nch = rows // _CHUNK
-    head = nch * _CHUNK
-    gb = gflat[:head].view(nch, _CHUNK, co).transpose(1, 2)
     for i in range(k):
         for j in range(k):
-            xs = flat[(i % s, j % s)]
             off = (i // s) * wq + j // s
-            if nch:
-                torch.sum(torch.bmm(gb, xs[off:off + head].view(nch, _CHUNK, c)), 0, out=out[i, j])
-            else:
-                out[i, j].zero_()
-            if head < rows:
-                out[i, j].addmm_(gflat[head:rows].t(), xs[off + head:off + rows])
+            xs = flat[(i % s, j % s)][off:off + nch * size].view(nch, size, c)
+            torch.sum(torch.bmm(gb, xs), 0, out=out[i, j])
     return out.permute(2, 3, 0, 1).contiguous(memory_format=torch.channels_last)
 
 

@@ -317,9 +317,11 @@ def fit_detector(detector: BaseDetector, datasets: Sequence[Path], run_dir: Path
     params = [p for p in student.module.parameters() if p.requires_grad]
     decay = [p for p in params if p.ndim > 1]
     no_decay = [p for p in params if p.ndim <= 1]
+    # foreach: a dozen multi-tensor ops a step instead of a dozen small ops per parameter (on CPU
+    # torch picks the per-parameter loop); the same arithmetic, bit for bit.
     optimizer = torch.optim.AdamW(
         [{"params": decay, "weight_decay": config.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=config.lr, betas=(0.9, 0.99),
+        lr=config.lr, betas=(0.9, 0.99), foreach=True,
     )
     scheduler = _make_scheduler(optimizer, config, total_steps)
 

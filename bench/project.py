@@ -1,16 +1,16 @@
 """Project a whole SS3D++ run's time from measured per-scene costs (one CPU host, and one GPU).
 
     python bench/project.py --bench-json runs/bench-round/bench.json [--scenes 3712 --val-scenes 3769 --rounds 10]
-    python bench/project.py --train-flops 36.75e9 --train-scenes-per-s 2.0 --data-s 0.12 \\
-        --step-s predict=0.2 mine=0.03 break-background=0.02 compose=0.04 --val-predict-s 0.2
+    python bench/project.py --train-flops 36.75e9 --forward-flops 12.26e9 --train-scenes-per-s 2.8 --data-s 0.012 \\
+        --step-s predict=0.16 predict-aug=0.16 mine=0.026 break-background=0.023 compose=0.042 --val-predict-s 0.16
 
 The measured inputs (from a ``bench/bench_round.py`` bench.json, whose cost section
 ``bench/train_cost.py`` wrote, or given one by one):
 
 - training: FLOPs per scene (forward + backward), scene-steps per second on the measuring host,
   the data pipeline's seconds per scene (the prefetch thread's busy time, CPU);
-- curation: seconds per scene of each step of a full round (round 2), and the prediction on the
-  validation scenes that scores the round.
+- curation: seconds per scene of each step of a full round (round 2; a step named ``predict...``
+  runs the network once a scene), and the prediction on the validation scenes that scores the round.
 
 The run (defaults: a KITTI-sized one, 3,712 training and 3,769 validation scenes, T = 10, the loop's
 schedule): ``pretrain_epochs * N`` scene-steps of pretraining, then per round
@@ -57,10 +57,9 @@ class Measured:
     train_flops: float  # per training scene, forward + backward
     train_scenes_per_s: float  # scene-steps per second on the measuring host
     data_s: float  # CPU seconds of the data pipeline per scene
-    step_s: dict = field(default_factory=dict)  # curation step -> seconds per training scene
+    step_s: dict = field(default_factory=dict)  # curation step -> seconds per training scene; "predict*" run the network once
     val_predict_s: float = 0.0  # seconds per validation scene of eval's prediction
     forward_flops: float = 0.0  # per scene (predict's network)
-    predict_steps: tuple = ("predict",)  # steps of step_s that run the network
     host_cores: int = 2
 
 
@@ -86,7 +85,7 @@ def project(m: Measured, shape: RunShape = RunShape(), gpu: GpuHost = GpuHost())
     spread = m.host_cores / gpu.cores
     gpu_step = {}
     for name, sec in m.step_s.items():
-        if name in m.predict_steps and m.forward_flops and cpu_rate:
+        if name.startswith("predict") and m.forward_flops and cpu_rate:
             cpu_part = max(0.0, sec - m.forward_flops / cpu_rate)
             gpu_step[name] = m.forward_flops / gpu.flops + cpu_part * spread
         else:
@@ -109,10 +108,6 @@ def project(m: Measured, shape: RunShape = RunShape(), gpu: GpuHost = GpuHost())
             "scene_steps": {"pretrain": pre_steps, "per round": round_steps, "all": pre_steps + shape.rounds * round_steps}}
 
 
-_STEP_KEYS = {"predict": "predict", "mine": "mine", "break-background": "break-background", "compose": "compose",
-              "init-density": "init-density"}
-
-
 def measured_from_bench(path: Path) -> tuple[Measured, dict]:
     """The per-scene costs of a bench_round.py bench.json (one run; the first source of several)."""
     data = json.loads(Path(path).read_text())
@@ -131,8 +126,7 @@ def measured_from_bench(path: Path) -> tuple[Measured, dict]:
         if name == "predict val":
             val += sec / n_val
         else:
-            key = "predict" if name.startswith("predict") else name
-            steps[key] = steps.get(key, 0.0) + sec / n
+            steps[name] = steps.get(name, 0.0) + sec / n
     train = data["train"]
     scenes_seen = (train.get("scenes") or 0) * (train.get("epochs") or 0)
     data_s = (cost.get("data_cpu_seconds") or 0.0) / scenes_seen if scenes_seen else 0.0

@@ -64,5 +64,5 @@ def test_run_cost_of_a_training_run_and_its_projection(tmp_path):
                               {"step": "train", "seconds": 9.0}, {"step": "predict val", "seconds": 1.0}, {"step": "eval", "seconds": None}]}
     (tmp_path / "bench.json").write_text(json.dumps(bench))
     m, _ = measured_from_bench(tmp_path / "bench.json")
-    assert m.step_s == {"predict": 0.5, "mine": 0.25} and m.val_predict_s == 0.5
+    assert m.step_s == {"predict plain + nonms": 0.5, "mine": 0.25} and m.val_predict_s == 0.5
     assert m.data_s == pytest.approx(summary["data_cpu_seconds"] / summary["scenes"])

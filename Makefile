@@ -101,7 +101,10 @@ bench-stream:
 	$(PYTHON) bench/bench_stream.py $(BENCH_STREAM_ARGS)
 
 # One SS3D++ round, seconds per step (round 2 on 500/200 synthetic scenes; target: at most half the
-# time of the code before its speed-ups, bench/RESULTS.md). E.g. make bench-round BENCH_ROUND_ARGS="--pretrain-epochs 8 --train-epochs 4"
+# time of the code before its speed-ups, bench/RESULTS.md), then round 2's training against the
+# machine: FLOPs per scene, achieved vs the measured fp32 GEMM peak, BEV occupancy, seconds per phase,
+# one step by layer type. E.g. make bench-round BENCH_ROUND_ARGS="--pretrain-epochs 8 --train-epochs 4"
+# (add --kernels gemm-wgrad sparse-first-conv for the alternative CPU kernels; --no-cost to skip the measurement).
 BENCH_ROUND_ARGS ?=
 bench-round:
 	$(PYTHON) bench/bench_round.py $(BENCH_ROUND_ARGS)

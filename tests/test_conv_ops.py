@@ -189,3 +189,16 @@ def test_the_multi_tensor_adamw_is_the_per_parameter_loop_bit_for_bit():
             opt.step()
         weights.append(det.module.state_dict())
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_sparse_first_conv_under_bf16_autocast_matches_the_autocast_conv():
+    gen = torch.Generator().manual_seed(3)
+    batch, c, ny, nx = 2, 16, 20, 18
+    conv = nn.Conv2d(c, 8, 3, stride=2, padding=1, bias=False)
+    rows = torch.randperm(batch * ny * nx, generator=gen)[:120].sort().values
+    pillars = torch.rand(120, c, generator=gen)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        dense = conv(_canvas(pillars, rows, batch, ny, nx))
+        sparse = sparse_conv(pillars, rows, batch, (ny, nx), conv)
+    assert sparse.dtype == dense.dtype == torch.bfloat16
+    assert torch.allclose(sparse.float(), dense.float(), rtol=2e-2, atol=2e-2)

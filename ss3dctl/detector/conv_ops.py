@@ -141,24 +141,29 @@ def _taps(pillar_rows: torch.Tensor, batch_size: int, grid: tuple[int, int], ker
     return (ho, wo), taps
 
 
+def _accumulator(dtype: torch.dtype) -> torch.dtype:
+    return torch.float32 if dtype in (torch.bfloat16, torch.float16) else dtype
+
+
 class _SparseConv(torch.autograd.Function):
     @staticmethod
     def forward(ctx, pillars, weight, pillar_rows, batch_size, grid, stride, padding):
         co, k = weight.shape[0], weight.shape[-1]
         (ho, wo), taps = _taps(pillar_rows, batch_size, grid, k, stride, padding)
-        out = pillars.new_zeros(batch_size * ho * wo, co)
+        acc = _accumulator(pillars.dtype)  # taps add up in fp32 under bf16, as a convolution's sums do
+        out = pillars.new_zeros(batch_size * ho * wo, co, dtype=acc)
         # scatter_add_, not index_add_: torch's CPU index_add_ of rows is many times slower with two threads.
         for i, j, sel, rows in taps:
-            out.scatter_add_(0, rows[:, None].expand(-1, co), pillars.index_select(0, sel) @ weight[:, :, i, j].t())
+            out.scatter_add_(0, rows[:, None].expand(-1, co), (pillars.index_select(0, sel) @ weight[:, :, i, j].t()).to(acc))
         ctx.save_for_backward(pillars, weight)
         ctx.taps = taps
-        return out.view(batch_size, ho, wo, co).permute(0, 3, 1, 2)  # NCHW shape, channels-last memory
+        return out.to(pillars.dtype).view(batch_size, ho, wo, co).permute(0, 3, 1, 2)  # NCHW shape, channels-last memory
 
     @staticmethod
     def backward(ctx, grad):
         pillars, weight = ctx.saved_tensors
         g = grad.permute(0, 2, 3, 1).reshape(-1, grad.shape[1])
-        grad_p = torch.zeros_like(pillars) if ctx.needs_input_grad[0] else None
+        grad_p = torch.zeros_like(pillars, dtype=_accumulator(pillars.dtype)) if ctx.needs_input_grad[0] else None
         grad_w = torch.zeros(weight.shape[0], weight.shape[2], weight.shape[3], weight.shape[1], dtype=weight.dtype, device=weight.device) \
             if ctx.needs_input_grad[1] else None
         for i, j, sel, rows in ctx.taps:
@@ -166,7 +171,9 @@ class _SparseConv(torch.autograd.Function):
             if grad_w is not None:
                 grad_w[:, i, j] = gt.t() @ pillars.index_select(0, sel)
             if grad_p is not None:
-                grad_p.scatter_add_(0, sel[:, None].expand(-1, grad_p.shape[1]), gt @ weight[:, :, i, j])
+                grad_p.scatter_add_(0, sel[:, None].expand(-1, grad_p.shape[1]), (gt @ weight[:, :, i, j]).to(grad_p.dtype))
+        if grad_p is not None:
+            grad_p = grad_p.to(pillars.dtype)
         return grad_p, (grad_w.permute(0, 3, 1, 2) if grad_w is not None else None), None, None, None, None, None
 
 

@@ -85,7 +85,10 @@ schemas:
 #                   ARGS="--train-scenes 20 --val-scenes 4 --labeled-fraction 0.3 --rounds 2 --size micro --pretrain-epochs 1 --train-epochs 1 --out runs/bench-unlabeled-tiny"
 #   bench-stream    make stream against the offline run on the same scenes: peak RSS after 5 and 10 batches, Car
 #                   moderate AP after the last batch vs offline (RSS flat, >= 95% of offline). Quick check: ARGS="--tiny"
-#   bench-round     one SS3D++ round, seconds per step (round 2 on 500/200 synthetic scenes), e.g. ARGS="--pretrain-epochs 8 --train-epochs 4"
+#   bench-round     one SS3D++ round, seconds per step (round 2 on 500/200 synthetic scenes), then round 2's training
+#                   against the machine: FLOPs per scene, achieved vs the measured fp32 GEMM peak, BEV occupancy,
+#                   seconds per phase, one step by layer type; e.g. ARGS="--pretrain-epochs 8 --train-epochs 4"
+#                   (--kernels gemm-wgrad sparse-first-conv: the alternative CPU kernels; --no-cost skips the measurement)
 #   bench-world     how hard a world is: full labels vs one box per scene, moderate 3D AP per class and the gap
 #                   (>= 10 points on every class), e.g. ARGS="--world kind street --train-scenes 500 --val-scenes 200"
 #   bench-scale     the curation steps on 500 and 2,000 synthetic scenes: time per scene and peak RSS, --workers 1 vs 2,

@@ -35,6 +35,7 @@ override MAKE := $(MAKE) -f $(firstword $(MAKEFILE_LIST))
 # This file's folder (the checkout's pipelines/, or the installed package's): where its fragments lie.
 LOOP_DIR := $(dir $(lastword $(MAKEFILE_LIST)))
 ENGINE = --workers $(WORKERS) --executor $(EXECUTOR)$(if $(RAY_ADDRESS), --ray-address $(RAY_ADDRESS))
+KERNEL_FLAGS = $(foreach k,$(KERNELS), --kernel $(k))
 D_MIN_FLAGS = --d-min-car $(D_MIN_CAR) --d-min-pedestrian $(D_MIN_PEDESTRIAN) --d-min-cyclist $(D_MIN_CYCLIST)
 # mine's switches (MINE_FLAGS, after them, can still change any of them).
 MINE_SWITCHES = $(if $(filter 1,$(REVISE)),--revise,--no-revise) --retire-after $(RETIRE_AFTER) $(if $(filter 1,$(FUSE_TWIN)),--fuse-twin,--no-fuse-twin) \
@@ -115,7 +116,7 @@ $(RUN)/run.json: $(SPARSE)/manifest.json $(VAL)/manifest.json
 
 $(RUN)/round-00/model/student.pt: $(SPARSE)/manifest.json | $(RUN)/run.json
 	$(SS3DCTL) $(QUIET) pretrain $(SPARSE) --out $(RUN)/round-00/model --epochs $(PRETRAIN_EPOCHS) \
-	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR) --seed $(RUN_SEED) --device $(DEVICE)
+	  --detector-size $(SIZE) --batch-size $(BATCH) --lr $(PRETRAIN_LR) --seed $(RUN_SEED) --device $(DEVICE)$(KERNEL_FLAGS)
 
 $(RUN)/round-00/eval.json: $(RUN)/round-00/model/$(MODEL_DONE) $(VAL)/manifest.json
 	$(PREDICT) $(VAL) $(ENGINE) --model $(RUN)/round-00/model/$(EVAL_FILE) --out $(RUN)/round-00/val-pred --score-thresh $(SCORE_THRESH) $(PREDICT_DEVICE)
@@ -177,7 +178,7 @@ TB$(1) := $(call train_bank,$(1))
 $$(R$(1))/model/student.pt: $$(addsuffix /manifest.json,$$(TD$(1)) $$(TB$(1)))
 	$(SS3DCTL) $(QUIET) train $$(TD$(1)) --init $$(I$(1)) --out $$(R$(1))/model --source $(TRAIN_SOURCE)$$(if $$(TB$(1)), --bank $$(TB$(1))) \
 	  --epochs $(TRAIN_EPOCHS) --batch-size $(BATCH) --lr $(TRAIN_LR) --ema $(EMA) --seed $(call seed_of,$(1)) \
-	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS) --device $(DEVICE)
+	  --min-points $(MIN_POINTS) --cars $(CARS) --pedestrians $(PEDESTRIANS) --cyclists $(CYCLISTS) --device $(DEVICE)$(KERNEL_FLAGS)
 
 $$(R$(1))/eval.json: $$(R$(1))/model/$(MODEL_DONE) $(VAL)/manifest.json
 	$(PREDICT) $(VAL) $(ENGINE) --model $$(R$(1))/model/$(EVAL_FILE) --out $$(R$(1))/val-pred --round $(1) --score-thresh $(SCORE_THRESH) $(PREDICT_DEVICE)

@@ -135,6 +135,8 @@ SETTINGS: tuple[Setting, ...] = (
     _s("train_lr", "TRAIN_LR", float, Ref(_TRAIN, "lr"), "a round's learning rate", "detector", minimum=0),
     _s("ema", "EMA", float, Ref(_TRAIN, "ema_alpha"), "the teacher's EMA coefficient alpha (a round trains ~1000 steps: 0.99 is a "
        "~100-step window)", "detector", minimum=0, maximum=1),
+    _s("kernels", "KERNELS", str, "", "alternative CPU kernels of the pillar detector for pretrain and train, the same arithmetic up to "
+       "rounding (bench/train_cost.py measures them): e.g. \"gemm-wgrad sparse-first-conv\"; empty: none", "detector"),
     _s("eval_model", "EVAL_MODEL", str, "teacher", "which detector each round's eval scores on VAL: the EMA teacher (the one the round hands "
        "on) or the student", "detector", choices=("teacher", "student")),
     _s("detector", "DETECTOR", str, "builtin", "the detector in the loop: builtin (ss3dctl's pillar detector), or external: every "

@@ -206,7 +206,7 @@ pretrain-round: $(RUN)/round-00/eval.json
 
 rounds: $(RUN)/round-00/eval.json
 	@for n in $$(seq 1 $(T)); do $(MAKE) --no-print-directory round-$$n || exit $$?; done
-	@$(MAKE) --no-print-directory curate CURATE_ROUND=$(T)
+	@$(MAKE) --no-print-directory curate CURATE_ROUND=$(or $(CURATE_ROUND),$(T))
 	$(SS3DCTL) report $(RUN)
 
 # The curated dataset of a run: its own scenes with every annotated box and the bank of round CURATE_ROUND

@@ -218,6 +218,9 @@ def test_curate_refuses_an_unfinished_round_and_writes_nothing(tmp_path, mined_r
     assert r.exit_code == 2 and r.output.strip() == (f"error: {layout.round(2).folder}: round 2 has not finished (no model/teacher.pt); "
                                                      "finish it (make round-2) or choose an earlier --round")
     assert not fresh.exists()
+    write_json(layout.round(2).model / "external.json", {})  # an external detector's model folder: no teacher.pt to harvest with
+    r = invoke("curate", mined_run, "--out", fresh, "--harvest-score", 0.5)
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1 and "DETECTOR=external" in r.output and not fresh.exists()
     for t in (1, 2):
         layout.round(t).eval_json.unlink()
     r = invoke("curate", mined_run, "--out", fresh)

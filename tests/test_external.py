@@ -247,3 +247,13 @@ def test_check_run_finds_an_external_checkpoint_that_changed(tmp_path, toy_data_
     assert not [p for p in check_run(tmp_path / "run")["problems"] if "checkpoint" in p]
     (model / "checkpoint" / "weights.bin").write_text("other weights")
     assert [p for p in check_run(tmp_path / "run")["problems"] if "changed since" in p and str(model / "checkpoint") in p]
+
+
+def test_the_no_nms_pass_is_imported_with_its_own_cap():
+    """The no-NMS pass returns the boxes before NMS (hundreds a scene): the final-box cap of import-predictions
+    would refuse it, so it gets a larger one; the other passes keep the final boxes' cap."""
+    from ss3dctl.detector.external import NONMS_MAX_PER_SCENE, import_config
+    from ss3dctl.steps.import_predictions import ImportConfig
+
+    assert import_config("nonms").max_per_scene == NONMS_MAX_PER_SCENE > ImportConfig().max_per_scene
+    assert import_config("plain").max_per_scene == import_config("aug").max_per_scene == ImportConfig().max_per_scene

@@ -160,7 +160,7 @@ def eval_cmd(gt, pred, fmt, split, pass_id, json_out, force):
 @click.option("--ranking", type=click.Choice(["evidence", "score"]), default=ConfigDefault("ss3dctl.steps.review:ReviewConfig", "ranking"),
               show_default=True, help="evidence: the detector's disagreement weighed by the points in the box and a second, augmented pass; "
               "score: the disagreement alone (no second pass).")
-@click.option("--min-score", type=click.FloatRange(0, 1), default=None, help="List only items ranked at least this (default 0.2 under evidence, 0 under score).")
+@click.option("--min-score", type=click.FloatRange(0, 1), default=None, help="List only items ranked at least this share of their reason's ceiling (default 0.6 under evidence, 0 under score).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True, help="auto: CUDA when torch sees one.")
 @quiet_option
 @reports_errors

@@ -186,7 +186,7 @@ def refine_temporal_cmd(dataset, bank, out, round_, iou_threshold, max_age, anch
 
 @main.command("break-background", context_settings=CONTEXT)
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--pred", required=True, type=click.Path(path_type=Path), help="No-NMS predictions (predict --no-nms --score-thresh 0.01).")
+@click.option("--pred", required=True, type=click.Path(path_type=Path), help="No-NMS predictions (predict --no-nms, at tau_low).")
 @click.option("--bank", required=True, type=click.Path(path_type=Path), help="Folder holding the bank of this round.")
 @click.option("--out", required=True, type=click.Path(path_type=Path))
 @click.option("--round", "round_", required=True, type=click.IntRange(1))

@@ -1,4 +1,4 @@
-"""What a synthetic street holds (``ss3dctl synth --world kind|street``): one frozen config per world.
+"""What a synthetic street holds (``ss3dctl synth --world kind|street|yard|yard-crowded``): one frozen config per world.
 
 - ``kind``: the original world (:mod:`ss3dctl.datasets.synth`): cars, pedestrians, cyclists and large
   clutter (buildings, trees, bushes, bins, signs, trailers). The early benchmarks of bench/RESULTS.md were measured on

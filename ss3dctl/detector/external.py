@@ -74,6 +74,18 @@ FORMAT = "ss3dctl-external-checkpoint"
 FOV_CHOICES = ("camera", "all")
 
 
+# The no-NMS pass is the boxes from before non-maximum suppression, hundreds a scene by design (the
+# built-in predict caps it at none); import-predictions' cap of a detector's final boxes would refuse it.
+NONMS_MAX_PER_SCENE = 100_000
+
+
+def import_config(pass_name: str):
+    """import-predictions' settings for one pass: the no-NMS pass with its own, larger cap."""
+    from ss3dctl.steps.import_predictions import ImportConfig
+
+    return ImportConfig(max_per_scene=NONMS_MAX_PER_SCENE) if pass_name == "nonms" else ImportConfig()
+
+
 @dataclass(frozen=True)
 class ExternalConfig:
     """Settings of the external detector's exports (``EXTERNAL_FOV`` of the loop)."""
@@ -355,7 +367,7 @@ def _predict_pass(dataset: Path, m: ExternalModel, p: PredictPass, command: str,
     try:
         summary = import_kitti_predictions(p.results, dataset, p.out, round_=round_, model_id=m.model_id, augment_seed=p.augment_seed,
                                            id_map=root / "scene_ids.txt", forward_only=config.forward_only, executor=executor,
-                                           force=force, pass_id=p.name, min_score=p.score_thresh)
+                                           force=force, pass_id=p.name, min_score=p.score_thresh, config=import_config(p.name))
     except InputError as exc:
         raise InputError(f"PREDICT_CMD `{_one_line(command)}` wrote results that cannot be imported: {exc}") from None
     if not reused:

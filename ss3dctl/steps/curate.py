@@ -109,6 +109,9 @@ def finished_round(run: Path, t: int | None = None, teacher: bool = False) -> Ru
     r = layout.round(t)
     bank = layout.bank_dir(t, sparse, mine=None, temporal=None)  # the settings read from the run folder
     missing = [p for p in (r.eval_json, *([r.teacher] if teacher else ())) if not p.exists()]
+    if teacher and not r.teacher.exists() and (r.model / "external.json").exists():
+        raise InputError(f"{r.folder}: --harvest-score runs the built-in detector's teacher.pt, and this round's model is an external "
+                         "detector's (DETECTOR=external): curate without --harvest-score")
     if missing or bank is None:
         what = missing[0].relative_to(r.folder) if missing else "bank"
         raise InputError(f"{r.folder}: round {t} has not finished (no {what}); finish it (make round-{t}) or choose an earlier --round")

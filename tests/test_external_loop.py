@@ -123,7 +123,7 @@ def test_a_bad_command_stops_its_round_with_one_line_leaves_earlier_rounds_and_a
     run = tmp_path / "run"
     (tmp_path / "train.py").write_text(FAKE_TRAIN)
     (tmp_path / "predict.py").write_text(FAKE_PREDICT)
-    settings = [f"RUN={run}", f"DATA={tmp_path}/data/train", f"VAL={tmp_path}/data/val", "TRAIN_SCENES=4", "VAL_SCENES=2", "T=2",
+    settings = [f"RUN={run}", "DATA=synth:4", "VAL=synth:2", f"SYNTH_DIR={tmp_path}/data", "T=2",
                 "DETECTOR=external", f"TRAIN_CMD={sys.executable} {tmp_path / 'train.py'}",
                 f"PREDICT_CMD={sys.executable} {tmp_path / 'predict.py'}"]
     proc = make("rounds", *settings)

@@ -41,7 +41,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 KITTI_SAMPLES = REPO.parent / "shared" / "data" / "kitti-object-samples"
-AV2_SAMPLES = REPO.parent / "shared" / "data" / "argoverse2-sensor-samples"
+AV2_SAMPLES = REPO.parent / "shared" / "data" / "argoverse2-sensor-native" / "val"  # the logs as downloaded
 SHARD_DELAY = 0.3  # seconds the killed run waits before each shard
 VOLATILE = {"manifest.json", "summary.json"}  # timings and the command line
 VOLATILE_KEYS = {"seconds", "shards_written", "shards_reused", "shards_skipped", "output", "out", "page", "input"}

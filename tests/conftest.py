@@ -13,6 +13,16 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 
 
 @pytest.fixture
+def quiet():
+    """Progress bars off for the test, on again after it."""
+    from ss3dctl.engine.progress import set_quiet
+
+    set_quiet(True)
+    yield
+    set_quiet(False)
+
+
+@pytest.fixture
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real data not found at {SHARED_DATA}")

@@ -96,3 +96,21 @@ def assert_refused(result, *words) -> str:
     for word in words:
         assert word in lines[0], lines[0]
     return lines[0]
+
+
+def toy_kitti_dirs(folder: Path, dataset: Path) -> tuple[Path, Path]:
+    """``folder/labels`` and ``folder/results``: the Car/Pedestrian/Cyclist truth of ``dataset`` as KITTI
+    label files and as result files (score 0.8), one ``NNNNNN.txt`` per scene in scene-id order."""
+    from ss3dctl.kitti.interop import DEFAULT_CALIB, kitti_lines
+    from ss3dctl.tables.dataset import read_boxes
+
+    labels, results = Path(folder) / "labels", Path(folder) / "results"
+    labels.mkdir(parents=True)
+    results.mkdir()
+    gt = read_boxes(dataset)
+    for i, sid in enumerate(sorted(set(gt.scene_id))):
+        rows = np.nonzero((gt.scene_id == sid) & np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
+        (labels / f"{i:06d}.txt").write_text("\n".join(kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB)) + "\n")
+        lines = kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB, scores=np.full(len(rows), 0.8))
+        (results / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
+    return labels, results

@@ -42,10 +42,8 @@ needs_av2 = pytest.mark.skipif(not SPLIT.is_dir(), reason=f"Argoverse 2 logs not
 
 
 @pytest.fixture(autouse=True)
-def _quiet():
-    set_quiet(True)
-    yield
-    set_quiet(False)
+def _quiet(quiet):
+    """No progress bars in this module's output."""
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -92,18 +91,9 @@ def test_eval_command_both_formats(tmp_path, toy_data_dir):
     cars = ap["Car"]["3d"]["R40"]
     assert all(v is None or v > 0 for v in cars.values())
     # KITTI format: export the truth as labels and as results, evaluate them
-    from ss3dctl.kitti.interop import DEFAULT_CALIB, kitti_lines
+    from helpers import toy_kitti_dirs
 
-    labels, results = tmp_path / "labels", tmp_path / "results"
-    labels.mkdir()
-    results.mkdir()
-    gt = read_boxes(toy_data_dir)
-    for i, sid in enumerate(sorted(set(gt.scene_id))):
-        rows = np.nonzero((gt.scene_id == sid) & np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
-        lines = kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB)
-        (labels / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
-        lines = kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB, scores=np.full(len(rows), 0.8))
-        (results / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
+    labels, results = toy_kitti_dirs(tmp_path, toy_data_dir)
     r = invoke("eval", "--format", "kitti", "--gt", labels, "--pred", results, "--json", tmp_path / "k.json")
     assert r.exit_code == 0, r.output
     assert "Car" in r.output and "R40" in r.output

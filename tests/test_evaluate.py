@@ -669,18 +669,10 @@ def test_format_table():
 
 
 def test_200_random_scenes():
-    """Many frames of every class at once (the timing lives in bench/bench_eval.py)."""
-    rng = np.random.default_rng(11)
-    gt, pr = [], []
-    for s in range(200):
-        ng, nd = 15, 20
-        gb = np.c_[rng.uniform(0, 70, ng), rng.uniform(-30, 30, ng), np.full(ng, -1.0),
-                   np.tile([3.9, 1.6, 1.5], (ng, 1)), rng.uniform(-np.pi, np.pi, ng)]
-        gl = rng.choice(["Car", "Pedestrian", "Cyclist", "Van"], ng)
-        db = gb[rng.integers(0, ng, nd)] + rng.normal(0, 0.2, (nd, 7)) * [1, 1, 0.5, 0.1, 0.1, 0.1, 0.1]
-        dl = rng.choice(["Car", "Pedestrian", "Cyclist"], nd)
-        gt.append(FrameBoxes(f"s{s}", gl, gb, difficulty=rng.integers(-1, 3, ng)))
-        pr.append(FrameBoxes(f"s{s}", dl, db, scores=rng.random(nd)))
+    """Many frames of every class at once (the timing lives in bench/bench_eval.py, which makes the same frames)."""
+    from bench.bench_eval import random_frames
+
+    gt, pr = random_frames(200, seed=11)
     res = evaluate(gt, pr)
     assert any(v for v in all_aps(res, "Car"))
 

@@ -61,10 +61,8 @@ REDUCED_FRAMES = {
 
 
 @pytest.fixture(autouse=True)
-def _quiet():
-    set_quiet(True)
-    yield
-    set_quiet(False)
+def _quiet(quiet):
+    """No progress bars in this module's output."""
 
 
 @pytest.fixture(scope="module")

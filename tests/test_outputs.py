@@ -4,14 +4,11 @@ command is one line and a non-zero exit, never a traceback and exit 0."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from ss3dctl.cli import main
-from ss3dctl.tables.dataset import read_boxes
 
 
 def invoke(*args):
@@ -28,18 +25,9 @@ def one_error_line(result) -> str:
 @pytest.fixture
 def kitti_dirs(tmp_path, toy_data_dir):
     """KITTI label and result folders of the toy dataset (eval --format kitti needs nothing else)."""
-    from ss3dctl.kitti.interop import DEFAULT_CALIB, kitti_lines
+    from helpers import toy_kitti_dirs
 
-    labels, results = tmp_path / "labels", tmp_path / "results"
-    labels.mkdir()
-    results.mkdir()
-    gt = read_boxes(toy_data_dir)
-    for i, sid in enumerate(sorted(set(gt.scene_id))):
-        rows = np.nonzero((gt.scene_id == sid) & np.isin(gt.label, ["Car", "Pedestrian", "Cyclist"]))[0]
-        (labels / f"{i:06d}.txt").write_text("\n".join(kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB)) + "\n")
-        lines = kitti_lines(gt.label[rows], gt.boxes[rows], DEFAULT_CALIB, scores=np.full(len(rows), 0.8))
-        (results / f"{i:06d}.txt").write_text("\n".join(lines) + "\n")
-    return labels, results
+    return toy_kitti_dirs(tmp_path, toy_data_dir)
 
 
 def eval_json(kitti_dirs, target, *extra):

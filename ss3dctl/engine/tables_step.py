@@ -13,7 +13,6 @@ verified inputs, so an --out inside one is refused.
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
